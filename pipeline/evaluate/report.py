@@ -1,0 +1,372 @@
+"""The validation report: our numbers laid out like the paper's tables, paired differences,
+miss counts, and the paper's own figures beside ours (always labelled as the paper's).
+
+:func:`evaluate` is the whole evaluation from arrays: baseline, the four trajectory-level
+aggregations and the learned rows, scored and compared. :func:`write_report` writes the
+Markdown and JSON files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.config import Variant
+from pipeline.evaluate.aggregation import AGGREGATIONS, softmax
+from pipeline.evaluate.bootstrap import (
+    LEVEL,
+    N_RESAMPLES,
+    SEED,
+    miss_counts,
+    paired_differences,
+)
+from pipeline.evaluate.errors import EvaluationError, check_finite, check_shape
+from pipeline.evaluate.metrics import (
+    METRICS,
+    MISS_THRESHOLD_M,
+    AgentMetrics,
+    agent_metrics,
+    kept_agents,
+    summarise,
+)
+
+#: Row names. Learned rows are named by the caller; these three have fixed meanings.
+BASELINE = "single_frame"
+LEARNED_ADD = "learned_add"
+LEARNED_CROSS_ATTN = "learned_cross_attn"
+LEARNED_MEAN = "learned_mean"
+TRAJECTORY_METHODS: tuple[str, ...] = tuple(AGGREGATIONS)
+
+METRIC_LABELS = {"minADE6": "minADE6", "minFDE6": "minFDE6", "MR6": "MR6",
+                 "brier_minFDE6": "b-minFDE6", "minADE1": "minADE1", "minFDE1": "minFDE1"}
+METHOD_LABELS = {BASELINE: "Single frame (latest frame's 6 modes)",
+                 "top_k": "TempEns w/ Top-K", "nms": "TempEns w/ NMS",
+                 "kmeans": "TempEns w/ K-means", "weighted_kmeans": "TempEns w/ weighted K-means",
+                 LEARNED_ADD: "TempEns w/ LearnAgg (element-wise add)",
+                 LEARNED_CROSS_ATTN: "TempEns w/ LearnAgg (cross-attention)",
+                 LEARNED_MEAN: "TempEns w/ LearnAgg (mean, ablation)"}
+
+# The paper's own figures, copied from its tables as data: K.-Y. Hong, C.-C. Wang, W.-C. Lin,
+# "Multi-modal Motion Prediction using Temporal Ensembling with Learning-based Aggregation"
+# (/work/shared/seed/temporal-ensembling-paper.tex), Tables I-V and VII in order of appearance.
+# Each row is (minADE, minFDE, MissRate) with MissRate as a fraction; `ours` names the row of
+# ours that corresponds, if any.
+PAPER_TABLES: dict[str, dict[str, Any]] = {
+    "I": {"label": "tab:issue-of-different-aggregation",
+          "title": "Temporal ensembling with trajectory-level aggregation",
+          "setting": "QCNet 50/60, AV2 validation set, evaluated on [10, 60)",
+          "rows": [("QCNet", (0.50, 0.99, 0.1073), BASELINE),
+                   ("QCNet + TempEns w/ Top-K", (0.72, 1.65, 0.2480), "top_k"),
+                   ("QCNet + TempEns w/ NMS", (0.64, 1.19, 0.1227), "nms"),
+                   # The paper's K-means averages members weighted by confidence.
+                   ("QCNet + TempEns w/ K-means", (0.51, 1.01, 0.1072), "weighted_kmeans")]},
+    "II": {"label": "tab:comparison-with-different-fusion",
+           "title": "The two operations of learning-based aggregation",
+           "setting": "QCNet 50/60, AV2 validation set, evaluated on [10, 60)",
+           "rows": [("LearnAgg w/ CrossAttn", (0.48, 0.95, 0.0972), LEARNED_CROSS_ATTN),
+                    ("LearnAgg w/ ElementWiseAdd", (0.48, 0.94, 0.0957), LEARNED_ADD)]},
+    "III": {"label": "tab:comparison-with-different-aggregation",
+            "title": "Quantitative results I (main comparison)",
+            "setting": "QCNet 50/60, AV2 validation set, evaluated on [10, 60)",
+            "rows": [("QCNet", (0.50, 0.99, 0.1073), BASELINE),
+                     ("TempEns w/ LearnAgg + QCNet", (0.48, 0.94, 0.0957), LEARNED_ADD)]},
+    "IV": {"label": "tab:comparison-with-5060",
+           "title": "Base model configurations",
+           "setting": "QCNet 50/60 vs 40/70, evaluated on [0, 60); split not stated",
+           "rows": [("QCNet - Naive (50/60)", (0.65, 1.27, 0.16), None),
+                    ("QCNet - (40/70)", (0.68, 1.32, 0.17), BASELINE)]},
+    "V": {"label": "tab:comparison-with-sota",
+          "title": "Quantitative results II (AV2 test set)",
+          "setting": "AV2 test set, evaluated on [0, 60); * = the 40/70 base model",
+          "rows": [("GANet", (0.69, 1.33, 0.18), None),
+                   ("ProphNet", (0.65, 1.31, 0.17), None),
+                   ("QCNet*", (0.68, 1.32, 0.17), BASELINE),
+                   ("TempEns w/ LearnAgg + QCNet*", (0.65, 1.27, 0.16), LEARNED_ADD)]},
+    "VII": {"label": "tab:both-ensembling-v2",
+            "title": "Model and temporal ensembling",
+            "setting": "QCNet 50/60, AV2 validation set, evaluated on [10, 60)",
+            "rows": [("Baseline", (0.50, 0.99, 0.1073), BASELINE),
+                     ("+ ModelEns w/ TrajAgg", (0.50, 0.98, 0.1020), None),
+                     ("+ ModelEns w/ LearnAgg", (0.49, 0.96, 0.0984), None),
+                     ("+ TempEns w/ LearnAgg", (0.48, 0.94, 0.0957), LEARNED_ADD),
+                     ("+ ModelEns & TempEns w/ LearnAgg", (0.48, 0.94, 0.0952), None)]},
+}
+PAPER_METRICS = ("minADE", "minFDE", "MissRate")
+
+#: Which paper table sits beside each of our tables, per variant. The paper reports 40/70
+#: only in Tables IV and V (no 40/70 validation numbers for Tables I-III).
+PAPER_BESIDE: dict[str, dict[str, str]] = {
+    "50_60": {"trajectory_aggregation": "I", "learned_aggregation": "II", "main": "III"},
+    "40_70": {"main": "IV"},
+}
+PAPER_CONTEXT: dict[str, tuple[str, ...]] = {"50_60": ("VII",), "40_70": ("V",)}
+
+CONVENTIONS = (
+    "Metrics use av2's own functions (compute_ade, compute_fde, compute_is_missed_prediction, "
+    "compute_brier_fde) on the focal agent, over the evaluation interval only.",
+    "minFDE6: smallest final displacement over the 6 modes; minADE6 is the ADE of that same "
+    "minFDE mode (AV2's and the reference's convention), not the smallest ADE over modes.",
+    f"MR6: share of scenarios with minFDE6 > {MISS_THRESHOLD_M:g} m. brier-minFDE6: minFDE6 + "
+    "(1 - p)^2 with p the minFDE mode's probability (probabilities renormalised to sum to 1).",
+    "minADE1 / minFDE1: the most probable mode's ADE / FDE.",
+    "Missing ground-truth steps: scored on valid steps only, the final step is the last valid "
+    "one; agents with no valid step are dropped (the same agents for every method).",
+    "Trajectory-level aggregation pools the 10 frames x 6 candidates with a per-frame softmax "
+    "divided by 10; K-means clusters endpoints (deterministic greedy k-means++ seeding, then "
+    "Lloyd); NMS suppresses endpoints within 2.5 m and fills up with the best suppressed ones.",
+    "Paired differences are method - baseline per scenario, averaged; intervals are bootstrap "
+    "percentile intervals over scenarios, one fixed set of resamples for every row.",
+)
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What was evaluated, as the caller knows it."""
+
+    split: str
+    num_scenarios: int
+    synthetic: bool
+    source: str = ""  # e.g. the root folder or the synthetic world's seed
+    notes: str = ""
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """:func:`evaluate`'s result: the report and the per-scenario metrics behind it.
+
+    ``rows[method][metric]`` are arrays over the kept scenarios, which are ``scenario_ids``;
+    ``kept [S]`` marks them among the inputs (so callers can index their own arrays).
+    """
+
+    report: dict[str, Any]
+    rows: dict[str, AgentMetrics]
+    scenario_ids: list[str]
+    kept: NDArray[np.bool_] = field(repr=False)
+
+
+def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray | None,
+             gt_mask: NDArray | None, learned: Mapping[str, tuple[NDArray, NDArray]],
+             scenario_ids: Sequence[str], dataset: DatasetInfo, *,
+             n_resamples: int = N_RESAMPLES, seed: int = SEED, chunk: int = 2048,
+             figures: Sequence[str | Path] = ()) -> Evaluation:
+    """Score the baseline, the trajectory-level aggregations and the learned rows.
+
+    ``candidates [S, M, K, H, 2]`` and ``logits [S, M, K]`` are the base's predictions at the
+    M frames (oldest first) in the latest frame's agent frame; ``gt [S, H, 2]`` in the same
+    frame with ``gt_mask [S, H]`` (None: all valid); ``learned[name] = (traj [S, K, H, 2],
+    logits [S, K])``. The baseline is the latest frame's K modes. Agents are processed in
+    chunks of ``chunk`` to bound memory.
+    """
+    if gt is None:
+        raise EvaluationError(f"the {dataset.split} split has no ground truth to evaluate "
+                              "against (the test split is for `submit` only)")
+    m, k, h = variant.num_frames, variant.num_modes, variant.eval_steps
+    check_shape("candidates", candidates, (None, m, k, h, 2))
+    s = len(candidates)
+    check_shape("candidate logits", logits, (s, m, k))
+    check_shape("ground truth", gt, (s, h, 2))
+    mask = np.ones((s, h), dtype=bool) if gt_mask is None else np.asarray(gt_mask, dtype=bool)
+    check_shape("ground-truth mask", mask, (s, h))
+    if len(scenario_ids) != s:
+        raise EvaluationError(f"{len(scenario_ids)} scenario ids for {s} scenarios")
+    for name, (traj, lg) in learned.items():
+        if name == BASELINE or name in AGGREGATIONS:
+            raise EvaluationError(f"learned row {name!r} clashes with a built-in row")
+        check_shape(f"{name} trajectories", traj, (s, k, h, 2))
+        check_shape(f"{name} logits", lg, (s, k))
+    kept = kept_agents(mask)
+    if not kept.any():
+        raise EvaluationError(f"no scenario of the {dataset.split} split has a valid "
+                              "ground-truth step; is this the test split?")
+
+    parts: dict[str, list[AgentMetrics]] = {}
+    for lo in range(0, s, chunk):
+        sl = slice(lo, lo + chunk)
+        if not kept[sl].any():
+            continue
+        where = f"(scenarios from {lo})"
+        check_finite(f"candidates {where}", candidates[sl])
+        check_finite(f"candidate logits {where}", logits[sl])
+        for name, (traj, lg) in learned.items():
+            check_finite(f"{name} trajectories {where}", traj[sl])
+            check_finite(f"{name} logits {where}", lg[sl])
+        preds = {BASELINE: (candidates[sl, -1], softmax(logits[sl, -1]))}
+        for name, method in AGGREGATIONS.items():
+            preds[name] = method(candidates[sl], logits[sl])
+        for name, (traj, lg) in learned.items():
+            preds[name] = (traj[sl], softmax(lg[sl]))
+        for name, (traj, prob) in preds.items():
+            parts.setdefault(name, []).append(agent_metrics(traj, prob, gt[sl], mask[sl]))
+    rows = {name: {metric: np.concatenate([p[metric] for p in chunks]) for metric in METRICS}
+            for name, chunks in parts.items()}
+    ids = [sid for sid, keep in zip(scenario_ids, kept, strict=True) if keep]
+    report = build_report(variant, rows, dataset=dataset, learned=list(learned),
+                          num_dropped=int((~kept).sum()), n_resamples=n_resamples, seed=seed,
+                          figures=figures)
+    return Evaluation(report=report, rows=rows, scenario_ids=ids, kept=kept)
+
+
+def _kind(name: str) -> str:
+    if name == BASELINE:
+        return "baseline"
+    return "trajectory" if name in TRAJECTORY_METHODS else "learned"
+
+
+def _paper_block(key: str) -> dict[str, Any]:
+    table = PAPER_TABLES[key]
+    return {"table": key, "label": table["label"], "title": table["title"],
+            "setting": table["setting"], "source": "the paper's figures, not ours",
+            "rows": [{"name": name, **dict(zip(PAPER_METRICS, values, strict=True)),
+                      "ours": ours} for name, values, ours in table["rows"]]}
+
+
+def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
+                 dataset: DatasetInfo, learned: Sequence[str] | None = None,
+                 baseline: str = BASELINE, num_dropped: int = 0,
+                 n_resamples: int = N_RESAMPLES, seed: int = SEED, level: float = LEVEL,
+                 figures: Sequence[str | Path] = ()) -> dict[str, Any]:
+    """The report as a JSON-ready dict from ``rows[method][metric]`` (arrays over the same
+    scenarios, :data:`METRICS` each). ``learned`` lists the learned rows (default: every row
+    that is neither the baseline nor a trajectory-level method)."""
+    if baseline not in rows:
+        raise EvaluationError(f"rows lack the baseline {baseline!r}")
+    learned = [n for n in rows if _kind(n) == "learned"] if learned is None else list(learned)
+    unknown = [n for n in learned if n not in rows]
+    if unknown:
+        raise EvaluationError(f"learned rows {unknown} have no metrics")
+    others = {name: r for name, r in rows.items() if name != baseline}
+    diffs = paired_differences(rows[baseline], others, n_resamples, seed, level)
+    traj_rows = [baseline] + [n for n in TRAJECTORY_METHODS if n in rows]
+    # The paper's main comparison is its element-wise-add row; without one, the first learned.
+    main = [baseline] + ([LEARNED_ADD] if LEARNED_ADD in learned else learned[:1])
+    tables = {"trajectory_aggregation": traj_rows, "learned_aggregation": [baseline, *learned],
+              "main": main}
+    beside = PAPER_BESIDE.get(variant.name, {})
+    return {
+        "variant": {"name": variant.name, "observed_steps": variant.num_historical_steps,
+                    "predicted_steps": variant.num_future_steps, "frames": variant.num_frames,
+                    "modes": variant.num_modes, "evaluated_steps": variant.eval_steps,
+                    "eval_interval": list(variant.eval_interval)},
+        "dataset": asdict(dataset),
+        "num_scenarios_scored": int(len(rows[baseline][METRICS[0]])),
+        "num_scenarios_dropped": num_dropped,
+        "conventions": list(CONVENTIONS),
+        "baseline": baseline,
+        "methods": {name: {"label": METHOD_LABELS.get(name, name), "kind": _kind(name),
+                           "means": summarise({m: r[m] for m in METRICS})}
+                    for name, r in rows.items()},
+        "bootstrap": {"n_resamples": n_resamples, "seed": seed, "level": level},
+        "paired_differences": {name: {m: {**asdict(d), "relative": d.relative}
+                                      for m, d in per.items()} for name, per in diffs.items()},
+        "miss_counts": {name: asdict(miss_counts(rows[baseline]["minFDE6"], r["minFDE6"]))
+                        for name, r in others.items()},
+        "tables": {name: {"rows": names, "paper": _paper_block(beside[name])
+                          if name in beside else None} for name, names in tables.items()},
+        "paper_context": [_paper_block(key) for key in PAPER_CONTEXT.get(variant.name, ())],
+        "figures": [str(f) for f in figures],
+    }
+
+
+TABLE_TITLES = {
+    "trajectory_aggregation": "Trajectory-level aggregation (laid out like the paper's Table I)",
+    "learned_aggregation": "Learning-based aggregation operations (like the paper's Table II)",
+    "main": "Main comparison (like the paper's Table III)",
+}
+
+
+def _fmt(metric: str, value: float) -> str:
+    return f"{100 * value:.2f}%" if metric in ("MR6", "MissRate") else f"{value:.3f}"
+
+
+def _fmt_diff(metric: str, d: Mapping[str, float]) -> str:
+    # Like the paper: MR6 changes in percentage points, distances also relative to baseline.
+    if metric == "MR6":
+        return (f"{100 * d['difference']:+.2f} pp "
+                f"[{100 * d['low']:+.2f}, {100 * d['high']:+.2f}]")
+    return (f"{d['difference']:+.3f} ({100 * d['relative']:+.1f}%) "
+            f"[{d['low']:+.3f}, {d['high']:+.3f}]")
+
+
+def _paper_markdown(block: Mapping[str, Any], report: Mapping[str, Any]) -> list[str]:
+    lines = [f"*The paper's Table {block['table']} ({block['title']}; {block['setting']}): "
+             "the paper's figures, not ours.*", "",
+             "| Paper's method | minADE | minFDE | MissRate | our counterpart |",
+             "|---|---|---|---|---|"]
+    for row in block["rows"]:
+        ours = row["ours"] if row["ours"] in report["methods"] else None
+        lines.append(f"| {row['name']} | {row['minADE']:.2f} | {row['minFDE']:.2f} | "
+                     f"{_fmt('MissRate', row['MissRate'])} | {ours or '-'} |")
+    return lines + [""]
+
+
+def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) -> str:
+    """The report as Markdown; figure links are made relative to ``link_base`` if given."""
+    v, d, b = report["variant"], report["dataset"], report["bootstrap"]
+    kind = "synthetic" if d["synthetic"] else "real Argoverse 2"
+    lo, hi = v["eval_interval"]
+    lines = [f"# Temporal ensembling, variant {v['name']}: {d['split']} report", "",
+             f"- Base: observes {v['observed_steps']} steps, predicts {v['predicted_steps']}; "
+             f"{v['frames']} frames x {v['modes']} modes; evaluated on future steps [{lo}, {hi})"
+             f" ({v['evaluated_steps']} steps).",
+             f"- Data: {kind}, split `{d['split']}`, {d['num_scenarios']} scenarios"
+             + (f" ({d['source']})" if d["source"] else "") + "; "
+             f"{report['num_scenarios_scored']} scored, {report['num_scenarios_dropped']} "
+             "dropped (no valid ground-truth step)." + (f" {d['notes']}" if d["notes"] else ""),
+             f"- Baseline: `{report['baseline']}`. Intervals: {100 * b['level']:g}% bootstrap "
+             f"over scenarios, {b['n_resamples']} resamples, seed {b['seed']}.", ""]
+    header = "| Method | " + " | ".join(METRIC_LABELS[m] for m in METRICS) + " |"
+    for key, table in report["tables"].items():
+        lines += [f"## {TABLE_TITLES[key]}", "", "*Ours:*", "", header,
+                  "|---" * (len(METRICS) + 1) + "|"]
+        for name in table["rows"]:
+            means = report["methods"][name]["means"]
+            lines.append(f"| {report['methods'][name]['label']} (`{name}`) | "
+                         + " | ".join(_fmt(m, means[m]) for m in METRICS) + " |")
+        lines.append("")
+        if table["paper"] is not None:
+            lines += _paper_markdown(table["paper"], report)
+    lines += ["## Paired differences vs the baseline", "",
+              "Method minus baseline, mean over scenarios (relative to the baseline) [95% "
+              "interval]; negative is better. MR6 in percentage points.", "",
+              "| Method | " + " | ".join(METRIC_LABELS[m] for m in METRICS) + " |",
+              "|---" * (len(METRICS) + 1) + "|"]
+    for name, per in report["paired_differences"].items():
+        lines.append(f"| `{name}` | " + " | ".join(_fmt_diff(m, per[m]) for m in METRICS) + " |")
+    lines += ["", "## Missing behaviours", "",
+              f"Scenarios by miss (minFDE6 > {MISS_THRESHOLD_M:g} m), baseline vs method.", "",
+              "| Method | baseline misses, method hits | baseline hits, method misses | "
+              "both miss | scenarios |", "|---|---|---|---|---|"]
+    for name, c in report["miss_counts"].items():
+        lines.append(f"| `{name}` | {c['baseline_miss_method_hit']} | "
+                     f"{c['baseline_hit_method_miss']} | {c['both_miss']} | "
+                     f"{c['num_scenarios']} |")
+    lines.append("")
+    if report["paper_context"]:
+        lines += ["## More of the paper's figures (for context)", ""]
+        for block in report["paper_context"]:
+            lines += _paper_markdown(block, report)
+    if report["figures"]:
+        links = [Path(os.path.relpath(f, link_base)) if link_base else Path(f)
+                 for f in report["figures"]]
+        lines += ["## Figures", ""] + [f"![{f.stem}]({f.as_posix()})" for f in links]
+        lines.append("")
+    lines += ["## Conventions", ""] + [f"- {c}" for c in report["conventions"]]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``<variant>-<split>.md`` and ``.json`` under ``out_dir``; returns both paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"{report['variant']['name']}-{report['dataset']['split']}"
+    md, js = out / f"{stem}.md", out / f"{stem}.json"
+    md.write_text(to_markdown(report, link_base=out))
+    js.write_text(json.dumps(report, indent=2) + "\n")
+    return md, js
