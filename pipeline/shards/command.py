@@ -1,0 +1,114 @@
+"""``tempens shards``: AV2 scenarios -> grouped shard files + a manifest per split, on Dask."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import time
+from pathlib import Path
+
+from distributed import as_completed
+from tqdm import tqdm
+
+from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.config import VARIANTS
+from pipeline.shards.layout import SCHEMA_VERSION, SPLITS, list_scenarios, present_splits
+from pipeline.shards.writer import ShardTask, process_shard
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--root", type=Path, default=Path("data/av2-synth"),
+                        help="AV2 motion-forecasting folder holding train/ val/ test/")
+    parser.add_argument("--out", type=Path, default=Path("data/shards"))
+    parser.add_argument("--splits", nargs="+", default=list(SPLITS), choices=SPLITS,
+                        help="splits to convert (those missing under --root are skipped)")
+    parser.add_argument("--batch-size", type=int, default=256,
+                        help="scenarios per shard (one Dask task each)")
+    parser.add_argument("--limit", type=int, default=None,
+                        help="convert only the first N scenarios of each split (sorted by id)")
+    parser.add_argument("--strict", action="store_true",
+                        help="exit non-zero if any scenario was skipped")
+    add_cluster_arguments(parser)
+
+
+def variants_for(split: str) -> tuple[str, ...]:
+    """Variants whose windows exist for a split: those needing the future skip test."""
+    return tuple(v.name for v in VARIANTS.values() if split != "test" or not v.needs_future)
+
+
+def plan(root: Path, out: Path, splits: list[str], batch_size: int,
+         limit: int | None = None) -> list[ShardTask]:
+    """Deterministic shard plan: each split's scenarios sorted by id, cut into batches."""
+    if batch_size < 1:
+        raise ValueError(f"--batch-size must be positive, got {batch_size}")
+    tasks = []
+    for split in splits:
+        dirs = [str(p) for p in list_scenarios(root / split)][:limit]
+        for index, start in enumerate(range(0, len(dirs), batch_size)):
+            tasks.append(ShardTask(split, index, tuple(dirs[start:start + batch_size]),
+                                   str(out / split), variants_for(split)))
+    return tasks
+
+
+def manifest_fingerprint(entries: list[dict]) -> str:
+    """Hash of everything that determines the shards' content: schema, ids, source files."""
+    digest = hashlib.sha256(f"schema={SCHEMA_VERSION}".encode())
+    for entry in entries:
+        digest.update(json.dumps([entry["scenarios"], entry["sources"], entry["windows"]],
+                                 sort_keys=True).encode())
+    return digest.hexdigest()
+
+
+def write_manifest(split_dir: Path, split: str, entries: list[dict]) -> dict:
+    """Gather the shards' sidecars into ``<split>/manifest.json`` (atomically)."""
+    entries = sorted(entries, key=lambda e: e["name"])
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "split": split,
+        "fingerprint": manifest_fingerprint(entries),
+        "num_scenarios": sum(len(e["scenarios"]) for e in entries),
+        "windows": {v: sum(len(e["windows"].get(v, [])) for e in entries)
+                    for v in variants_for(split)},
+        "shards": [{k: e[k] for k in ("name", "file", "bytes", "scenarios", "sources", "windows")}
+                   for e in entries],
+        "failures": [dict(f, shard=e["name"]) for e in entries for f in e["failures"]],
+    }
+    tmp = split_dir / ".manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    tmp.replace(split_dir / "manifest.json")
+    return manifest
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    splits = present_splits(args.root, tuple(args.splits))
+    if not splits:
+        raise SystemExit(f"shards: no split folder ({', '.join(args.splits)}) under {args.root}")
+    tasks = plan(args.root, args.out, splits, args.batch_size, args.limit)
+    for split in splits:
+        split_dir = args.out / split
+        split_dir.mkdir(parents=True, exist_ok=True)
+        for stale in split_dir.glob(".*.tmp*"):  # left by a killed run
+            stale.unlink()
+    entries: dict[str, list[dict]] = {s: [] for s in splits}
+    total = sum(len(t.scenario_dirs) for t in tasks)
+    with dask_client(args) as client, tqdm(total=total, unit="scenario", desc="shards") as bar:
+        futures = client.map(process_shard, tasks, retries=2, pure=False)
+        for future in as_completed(futures):
+            entry = future.result()
+            entries[entry["split"]].append(entry)
+            bar.update(len(entry["planned"]))
+            future.release()
+    manifests = [write_manifest(args.out / s, s, entries[s]) for s in splits]
+    n_ok = sum(m["num_scenarios"] for m in manifests)
+    failures = [f for m in manifests for f in m["failures"]]
+    n_skipped = sum(1 for f in failures if f["variant"] is None)
+    for f in failures:
+        scope = f"variant {f['variant']}" if f["variant"] else "scenario"
+        print(f"  skipped {scope} {f['scenario_id']}: {f['file']}: {f['reason']}")
+    print(f"shards: {n_ok + n_skipped} scenarios -> {len(tasks)} shards, {n_skipped} skipped, "
+          f"{len(failures) - n_skipped} variant exclusions "
+          f"({time.perf_counter() - started:.1f} s) -> {args.out}")
+    return 1 if args.strict and failures else 0
+

@@ -1,0 +1,28 @@
+"""Where things live: the AV2 folder layout and the shard folder layout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+SCHEMA_VERSION = 1
+
+
+def scenario_files(scenario_dir: Path) -> tuple[Path, Path]:
+    """The parquet and map JSON of an AV2 scenario folder ``<split>/<id>/``."""
+    sid = scenario_dir.name
+    return scenario_dir / f"scenario_{sid}.parquet", scenario_dir / f"log_map_archive_{sid}.json"
+
+
+def list_scenarios(split_dir: Path) -> list[Path]:
+    """Scenario folders of one split, sorted by id so that shard contents are deterministic."""
+    return sorted(p for p in split_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def present_splits(root: Path, wanted: tuple[str, ...] = SPLITS) -> list[str]:
+    """The splits of ``wanted`` that exist under ``root`` (a user may have only val)."""
+    return [s for s in wanted if (root / s).is_dir()]
+
+
+def shard_name(index: int) -> str:
+    return f"shard-{index:05d}"

@@ -1,0 +1,159 @@
+"""The shard pipeline end to end: Dask run, manifest, failures, resume after SIGKILL, reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.cli import main
+from pipeline.config import V40_70, V50_60
+from pipeline.shards.reader import ShardFormatError, ShardStore, WindowDataset
+from pipeline.shards.scenario import load_scenario
+from pipeline.shards.windows import cut_window
+
+REPO = Path(__file__).resolve().parents[3]
+FIXTURES = REPO / ".." / "shared" / "av2-fixtures" / "val"
+
+
+def copy_scenario(src: Path, dst_split: Path, new_id: str) -> Path:
+    """A fixture under a new scenario id (parquet column and file names rewritten)."""
+    old = src.name
+    out = dst_split / new_id
+    out.mkdir(parents=True)
+    table = pq.read_table(src / f"scenario_{old}.parquet")
+    column = table.schema.get_field_index("scenario_id")
+    table = table.set_column(column, "scenario_id", pa.array([new_id] * len(table)))
+    pq.write_table(table, out / f"scenario_{new_id}.parquet")
+    shutil.copy(src / f"log_map_archive_{old}.json", out / f"log_map_archive_{new_id}.json")
+    return out
+
+
+def build_root(root: Path, copies: int, broken: bool = True) -> list[str]:
+    """A val split of ``copies`` replicas of each fixture, plus one truncated parquet."""
+    fixtures = sorted(FIXTURES.iterdir())
+    ids = []
+    for i in range(copies):
+        for fixture in fixtures:
+            new_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"{fixture.name}/{i}"))
+            copy_scenario(fixture, root / "val", new_id)
+            ids.append(new_id)
+    if broken:
+        bad = copy_scenario(fixtures[0], root / "val", "00000000-dead-beef-0000-000000000000")
+        parquet = bad / f"scenario_{bad.name}.parquet"
+        parquet.write_bytes(parquet.read_bytes()[:500])
+    return ids
+
+
+def tree_bytes(out: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """One uninterrupted run on a 2-process LocalCluster."""
+    base = tmp_path_factory.mktemp("shards")
+    build_root(base / "av2", copies=2)
+    out = base / "shards"
+    rc = main(["shards", "--root", str(base / "av2"), "--out", str(out), "--workers", "2",
+               "--batch-size", "3"])
+    assert rc == 0
+    return base, out
+
+
+def test_manifest_counts_and_failures(built, capsys):
+    _, out = built
+    manifest = json.loads((out / "val" / "manifest.json").read_text())
+    assert manifest["num_scenarios"] == 8
+    assert len(manifest["shards"]) == 3  # 9 planned scenarios in batches of 3
+    assert manifest["windows"] == {"50_60": 8, "40_70": 8}
+    [failure] = manifest["failures"]
+    assert failure["scenario_id"].startswith("00000000-dead")
+    assert failure["file"].endswith(".parquet") and failure["variant"] is None
+    every_source = [s for shard in manifest["shards"] for s in shard["sources"].values()]
+    assert all(set(s) == {"parquet", "map"} for s in every_source)
+    assert not list((out / "val").glob(".*tmp*"))
+
+
+def test_reader_windows_equal_direct_cut(built):
+    base, out = built
+    dataset = WindowDataset(out, "val", V50_60)
+    assert len(dataset) == 8 * V50_60.num_frames
+    for i in (0, 13, len(dataset) - 1):
+        scene = dataset[i]
+        sid = str(scene["scenario_id"])
+        direct = cut_window(load_scenario(base / "av2" / "val" / sid),
+                            V50_60.num_historical_steps, V50_60.num_future_steps,
+                            int(scene["current_step"]))
+        assert set(direct) <= set(scene)
+        for key, value in direct.items():
+            np.testing.assert_array_equal(scene[key], value, err_msg=key)
+    assert {int(c) for _, c in WindowDataset(out, "val", V40_70).index} == set(V40_70.frame_steps)
+
+
+def test_store_random_access_and_errors(built, tmp_path):
+    _, out = built
+    store = ShardStore(out, "val")
+    assert len(store) == 8 and len(set(store.scenario_ids)) == 8
+    assert store.record(5).city == store.record(5).city
+    with pytest.raises(ShardFormatError, match="no shard manifest"):
+        ShardStore(tmp_path, "val")
+
+
+def test_rerun_skips_and_is_identical(built):
+    base, out = built
+    before = tree_bytes(out)
+    assert main(["shards", "--root", str(base / "av2"), "--out", str(out), "--workers", "1",
+                 "--batch-size", "3", "--strict"]) == 1  # the truncated file makes --strict fail
+    assert tree_bytes(out) == before
+
+
+def test_sigkill_halfway_then_rerun_gives_identical_shards(built, tmp_path):
+    base, reference = built
+    out = tmp_path / "shards"
+
+    def command(dest: Path) -> list[str]:
+        return [sys.executable, "-m", "pipeline.cli", "shards", "--root", str(base / "av2"),
+                "--out", str(dest), "--workers", "1", "--batch-size", "1"]
+
+    cmd = command(out)
+    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list((out / "val").glob("shard-*.json")) and time.monotonic() < deadline:
+        time.sleep(0.005)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = list((out / "val").glob("shard-*.json"))
+    assert done and len(done) < 9, "the run should have been killed halfway"
+    assert not (out / "val" / "manifest.json").exists()
+    subprocess.run(cmd, cwd=REPO, check=True, capture_output=True)
+    # Same bytes as the uninterrupted run, except shard boundaries (batch size 1 vs 3):
+    # compare every scenario's encoded record instead.
+    killed, whole = ShardStore(out, "val"), ShardStore(reference, "val")
+    assert killed.scenario_ids == whole.scenario_ids
+    assert killed.fingerprint != "" and killed.manifest["failures"][0]["reason"]
+    for i in range(len(whole)):
+        a = killed._table(killed._rows[i][0]).column("record")[killed._rows[i][1]]
+        b = whole._table(whole._rows[i][0]).column("record")[whole._rows[i][1]]
+        assert a.as_py() == b.as_py()
+    # And an uninterrupted run with the same batch size gives exactly the same files.
+    fresh = tmp_path / "fresh"
+    subprocess.run(command(fresh), cwd=REPO, check=True, capture_output=True)
+    assert tree_bytes(out) == tree_bytes(fresh)
+
+
+def test_missing_root_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="no split folder"):
+        main(["shards", "--root", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
