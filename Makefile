@@ -1,5 +1,7 @@
 # Every target is a thin wrapper over the `tempens` console script.
-# Locations are variables: `make shards AV2_ROOT=/data/av2/motion-forecasting`.
+# Locations and choices are variables, e.g.
+#   make shards AV2_ROOT=/data/av2/motion-forecasting
+#   make train-agg VARIANT=40_70 AGG=cross_attn BASE_CKPT=/path/QCNet_AV2.ckpt
 
 PYTHON ?= python3
 VENV := .venv
@@ -9,10 +11,24 @@ STAMP := $(VENV)/.installed
 
 AV2_ROOT ?= data/av2-synth
 SHARDS ?= data/shards
+CACHE ?= data/cache
+CKPTS ?= data/checkpoints
+REPORTS ?= reports
 BENCH ?= data/bench
 SEED ?= 2024
+VARIANT ?= 50_60
+CONFIG ?= small
+AGG ?= add
+AGGS ?= add mean cross_attn
+BASE_CKPT ?= $(CKPTS)/base-$(VARIANT)-$(CONFIG)-s2023/base.ckpt
+# Extra options per stage (the demo sizes its run with these).
+SYNTH_ARGS ?=
+TRAIN_BASE_ARGS ?=
+CACHE_ARGS ?=
+TRAIN_AGG_ARGS ?=
 
-.PHONY: setup test lint synth synth-report shards bench bench-shards bench-model demo clean
+.PHONY: setup test lint synth synth-report shards train-base cache-queries train-agg \
+	train-aggs eval-val submit demo bench bench-shards bench-model bench-cache bench-agg clean
 
 setup: $(STAMP)
 
@@ -31,7 +47,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 synth: $(STAMP)
-	$(TEMPENS) synth --out $(AV2_ROOT) --seed $(SEED)
+	$(TEMPENS) synth --out $(AV2_ROOT) --seed $(SEED) $(SYNTH_ARGS)
 
 synth-report: $(STAMP)
 	$(TEMPENS) synth-report --root $(AV2_ROOT)
@@ -39,7 +55,41 @@ synth-report: $(STAMP)
 shards: $(STAMP)
 	$(TEMPENS) shards --root $(AV2_ROOT) --out $(SHARDS)
 
-bench: bench-shards bench-model
+train-base: $(STAMP)
+	$(TEMPENS) train-base --variant $(VARIANT) --config $(CONFIG) --shards $(SHARDS) \
+		--out $(dir $(BASE_CKPT)) $(TRAIN_BASE_ARGS)
+
+cache-queries: $(STAMP)
+	$(TEMPENS) cache-queries --variant $(VARIANT) --split train --base-ckpt $(BASE_CKPT) \
+		--shards $(SHARDS) --out $(CACHE) $(CACHE_ARGS)
+	$(TEMPENS) cache-queries --variant $(VARIANT) --split val --base-ckpt $(BASE_CKPT) \
+		--shards $(SHARDS) --out $(CACHE) $(CACHE_ARGS)
+
+train-agg: $(STAMP)
+	$(TEMPENS) train-agg --variant $(VARIANT) --agg $(AGG) --cache $(CACHE) \
+		--base-ckpt $(BASE_CKPT) --out $(CKPTS)/agg-$(VARIANT)-$(AGG) $(TRAIN_AGG_ARGS)
+
+train-aggs: $(STAMP)
+	for agg in $(AGGS); do $(MAKE) --no-print-directory train-agg AGG=$$agg || exit 1; done
+
+eval-val: $(STAMP)
+	$(TEMPENS) eval-val --variant $(VARIANT) --cache $(CACHE) --base-ckpt $(BASE_CKPT) \
+		--shards $(SHARDS) --agg-ckpts $(foreach a,$(AGGS),$(CKPTS)/agg-$(VARIANT)-$(a)/agg.ckpt) \
+		--av2-root $(AV2_ROOT) --out $(REPORTS)
+
+# The main job on the embedded default, sized to finish within 30 minutes on 2 cores: a
+# smaller synthetic world, a short `small` base, caches of a few hundred scenarios. Each stage
+# skips work that is already done, so a second `make demo` only prints the report again.
+DEMO := AV2_ROOT=data/demo/av2-synth SHARDS=data/demo/shards CACHE=data/demo/cache \
+	CKPTS=data/demo/checkpoints REPORTS=reports \
+	SYNTH_ARGS="--train 1000 --val 300 --test 100" \
+	TRAIN_BASE_ARGS="--epochs 3 --max-train-windows 800" \
+	CACHE_ARGS="--limit 200" TRAIN_AGG_ARGS="--epochs 4"
+demo: $(STAMP)
+	$(MAKE) --no-print-directory synth synth-report shards train-base cache-queries \
+		train-aggs eval-val $(DEMO)
+
+bench: bench-shards bench-model bench-cache bench-agg
 
 bench-shards: $(STAMP)
 	$(TEMPENS) bench-shards --out $(BENCH)/shards.json
@@ -47,8 +97,12 @@ bench-shards: $(STAMP)
 bench-model: $(STAMP)
 	$(TEMPENS) bench-model --out $(BENCH)/model.json
 
-# The main job on the embedded default; each stage skips work that is already done.
-demo: synth synth-report shards
+bench-cache: $(STAMP)
+	$(TEMPENS) bench-cache --out $(BENCH)/cache.json
+
+bench-agg: $(STAMP)
+	$(TEMPENS) bench-agg --out $(BENCH)/agg.json
 
 clean:
-	rm -rf data/av2-synth data/shards data/bench
+	rm -rf data/av2-synth data/av2-synth-report data/shards data/cache data/checkpoints \
+		data/bench data/demo

@@ -19,6 +19,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-base": ("model.train.command", "train the QCNet base model"),
     "base-outputs": ("model.export", "export base-model tensors in the parity layout"),
     "bench-model": ("model.bench", "benchmark the base model"),
+    "cache-queries": ("pipeline.cache.command", "run the frozen base and cache its mode queries"),
+    "bench-cache": ("pipeline.cache.bench", "benchmark the query cache"),
+    "train-agg": ("model.aggregation.command", "train the aggregation decoder from the cache"),
+    "bench-agg": ("model.aggregation.bench", "benchmark aggregation training vs on-the-fly base"),
+    "eval-val": ("pipeline.evaluate.command", "evaluate every method on val and write the report"),
+    "submit": ("pipeline.evaluate.submit", "write the AV2 test submission (40_70)"),
 }
 
 

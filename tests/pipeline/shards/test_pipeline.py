@@ -4,18 +4,15 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
+from av2_testing import FIXTURES, REPO, copy_scenario, replicate_fixtures
 
 from pipeline.cli import main
 from pipeline.config import V40_70, V50_60
@@ -23,34 +20,13 @@ from pipeline.shards.reader import ShardFormatError, ShardStore, WindowDataset
 from pipeline.shards.scenario import load_scenario
 from pipeline.shards.windows import cut_window
 
-REPO = Path(__file__).resolve().parents[3]
-FIXTURES = REPO / ".." / "shared" / "av2-fixtures" / "val"
-
-
-def copy_scenario(src: Path, dst_split: Path, new_id: str) -> Path:
-    """A fixture under a new scenario id (parquet column and file names rewritten)."""
-    old = src.name
-    out = dst_split / new_id
-    out.mkdir(parents=True)
-    table = pq.read_table(src / f"scenario_{old}.parquet")
-    column = table.schema.get_field_index("scenario_id")
-    table = table.set_column(column, "scenario_id", pa.array([new_id] * len(table)))
-    pq.write_table(table, out / f"scenario_{new_id}.parquet")
-    shutil.copy(src / f"log_map_archive_{old}.json", out / f"log_map_archive_{new_id}.json")
-    return out
-
 
 def build_root(root: Path, copies: int, broken: bool = True) -> list[str]:
     """A val split of ``copies`` replicas of each fixture, plus one truncated parquet."""
-    fixtures = sorted(FIXTURES.iterdir())
-    ids = []
-    for i in range(copies):
-        for fixture in fixtures:
-            new_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"{fixture.name}/{i}"))
-            copy_scenario(fixture, root / "val", new_id)
-            ids.append(new_id)
+    ids = replicate_fixtures(root / "val", copies)
     if broken:
-        bad = copy_scenario(fixtures[0], root / "val", "00000000-dead-beef-0000-000000000000")
+        bad = copy_scenario(sorted(FIXTURES.iterdir())[0], root / "val",
+                            "00000000-dead-beef-0000-000000000000")
         parquet = bad / f"scenario_{bad.name}.parquet"
         parquet.write_bytes(parquet.read_bytes()[:500])
     return ids

@@ -1,0 +1,117 @@
+"""Aggregation-decoder checkpoints, and the base decoder weights they start from.
+
+A trained decoder is saved as ``{"state_dict", "hyper_parameters"}`` like the base, the
+hyperparameters naming the aggregation, the base configuration and the provenance: the base
+checkpoint's sha256 and the fingerprints of the caches it was trained and validated on. A
+decoder only makes sense on the mode queries of the base it was trained with, so loading
+with ``expect_base_sha`` refuses any other base.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from model.aggregation.decoder import AggregationDecoder
+from model.aggregation.module import PROVENANCE_KEYS
+from model.checkpoint import CheckpointError, _read, check_state_dict
+from model.config import QCNetConfig
+from model.modules.decoder import QCNetDecoder
+from pipeline.config import get_variant
+
+_PREFIX = "decoder."
+
+
+class ProvenanceError(CheckpointError):
+    """A decoder trained on another base checkpoint or cache than the one it is used with."""
+
+
+def read_base_decoder(path: str | os.PathLike) -> tuple[QCNetConfig, dict[str, Tensor]]:
+    """A base checkpoint's configuration and decoder weights; its encoder is never built.
+
+    Raises ``CheckpointError`` if the decoder weights do not match the configuration.
+    """
+    ckpt = _read(path, trusted=False)
+    if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
+        raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
+    config = QCNetConfig.from_hparams(ckpt["hyper_parameters"])
+    state = {k.removeprefix(_PREFIX): v for k, v in ckpt["state_dict"].items()
+             if k.startswith(_PREFIX)}
+    try:
+        check_state_dict(QCNetDecoder(config), state)
+    except CheckpointError as err:
+        raise CheckpointError(f"{path}: decoder weights: {err}") from None
+    return config, state
+
+
+def init_from_base(decoder: AggregationDecoder, base_state: Mapping[str, Tensor]) -> None:
+    """Copy the base decoder's weights into every shared parameter of ``decoder``.
+
+    Only the aggregation's own modules (``agg_*``) may be left at their initialisation.
+    """
+    result = decoder.load_state_dict(base_state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith("agg_")]
+    if missing or result.unexpected_keys:
+        raise CheckpointError(f"base decoder does not fit: missing {missing[:5]}, "
+                              f"unexpected {result.unexpected_keys[:5]}")
+
+
+def save_aggregation(decoder: AggregationDecoder, path: str | os.PathLike,
+                     provenance: Mapping[str, Any]) -> Path:
+    """Write a trained decoder with its provenance (``PROVENANCE_KEYS``), atomically."""
+    missing = [k for k in PROVENANCE_KEYS if k not in provenance]
+    if missing:
+        raise ValueError(f"provenance lacks {missing}")
+    hparams = {"agg": decoder.agg, "base_hparams": decoder.config.to_hparams(),
+               **{k: provenance[k] for k in PROVENANCE_KEYS}}
+    state_dict = {k: v.detach().cpu() for k, v in decoder.state_dict().items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"state_dict": state_dict, "hyper_parameters": hparams}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def check_provenance(hparams: Mapping[str, Any], source: str, expect_base_sha: str | None,
+                     expect_cache_fingerprint: str | None = None) -> None:
+    """Raise ``ProvenanceError`` naming the field if ``hparams`` come from other inputs."""
+    for key, wanted in (("base_sha256", expect_base_sha),
+                        ("cache_fingerprint", expect_cache_fingerprint)):
+        if wanted is not None and hparams.get(key) != wanted:
+            raise ProvenanceError(
+                f"{source}: {key} is {hparams.get(key)!r}, expected {wanted!r}: the decoder was "
+                "trained on the mode queries of another "
+                f"{'base checkpoint' if key == 'base_sha256' else 'cache'}")
+
+
+def load_aggregation(path: str | os.PathLike, expect_base_sha: str | None = None,
+                     expect_cache_fingerprint: str | None = None
+                     ) -> tuple[AggregationDecoder, dict[str, Any]]:
+    """Load a trained decoder (eval mode, CPU) and its hyperparameters, strictly.
+
+    Raises ``ProvenanceError`` if it was trained with another base checkpoint or cache than
+    expected, ``CheckpointError`` if the file does not hold such a decoder.
+    """
+    ckpt = _read(path, trusted=False)
+    if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
+        raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
+    hparams = dict(ckpt["hyper_parameters"])
+    missing = [k for k in ("agg", "base_hparams", *PROVENANCE_KEYS) if k not in hparams]
+    if missing:
+        raise CheckpointError(f"{path}: not an aggregation decoder (no {', '.join(missing)})")
+    check_provenance(hparams, str(path), expect_base_sha, expect_cache_fingerprint)
+    variant = get_variant(hparams["variant"])
+    decoder = AggregationDecoder(QCNetConfig.from_hparams(hparams["base_hparams"]),
+                                 hparams["agg"], variant.horizon_slice(variant.latest_step))
+    try:
+        check_state_dict(decoder, ckpt["state_dict"])
+    except CheckpointError as err:
+        raise CheckpointError(f"{path}: {err}") from None
+    decoder.load_state_dict(ckpt["state_dict"], strict=True)
+    return decoder.eval(), hparams

@@ -1,0 +1,164 @@
+"""``tempens train-agg``: train the aggregation decoder on the query cache with Lightning.
+
+Reads ``<cache>/<variant>/{train,val}.zarr`` and, for the initial weights, the decoder half of
+the base checkpoint the cache was built with; the base is never run. The run folder gets
+Lightning checkpoints (top 3 by val minFDE, and last), CSV logs, ``metrics.json`` and the final
+``agg.ckpt`` (the best epoch), which records the base checkpoint's sha256 and the caches'
+fingerprints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+import lightning as L
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger
+from torch import Tensor
+
+from model.aggregation.checkpoint import (
+    check_provenance,
+    init_from_base,
+    read_base_decoder,
+    save_aggregation,
+)
+from model.aggregation.decoder import AGGREGATIONS
+from model.aggregation.module import AggregationModule, CacheDataModule, RankedCacheDataset
+from model.checkpoint import _read, sha256_file
+from pipeline.cache.reader import QueryCache
+from pipeline.cache.store import cache_path
+from pipeline.config import Variant, get_variant
+
+# The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
+# base's weight decay and cosine annealing, batch 32.
+DEFAULTS = {"epochs": 8, "batch_size": 32, "lr": 2.5e-4, "weight_decay": 1e-4}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    parser.add_argument("--agg", default="add", choices=AGGREGATIONS)
+    parser.add_argument("--cache", type=Path, default=Path("data/cache"),
+                        help="query cache root (<cache>/<variant>/<split>.zarr)")
+    parser.add_argument("--base-ckpt", type=Path, default=None,
+                        help="the base the cache was built with "
+                             "(default data/checkpoints/base-<variant>-small-s2023/base.ckpt)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder (default data/checkpoints/agg-<variant>-<agg>)")
+    parser.add_argument("--seed", type=int, default=2023)
+    parser.add_argument("--epochs", type=int, default=DEFAULTS["epochs"])
+    parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
+    parser.add_argument("--lr", type=float, default=DEFAULTS["lr"])
+    parser.add_argument("--weight-decay", type=float, default=DEFAULTS["weight_decay"])
+    parser.add_argument("--max-train-samples", type=int, default=None,
+                        help="train on at most about this many samples per epoch")
+    parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
+    parser.add_argument("--accelerator", default="auto")
+    parser.add_argument("--devices", default="auto",
+                        help="Lightning devices, e.g. 8 for 8 GPUs (DDP is used when > 1)")
+    parser.add_argument("--num-nodes", type=int, default=1)
+    parser.add_argument("--resume", action="store_true", help="continue from the run's last.ckpt")
+
+
+def cache_fingerprint(cache: QueryCache) -> str:
+    """SHA-256 of a complete cache's root attributes.
+
+    They are deterministic (provenance, build options, per-part sample counts, failures) and
+    identify the cache's content; the store has no fingerprint attribute of its own.
+    """
+    return hashlib.sha256(json.dumps(cache.attrs, sort_keys=True).encode()).hexdigest()
+
+
+def open_split(root: Path, variant: Variant, split: str, base_sha: str, batch_size: int,
+               num_workers: int, seed: int, max_samples: int | None = None
+               ) -> tuple[RankedCacheDataset, str]:
+    """The split's batches and the cache's fingerprint; refuses a cache of another base."""
+    path = cache_path(root, variant, split)
+    expect = {"variant": variant.name, "split": split, "base_sha256": base_sha}
+    fingerprint = cache_fingerprint(QueryCache(path, expect))
+    train = split == "train"
+    dataset = RankedCacheDataset(
+        path, batch_size, shuffle=train, seed=seed, expect=expect, num_workers=num_workers,
+        equalize=train,
+        max_batches=None if max_samples is None else math.ceil(max_samples / batch_size))
+    return dataset, fingerprint
+
+
+def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, out: Path,
+        resume: bool = False, **trainer_args) -> dict[str, float]:
+    """Train from the base decoder weights (or resume ``out``), write ``out/agg.ckpt``.
+
+    ``trainer_args`` go to ``L.Trainer`` (accelerator, devices, max_steps, ...). Returns the
+    validation metrics of the last epoch and, as ``val_minFDE_best``, the best one's.
+    """
+    last = out / "checkpoints" / "last.ckpt"
+    resume = resume and last.exists()
+    if resume:
+        # Lightning would restore the weights silently; they must come from the same inputs.
+        previous = _read(last, trusted=True)["hyper_parameters"]
+        check_provenance(previous, str(last), hparams["base_sha256"],
+                         hparams["cache_fingerprint"])
+    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", monitor="val_minFDE",
+                                  save_top_k=3, save_last=True, filename="{epoch}-{val_minFDE:.3f}")
+    loggers = [CSVLogger(out, name="logs")]
+    try:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers.append(TensorBoardLogger(out, name="tb"))
+    except ModuleNotFoundError:  # tensorboard is optional
+        pass
+    trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
+    trainer = L.Trainer(callbacks=[checkpoints], logger=loggers, deterministic=True,
+                        reload_dataloaders_every_n_epochs=1, **trainer_args)
+    module = AggregationModule(hparams)
+    init_from_base(module.net, base_state)
+    trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else None)
+    best = checkpoints.best_model_path or str(last)
+    best_module = AggregationModule.load_from_checkpoint(best, map_location="cpu",
+                                                         weights_only=False)
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val_")}
+    if checkpoints.best_model_score is not None:
+        metrics["val_minFDE_best"] = float(checkpoints.best_model_score)
+    if trainer.is_global_zero:
+        save_aggregation(best_module.net, out / "agg.ckpt", hparams)
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True))
+    return metrics
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    variant = get_variant(args.variant)
+    out = args.out or Path("data/checkpoints") / f"agg-{variant.name}-{args.agg}"
+    final = out / "agg.ckpt"
+    if final.exists() and not args.resume:
+        print(f"train-agg: {final} exists, nothing to do (delete it or pass --resume)")
+        return 0
+    base_ckpt = args.base_ckpt or (
+        Path("data/checkpoints") / f"base-{variant.name}-small-s2023" / "base.ckpt")
+    L.seed_everything(args.seed, workers=True)
+    base_sha = sha256_file(base_ckpt)
+    config, base_state = read_base_decoder(base_ckpt)
+    common = (args.cache, variant)
+    train, train_fp = open_split(*common, "train", base_sha, args.batch_size, args.num_workers,
+                                 args.seed, args.max_train_samples)
+    val, val_fp = open_split(*common, "val", base_sha, args.batch_size, args.num_workers,
+                             args.seed)
+    hparams = {
+        "agg": args.agg, "variant": variant.name, "base_sha256": base_sha,
+        "cache_fingerprint": train_fp, "val_cache_fingerprint": val_fp,
+        "base_hparams": config.to_hparams(), "lr": args.lr, "weight_decay": args.weight_decay,
+        "T_max": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
+    }
+    metrics = fit(hparams, base_state, CacheDataModule(train, val, args.num_workers, args.seed),
+                  out, resume=args.resume, accelerator=args.accelerator, devices=args.devices,
+                  num_nodes=args.num_nodes)
+    print(f"train-agg: {variant.name}/{args.agg} {args.epochs} epochs in "
+          f"{time.perf_counter() - started:.0f} s; val minFDE "
+          f"{metrics.get('val_minFDE_best', float('nan')):.3f} (single frame "
+          f"{metrics.get('val_single_minFDE', float('nan')):.3f}) -> {final}")
+    return 0

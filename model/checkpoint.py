@@ -1,0 +1,145 @@
+"""Base-model checkpoints in the reference's Lightning layout.
+
+A checkpoint is ``{"state_dict": {...}, "hyper_parameters": {...}}`` with the reference's
+parameter names, so the released QCNet checkpoints and ours are interchangeable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pickle
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from model.config import QCNetConfig
+from model.qcnet import QCNet
+
+# How many offending names an error message lists.
+_SHOWN = 5
+
+
+class CheckpointError(ValueError):
+    """A checkpoint does not match the model or configuration it is loaded for."""
+
+
+def _first(names: list[str]) -> str:
+    more = f" (+{len(names) - _SHOWN} more)" if len(names) > _SHOWN else ""
+    return ", ".join(names[:_SHOWN]) + more
+
+
+def _read(path: str | os.PathLike, trusted: bool) -> Mapping[str, Any]:
+    """Load a checkpoint dict; unpickling arbitrary objects only when ``trusted``."""
+    if trusted:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    safe: list[Any] = []
+    try:  # Lightning stores hyper_parameters as an AttributeDict, a plain dict subclass.
+        from lightning.fabric.utilities.data import AttributeDict
+
+        safe.append(AttributeDict)
+    except ImportError:
+        pass
+    try:
+        with torch.serialization.safe_globals(safe):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise CheckpointError(
+            f"{path}: holds objects beyond tensors and plain containers ({err}); "
+            "pass trusted=True to unpickle it if you trust its source"
+        ) from err
+
+
+def check_state_dict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor]) -> None:
+    """Raise ``CheckpointError`` unless ``state_dict`` has exactly the model's keys and shapes."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in own]
+    problems = []
+    if missing:
+        problems.append(f"missing keys: {_first(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys: {_first(unexpected)}")
+    wrong = [
+        f"{k} {tuple(state_dict[k].shape)} != {tuple(v.shape)}"
+        for k, v in own.items()
+        if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)
+    ]
+    if wrong:
+        problems.append(f"shape mismatches (checkpoint != model): {_first(wrong)}")
+    if problems:
+        raise CheckpointError("; ".join(problems))
+    # Tied modules appear under several names; their entries must agree.
+    seen: dict[int, str] = {}
+    for key, tensor in own.items():
+        first = seen.setdefault(tensor.data_ptr(), key)
+        if first != key and not torch.equal(state_dict[first], state_dict[key]):
+            raise CheckpointError(f"aliased entries {first} and {key} differ")
+
+
+def load_base(
+    path: str | os.PathLike,
+    expected: QCNetConfig | None = None,
+    trusted: bool = False,
+) -> QCNet:
+    """Load a QCNet from a Lightning-style checkpoint, strictly, in eval mode on CPU.
+
+    Raises ``CheckpointError`` if the layout is wrong, if the hyperparameters differ from
+    ``expected`` (architecture fields; the optimiser fields are ignored), or if any key or
+    shape of the state_dict does not match the model those hyperparameters build.
+    """
+    ckpt = _read(path, trusted)
+    if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
+        raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
+    try:
+        config = QCNetConfig.from_hparams(ckpt["hyper_parameters"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: unusable hyper_parameters: {err}") from err
+    if expected is not None:
+        diffs = expected.differences(config)
+        if diffs:
+            detail = [
+                f"{n}={getattr(config, n)!r} (expected {getattr(expected, n)!r})" for n in diffs
+            ]
+            raise CheckpointError(f"{path}: hyperparameters differ: {_first(detail)}")
+    model = QCNet(config)
+    state_dict = ckpt["state_dict"]
+    try:
+        check_state_dict(model, state_dict)
+    except CheckpointError as err:
+        raise CheckpointError(f"{path}: {err}") from None
+    model.load_state_dict(state_dict, strict=True)
+    return model.eval()
+
+
+def save_base(
+    model: QCNet, path: str | os.PathLike, extra_hparams: Mapping[str, Any] | None = None
+) -> Path:
+    """Write ``model`` in the reference layout (atomically); returns the path.
+
+    ``extra_hparams`` are stored next to the configuration (e.g. provenance); they must not
+    contradict a configuration field.
+    """
+    hparams = model.config.to_hparams()
+    for key, value in (extra_hparams or {}).items():
+        if key in hparams and hparams[key] != value:
+            raise ValueError(f"extra hyperparameter {key}={value!r} contradicts the config")
+        hparams[key] = value
+    state_dict = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"state_dict": state_dict, "hyper_parameters": hparams}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def sha256_file(path: str | os.PathLike, chunk_bytes: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes (checkpoint provenance)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk_bytes):
+            digest.update(block)
+    return digest.hexdigest()

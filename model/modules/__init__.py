@@ -1,0 +1,1 @@
+"""QCNet's encoder and decoder modules."""

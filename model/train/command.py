@@ -1,0 +1,99 @@
+"""``tempens train-base``: train a QCNet base on the shards with Lightning."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import lightning as L
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger
+
+from model.checkpoint import save_base
+from model.config import QCNetConfig
+from model.train.data import WindowDataModule
+from model.train.module import BaseModule
+from pipeline.config import get_variant
+
+# Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
+# `small` fits the embedded default on a 2-core CPU in minutes.
+RECIPES = {
+    "full": {"epochs": 64, "batch_size": 32, "lr": 5e-4, "max_train_windows": None},
+    "small": {"epochs": 6, "batch_size": 16, "lr": 2e-3, "max_train_windows": 4000},
+}
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    parser.add_argument("--config", default="small", choices=sorted(RECIPES))
+    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder "
+                             "(default data/checkpoints/base-<variant>-<config>-s<seed>)")
+    parser.add_argument("--seed", type=int, default=2023)
+    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--lr", type=float, default=None)
+    parser.add_argument("--max-train-windows", type=int, default=None,
+                        help="train on a fixed random subset of this many windows per epoch")
+    parser.add_argument("--max-val-windows", type=int, default=None)
+    parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
+    parser.add_argument("--accelerator", default="auto")
+    parser.add_argument("--devices", default="auto",
+                        help="Lightning devices, e.g. 8 for 8 GPUs (DDP is used when > 1)")
+    parser.add_argument("--num-nodes", type=int, default=1)
+    parser.add_argument("--resume", action="store_true", help="continue from the run's last.ckpt")
+
+def hparams_for(args: argparse.Namespace) -> dict:
+    variant = get_variant(args.variant)
+    recipe = RECIPES[args.config]
+    epochs = args.epochs or recipe["epochs"]
+    config = QCNetConfig.for_variant(variant, size=args.config)
+    config = dataclasses.replace(config, lr=args.lr or recipe["lr"], T_max=epochs)
+    return dataclasses.asdict(config)
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    variant = get_variant(args.variant)
+    recipe = RECIPES[args.config]
+    out = args.out or Path("data/checkpoints") / f"base-{variant.name}-{args.config}-s{args.seed}"
+    final = out / "base.ckpt"
+    if final.exists() and not args.resume:
+        print(f"train-base: {final} exists, nothing to do (delete it or pass --resume)")
+        return 0
+    L.seed_everything(args.seed, workers=True)
+    hparams = hparams_for(args)
+    data = WindowDataModule(
+        args.shards, variant, args.batch_size or recipe["batch_size"], args.num_workers,
+        args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed)
+    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", monitor="val_minFDE",
+                                  save_top_k=3, save_last=True, filename="{epoch}-{val_minFDE:.3f}")
+    loggers = [CSVLogger(out, name="logs")]
+    try:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers.append(TensorBoardLogger(out, name="tb"))
+    except ModuleNotFoundError:  # tensorboard is optional
+        pass
+    trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=args.accelerator,
+                        devices=args.devices, num_nodes=args.num_nodes, callbacks=[checkpoints],
+                        logger=loggers, deterministic=True, gradient_clip_val=None,
+                        log_every_n_steps=10)
+    module = BaseModule(hparams)
+    last = out / "checkpoints" / "last.ckpt"
+    trainer.fit(module, datamodule=data, ckpt_path=str(last) if args.resume and last.exists()
+                else None)
+    best = checkpoints.best_model_path or str(last)
+    best_module = BaseModule.load_from_checkpoint(best, map_location="cpu", weights_only=False)
+    if trainer.is_global_zero:
+        save_base(best_module.net, final)
+        metrics = {k: float(v) for k, v in trainer.callback_metrics.items()
+                   if k.startswith("val_")}
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True))
+        elapsed = time.perf_counter() - started
+        print(f"train-base: {variant.name}/{args.config} {hparams['T_max']} epochs in "
+              f"{elapsed:.0f} s; last-epoch val minFDE {metrics.get('val_minFDE', 0):.3f} "
+              f"(constant velocity {metrics.get('val_cv_minFDE', 0):.3f}) -> {final}")
+    return 0

@@ -1,0 +1,100 @@
+"""The base model's Lightning module: the reference loss, optimiser and validation metrics."""
+
+from __future__ import annotations
+
+import lightning as L
+import torch
+from torch import nn
+
+from model.config import QCNetConfig
+from model.losses import qcnet_loss
+from model.metrics import constant_velocity, displacement_metrics, to_agent_frame
+from model.qcnet import QCNet
+
+FOCAL = 3  # AV2 TrackCategory.FOCAL_TRACK, the agents validation scores
+STEP_SECONDS = 0.1
+
+
+def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """The reference's AdamW grouping: Linear and GRU weights decay, nothing else does.
+
+    Each group lists its parameters in ``model.parameters()`` order, the same in every
+    process, so that a resumed optimiser state lines up with its parameters.
+    """
+    decay = set()
+    for module in model.modules():
+        for name, param in module.named_parameters(recurse=False):
+            if (isinstance(module, nn.Linear) and name == "weight") or (
+                    isinstance(module, nn.GRU) and name.startswith("weight")):
+                decay.add(param)
+    # parameters() yields tied pre-norms once, so each tensor lands in exactly one group.
+    params = list(model.parameters())
+    return [{"params": [p for p in params if p in decay], "weight_decay": weight_decay},
+            {"params": [p for p in params if p not in decay], "weight_decay": 0.0}]
+
+
+class BaseModule(L.LightningModule):
+    """Trains a ``QCNet``; its checkpoints keep the reference's state_dict names.
+
+    The network is held as ``self.net``; checkpoints strip that prefix so that a Lightning
+    checkpoint of ours is loadable wherever a reference QCNet checkpoint is, and vice versa.
+    """
+
+    def __init__(self, hparams: dict):
+        super().__init__()
+        self.save_hyperparameters(hparams)
+        self.config = QCNetConfig.from_hparams(dict(hparams))
+        self.net = QCNet(self.config)
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        return self.net(batch)
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        losses = qcnet_loss(self.net(batch), batch, self.config)
+        if not torch.isfinite(losses["total"]):
+            raise FloatingPointError(
+                f"non-finite training loss {losses['total'].item()} in batch {batch_idx}; "
+                f"scenarios {sorted(set(batch['scenario_id']))}")
+        n = len(batch["scenario_id"])
+        for name, value in losses.items():
+            self.log(f"train_{name}", value, batch_size=n, prog_bar=name == "total")
+        return losses["total"]
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        out = self.net(batch)
+        n = len(batch["scenario_id"])
+        self.log("val_loss", qcnet_loss(out, batch, self.config)["total"], batch_size=n)
+        for name, value in self.focal_metrics(out, batch).items():
+            self.log(f"val_{name}", value.mean(), batch_size=value.numel(),
+                     prog_bar=name in ("minFDE", "cv_minFDE"))
+
+    def focal_metrics(self, out: dict, batch: dict) -> dict[str, torch.Tensor]:
+        """Per focal agent: the model's metrics and a constant-velocity extrapolation's."""
+        T = self.config.num_historical_steps
+        focal = batch["agent__category"] == FOCAL
+        mask = batch["agent__predict_mask"][:, T:]
+        keep = focal & mask.any(-1)
+        origin = batch["agent__position"][keep, T - 1, :2]
+        heading = batch["agent__heading"][keep, T - 1]
+        target = to_agent_frame(batch["agent__position"][keep, T:, :2], origin, heading)
+        mask = mask[keep]
+        metrics = displacement_metrics(out["loc_refine"][keep], out["pi"][keep], target, mask)
+        cv = constant_velocity(batch["agent__velocity"][keep, T - 1, :2], heading,
+                               self.config.num_future_steps, STEP_SECONDS)
+        one_mode = torch.zeros(len(cv), 1, device=cv.device)
+        cv_metrics = displacement_metrics(cv[:, None], one_mode, target, mask)
+        metrics.update({f"cv_{k}": v for k, v in cv_metrics.items() if k != "brier_minFDE"})
+        return metrics
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.AdamW(parameter_groups(self.net, self.config.weight_decay),
+                                      lr=self.config.lr)
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=self.config.T_max)
+        return [optimizer], [scheduler]
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["state_dict"] = {k.removeprefix("net."): v
+                                    for k, v in checkpoint["state_dict"].items()}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["state_dict"] = {f"net.{k}": v for k, v in checkpoint["state_dict"].items()}

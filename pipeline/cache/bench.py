@@ -1,0 +1,314 @@
+"""``tempens bench-cache``: build overhead, bytes per sample, read throughput, codec choice.
+
+On shards of the four AV2 fixtures (built into a temporary folder) or of ``--shards``:
+
+- build: the cache tasks of ``--timing-variant`` run in process (``writer.build_part``, the
+  work of a Dask worker) and, batch by batch, the plain base forward (collate +
+  ``QCNet.forward``) on the same windows, alternately just before and just after the cache's
+  own forward, so both see the same machine load; overhead = cache time (all of the task
+  but the plain forwards: decode, cut, forward, extract, write) / plain time - 1;
+- bytes: on-disk bytes per sample and per scene of each variant's store, projected to the
+  AV2 train split (``--train-scenarios`` x (scene + targets per scenario x sample));
+- read: samples/s of ``CacheDataset`` in training order in this one process, and the ratio
+  to ``--agg-rate`` (the aggregation decoder's training consumption, measured elsewhere);
+- codecs: each array of the first part re-encoded with candidate codecs (stored bytes,
+  decode MB/s) and read in blocks of several chunk lengths.
+
+Bases are randomly initialised (``--size``, seed 0): time, bytes and read rates do not depend
+on trained weights, except float16 compressibility a little.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+import zarr
+from zarr.codecs import BloscCodec, ZstdCodec
+
+from model.batch import collate, to_device
+from model.checkpoint import save_base
+from model.config import QCNetConfig
+from model.qcnet import QCNet
+from pipeline.cache import writer
+from pipeline.cache.command import add_arguments as add_cache_arguments
+from pipeline.cache.command import finish_cache, plan_cache
+from pipeline.cache.dataset import CacheDataset
+from pipeline.cache.store import (
+    COMPRESSOR,
+    NBR_FIELDS,
+    PL_FIELDS,
+    SAMPLE_FIELDS,
+    SCENE_FIELDS,
+    cache_path,
+)
+from pipeline.cli import main as tempens
+from pipeline.config import VARIANTS, Variant, get_variant
+from pipeline.shards.windows import cut_window
+
+FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "av2-fixtures" / "val"
+#: Scenarios of the AV2 motion-forecasting train split.
+AV2_TRAIN_SCENARIOS = 199_908
+CODECS = {
+    "none": None,
+    "zstd-1": ZstdCodec(level=1),
+    "zstd-3": ZstdCodec(level=3),
+    "zstd-9": ZstdCodec(level=9),
+    "blosc-zstd-3-shuffle": BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),
+    "blosc-lz4-5-shuffle": BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),
+}
+CHUNK_SAMPLES = (4, 16, 64)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--shards", type=Path, default=None,
+                        help="shard root (default: shards of the AV2 fixtures, built here)")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    parser.add_argument("--timing-variant", default="50_60")
+    parser.add_argument("--size", choices=("full", "small"), default="full")
+    parser.add_argument("--agents", default="scored",
+                        help="targets (scored: as on train, whose size is projected)")
+    parser.add_argument("--limit", type=int, default=None, help="first N scenarios")
+    parser.add_argument("--scenarios-per-part", type=int, default=128)
+    parser.add_argument("--windows-per-batch", type=int, default=16)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (as a worker)")
+    parser.add_argument("--batch-size", type=int, default=64, help="read batch size")
+    parser.add_argument("--read-seconds", type=float, default=3.0)
+    parser.add_argument("--agg-rate", type=float, default=None,
+                        help="samples/s the aggregation decoder's training step consumes")
+    parser.add_argument("--train-scenarios", type=int, default=AV2_TRAIN_SCENARIOS)
+    parser.add_argument("--targets-per-scenario", type=float, default=None,
+                        help="targets per train scenario for the projection (default: the "
+                             "mean of the benchmarked shards)")
+    parser.add_argument("--work", type=Path, default=None,
+                        help="folder for shards, bases and caches (default: a temporary one)")
+    parser.add_argument("--out", type=Path, default=Path("data/bench/cache.json"))
+
+
+def fixture_shards(work: Path) -> Path:
+    """Shards of the AV2 fixtures, read in place through a link."""
+    root, out = work / "av2", work / "shards"
+    if not (out / "val" / "manifest.json").is_file():
+        root.mkdir(parents=True, exist_ok=True)
+        if not (root / "val").exists():
+            (root / "val").symlink_to(FIXTURES, target_is_directory=True)
+        tempens(["shards", "--root", str(root), "--out", str(out), "--splits", "val",
+              "--workers", "1"])
+    return out
+
+
+def cache_args(args: argparse.Namespace, variant: Variant, shards: Path, ckpt: Path,
+               out: Path) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_cache_arguments(parser)
+    argv = ["--variant", variant.name, "--split", args.split, "--base-ckpt", str(ckpt),
+            "--shards", str(shards), "--out", str(out), "--agents", args.agents, "--device",
+            "cpu", "--scenarios-per-part", str(args.scenarios_per_part), "--windows-per-batch",
+            str(args.windows_per_batch), "--threads-per-worker", str(args.threads)]
+    if args.limit is not None:
+        argv += ["--limit", str(args.limit)]
+    return parser.parse_args(argv)
+
+
+class PlainForwards:
+    """The base as any consumer would run it on a batch of windows (collate +
+    ``QCNet.forward``), timed. The cache task calls it before each of its forwards; every
+    other batch is run one call later, i.e. after the cache's forward of it, so that neither
+    side always comes first (the second run of a batch finds warm allocator caches).
+    ``finish`` runs what is still deferred."""
+
+    def __init__(self, model: QCNet):
+        self.model, self.seconds, self.windows, self.batches = model, 0.0, 0, 0
+        self.deferred: list[dict] | None = None
+
+    def __call__(self, windows: list[dict]) -> None:
+        self.finish()
+        if self.batches % 2:
+            self.deferred = windows
+        else:
+            self._run(windows)
+        self.batches += 1
+
+    def finish(self) -> None:
+        if self.deferred is not None:
+            self._run(self.deferred)
+            self.deferred = None
+
+    @torch.inference_mode()
+    def _run(self, windows: list[dict]) -> None:
+        start = time.perf_counter()
+        self.model(to_device(collate(windows), "cpu"))
+        self.seconds += time.perf_counter() - start
+        self.windows += len(windows)
+
+
+@torch.inference_mode()
+def warm_up(model: QCNet, task: writer.PartTask, variant: Variant) -> None:
+    """One untimed forward: the first one of a process pays for allocator and kernel setup."""
+    record = writer.shard_store(task.shards, task.split).record(task.scenarios[0])
+    model(collate([cut_window(record, variant.num_historical_steps, variant.num_future_steps,
+                              variant.latest_step)]))
+
+
+def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
+          timed: bool) -> dict:
+    """Build one variant's store in process; with ``timed``, plain forwards alongside."""
+    torch.manual_seed(0)
+    ckpt = save_base(QCNet(QCNetConfig.for_variant(variant, args.size)),
+                     work / f"base-{variant.name}.ckpt")
+    shutil.rmtree(cache_path(work / "cache", variant, args.split), ignore_errors=True)
+    plan = plan_cache(cache_args(args, variant, shards, ckpt, work / "cache"))
+    model = writer.load_model(str(ckpt), plan.attrs["base_sha256"], "cpu")  # loaded once
+    warm_up(model, plan.tasks[0], variant)
+    plain = PlainForwards(model)
+    start = time.perf_counter()
+    summaries = [writer.build_part(task, plain if timed else None) for task in plan.tasks]
+    plain.finish()
+    cache_s = time.perf_counter() - start - plain.seconds
+    attrs = finish_cache(plan, summaries)
+    out = {"path": str(plan.path), "num_samples": attrs["num_samples"],
+           "num_scenes": attrs["num_scenes"], "cache_s": cache_s,
+           "stages_s": {k: sum(s["timing"][k] for s in summaries) for k in summaries[0]["timing"]}}
+    if timed:
+        # The cache's decoder only works for its targets (``writer.base_forward``), so its
+        # forwards are cheaper than the plain ones; the rest is the caching machinery.
+        machinery = cache_s - out["stages_s"]["forward_s"]
+        out.update(windows=plain.windows, plain_s=plain.seconds,
+                   overhead=cache_s / plain.seconds - 1.0, machinery_s=machinery,
+                   machinery_overhead=machinery / plain.seconds)
+    return out
+
+
+def store_bytes(path: Path, num_samples: int, num_scenes: int, train_scenarios: int,
+                targets: float | None = None) -> dict:
+    """On-disk bytes by field group, per sample / scene, and projected to the train split."""
+    groups = {"sample": SAMPLE_FIELDS, "scene": (*SCENE_FIELDS, *NBR_FIELDS, *PL_FIELDS)}
+    sizes = {g: 0 for g in groups} | {"metadata": 0}
+    by_field: dict[str, int] = {}
+    for file in path.rglob("*"):
+        if not file.is_file():
+            continue
+        rel = file.relative_to(path).parts
+        field = rel[2] if len(rel) > 3 and rel[0] == "parts" else None
+        if field is None or file.name == "zarr.json":
+            sizes["metadata"] += file.stat().st_size
+            continue
+        by_field[field] = by_field.get(field, 0) + file.stat().st_size
+        group = next(g for g, fields in groups.items() if field in fields)
+        sizes[group] += file.stat().st_size
+    per_sample = sizes["sample"] / num_samples
+    per_scene = (sizes["scene"] + sizes["metadata"]) / num_scenes
+    measured = num_samples / num_scenes
+    targets = measured if targets is None else targets
+    return {
+        "bytes": sizes, "by_field": dict(sorted(by_field.items())),
+        "per_sample": per_sample, "per_scene": per_scene, "targets_per_scenario": measured,
+        "per_sample_all_in": per_sample + per_scene / measured,
+        "projected_targets_per_scenario": targets,
+        "projected_train_bytes": train_scenarios * (per_scene + targets * per_sample),
+        "projected_train_scenarios": train_scenarios,
+    }
+
+
+def read_rate(path: Path, batch_size: int, seconds: float) -> dict:
+    """Samples/s of the training-order dataset in this process (whole epochs)."""
+    ds = CacheDataset(path, batch_size=batch_size, seed=0)
+    samples = epochs = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds or epochs == 0:
+        ds.set_epoch(epochs)
+        samples += sum(len(b.track_id) for b in ds)
+        epochs += 1
+    elapsed = time.perf_counter() - start
+    return {"samples_per_s": samples / elapsed, "epochs": epochs, "samples": samples,
+            "batch_size": batch_size}
+
+
+def codec_table(part: Path, work: Path, repeats: int = 3) -> dict:
+    """Each array of one part under each codec: stored/raw ratio and decode MB/s; plus
+    block-read time per sample of the big arrays for several chunk lengths, one shard per
+    array (the store's layout) or one file per chunk (``COMPRESSOR``)."""
+    src = zarr.open_group(str(part), mode="r")
+    arrays = {k: src[k][...] for k in src.array_keys()}
+    raw = sum(a.nbytes for a in arrays.values())
+    table = {}
+    for name, codec in CODECS.items():
+        group = zarr.open_group(str(work / f"codec-{name}"), mode="w")
+        stored, decode_s = 0, 0.0
+        for key, data in arrays.items():
+            array = group.create_array(key, data=data, compressors=codec, fill_value=0,
+                                       chunks=data.shape if data.size else "auto")
+            stored += array.nbytes_stored()
+            decode_s += min(_timed(lambda a=array: a[...]) for _ in range(repeats))
+        table[name] = {"ratio": stored / raw, "decode_MBps": raw / decode_s / 1e6}
+    chunking = {}
+    big = {k: arrays[k] for k in ("mode_queries", "traj", "x_hist")}
+    n = len(big["traj"])
+    for rows in CHUNK_SAMPLES:
+        for sharded in (True, False):
+            group = zarr.open_group(str(work / f"chunks-{rows}-{sharded}"), mode="w")
+            stored = [group.create_array(
+                k, data=v, chunks=(rows, *v.shape[1:]), compressors=COMPRESSOR, fill_value=0,
+                shards=(-(-n // rows) * rows, *v.shape[1:]) if sharded else None)
+                for k, v in big.items()]
+
+            def read_blocks(arrays=stored, rows=rows):
+                for start in range(0, n, rows):
+                    for a in arrays:
+                        a[start:start + rows]
+
+            chunking[f"{rows}{'' if sharded else '-unsharded'}"] = {
+                "chunk_bytes": int(big["traj"][:rows].nbytes),
+                "us_per_sample": min(_timed(read_blocks) for _ in range(repeats)) / n * 1e6}
+    return {"raw_bytes": raw, "codecs": table, "chunk_samples": chunking}
+
+
+def _timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory(prefix="bench-cache-") as tmp:
+        work = args.work or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        shards = args.shards or fixture_shards(work)
+        report: dict = {"shards": str(shards), "split": args.split, "size": args.size,
+                        "agents": args.agents, "threads": args.threads, "variants": {}}
+        for name in args.variants:
+            variant = get_variant(name)
+            built = build(args, variant, shards, work, timed=name == args.timing_variant)
+            path = Path(built.pop("path"))
+            entry = {"build": built, "bytes": store_bytes(path, built["num_samples"],
+                                                          built["num_scenes"],
+                                                          args.train_scenarios,
+                                                          args.targets_per_scenario)}
+            if name == args.timing_variant:
+                entry["read"] = read_rate(path, args.batch_size, args.read_seconds)
+                if args.agg_rate:
+                    entry["read"]["ratio_to_agg"] = (entry["read"]["samples_per_s"]
+                                                     / args.agg_rate)
+                entry["codecs"] = codec_table(path / "parts" / "00000", work)
+            report["variants"][name] = entry
+            b, s = entry["build"], entry["bytes"]
+            line = (f"bench-cache {name}: {b['num_samples']} samples, {s['per_sample'] / 1e3:.1f}"
+                    f" kB/sample + {s['per_scene'] / 1e3:.1f} kB/scene, projected train "
+                    f"{s['projected_train_bytes'] / 1e9:.0f} GB")
+            if "overhead" in b:
+                line += (f"; build {b['cache_s']:.1f} s vs plain forwards {b['plain_s']:.1f} s "
+                         f"({b['overhead']:+.1%}; machinery {b['machinery_overhead']:+.1%})")
+            if "read" in entry:
+                line += f"; read {entry['read']['samples_per_s']:.0f} samples/s"
+            print(line)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1))
+    print(f"bench-cache -> {args.out}")
+    return 0

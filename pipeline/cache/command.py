@@ -1,0 +1,187 @@
+"""``tempens cache-queries``: run the frozen base once per window into a Zarr query cache.
+
+The plan (which scenarios go into which part) is a function of the shards, ``--limit`` and
+``--scenarios-per-part`` only. Root attrs record provenance and plan first, with
+``complete: false``; each Dask task writes one part; the driver writes the summary and
+``complete: true`` last. A rerun with the same provenance and plan submits only the parts
+that are missing, so a killed run resumes and ends with the same bytes as an uninterrupted
+one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zarr
+from distributed import as_completed
+from tqdm import tqdm
+
+from model.checkpoint import load_base, sha256_file
+from pipeline.cache.store import (
+    EMBEDDING_DTYPES,
+    KIND,
+    SAMPLE_FIELDS,
+    CacheMismatchError,
+    cache_path,
+    field_dtype,
+    first_difference,
+    provenance,
+    sample_block,
+)
+from pipeline.cache.writer import TARGET_CATEGORIES, PartTask, build_part, field_shapes
+from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.config import BENCHMARK_OBSERVED, Variant, get_variant
+from pipeline.shards.layout import SPLITS
+from pipeline.shards.reader import ShardStore
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--variant", required=True, help="50_60 or 40_70")
+    parser.add_argument("--split", required=True, choices=SPLITS)
+    parser.add_argument("--base-ckpt", type=Path, required=True, help="frozen base checkpoint")
+    parser.add_argument("--shards", type=Path, default=Path("data/shards"),
+                        help="shard root (holding <split>/manifest.json)")
+    parser.add_argument("--out", type=Path, default=Path("data/cache"),
+                        help="cache root: writes <out>/<variant>/<split>.zarr")
+    parser.add_argument("--agents", choices=sorted(TARGET_CATEGORIES), default=None,
+                        help="targets: focal, or focal + scored (default: scored on train, "
+                             "focal elsewhere)")
+    parser.add_argument("--dtype", choices=EMBEDDING_DTYPES, default="float16",
+                        help="dtype of the cached embeddings and mode queries")
+    parser.add_argument("--device", default="auto",
+                        help="auto (cuda where a worker sees a GPU), cpu or cuda[:i]")
+    parser.add_argument("--scenarios-per-part", type=int, default=128,
+                        help="scenarios per part (one Dask task, one writer)")
+    parser.add_argument("--windows-per-batch", type=int, default=16,
+                        help="windows per base forward (part of the plan: fixes the floats)")
+    parser.add_argument("--limit", type=int, default=None, help="first N eligible scenarios")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a cache built from other inputs instead of refusing")
+    add_cluster_arguments(parser)
+
+
+def check_split(variant: Variant, split: str) -> None:
+    """Refuse split/variant combinations that have no windows (50_60 reads test's future)."""
+    if split == "test" and variant.needs_future:
+        raise SystemExit(f"cache-queries: variant {variant.name} needs steps past the "
+                         f"test split's {BENCHMARK_OBSERVED} observed ones; use 40_70 on test")
+
+
+def plan_parts(shards: ShardStore, variant: Variant, per_part: int, limit: int | None
+               ) -> list[tuple[int, ...]]:
+    """Eligible scenarios (those with the variant's windows), in manifest order, cut into parts."""
+    if per_part < 1:
+        raise SystemExit(f"--scenarios-per-part must be positive, got {per_part}")
+    eligible = list(dict.fromkeys(s for s, _ in shards.windows(variant, [variant.latest_step])))
+    eligible = eligible[:limit]
+    return [tuple(eligible[i:i + per_part]) for i in range(0, len(eligible), per_part)]
+
+
+def open_root(path: Path, attrs: dict, overwrite: bool) -> zarr.Group:
+    """Create the store, or reopen one built from the same inputs and plan (resume)."""
+    if (path / "zarr.json").is_file():
+        old = zarr.open_group(str(path), mode="r").attrs.asdict()
+        diff = None if old.get("kind") == KIND else f"kind: {old.get('kind')!r} is no cache"
+        diff = diff or first_difference(old, attrs, tuple(k for k in attrs if k != "complete"))
+        if diff is None:
+            return zarr.open_group(str(path), mode="r+")
+        if not overwrite:
+            raise CacheMismatchError(f"{path} was built from other inputs ({diff}); pass "
+                                     "--overwrite to rebuild it")
+        shutil.rmtree(path)
+    root = zarr.open_group(str(path), mode="w", zarr_format=3)
+    root.attrs.put(attrs)
+    root.create_group("parts")
+    return root
+
+
+@dataclass
+class CachePlan:
+    """A store opened for (re)building and the tasks of its parts."""
+
+    path: Path
+    root: zarr.Group
+    attrs: dict
+    tasks: list[PartTask]
+
+
+def default_agents(split: str) -> str:
+    return "scored" if split == "train" else "focal"
+
+
+def plan_cache(args: argparse.Namespace) -> CachePlan:
+    """Check the inputs, open or create the store, and plan one task per part."""
+    variant = get_variant(args.variant)
+    check_split(variant, args.split)
+    agents = args.agents or default_agents(args.split)
+    shards = ShardStore(args.shards, args.split)
+    base = load_base(args.base_ckpt)
+    sha = sha256_file(args.base_ckpt)
+    plan = plan_parts(shards, variant, args.scenarios_per_part, args.limit)
+    shapes = field_shapes(variant, base.config, args.split != "test")
+    block = sample_block({k: field_dtype(k, args.dtype).itemsize * math.prod(shapes[k])
+                          for k in shapes if k in SAMPLE_FIELDS})
+    attrs = {
+        "kind": KIND,
+        **provenance(variant, args.split, sha, base.config, shards.fingerprint),
+        "agents": agents,
+        "dtype": args.dtype,
+        "limit": args.limit,
+        "scenarios_per_part": args.scenarios_per_part,
+        "windows_per_batch": args.windows_per_batch,
+        "sample_block": block,
+        "num_parts": len(plan),
+        "complete": False,
+    }
+    path = cache_path(args.out, variant, args.split)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    root = open_root(path, attrs, args.overwrite)
+    shutil.rmtree(path / ".tmp", ignore_errors=True)  # parts of a killed run
+    tasks = [PartTask(i, scenarios, str(args.shards), args.split, variant.name, str(path),
+                      str(args.base_ckpt), sha, agents, args.dtype, args.device,
+                      args.windows_per_batch, block, args.threads_per_worker)
+             for i, scenarios in enumerate(plan)]
+    return CachePlan(path, root, attrs, tasks)
+
+
+def finish_cache(plan: CachePlan, summaries: list[dict]) -> dict:
+    """Write the summary and ``complete: true`` (last); -> the final root attrs."""
+    failures = [f for s in summaries for f in s["failures"]]
+    part_samples = [s["num_samples"] for s in summaries]
+    attrs = {**plan.attrs, "complete": True, "part_samples": part_samples,
+             "num_samples": sum(part_samples),
+             "num_scenes": sum(s["num_scenes"] for s in summaries), "failures": failures}
+    plan.root.attrs.put(attrs)
+    shutil.rmtree(plan.path / ".tmp", ignore_errors=True)
+    return attrs
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    plan = plan_cache(args)
+    summaries: dict[int, dict] = {}
+    desc = f"cache {plan.attrs['variant']}/{plan.attrs['split']}"
+    with dask_client(args) as client, tqdm(total=len(plan.tasks), unit="part",
+                                           desc=desc) as bar:
+        futures = client.map(build_part, plan.tasks, retries=2, pure=False)
+        for future in as_completed(futures):
+            summary = future.result()
+            summaries[summary["index"]] = summary
+            bar.update(1)
+            future.release()
+    ordered = [summaries[i] for i in range(len(plan.tasks))]
+    attrs = finish_cache(plan, ordered)
+    failures = attrs["failures"]
+    for f in failures:
+        print(f"  skipped {f['scenario_id']} ({f['stage']}): {f['reason']}")
+    reused = sum(s["reused"] for s in ordered)
+    print(f"cache-queries: {attrs['variant']}/{attrs['split']}: {attrs['num_samples']} samples "
+          f"from {sum(s['num_planned'] for s in ordered) - len(failures)} scenarios in "
+          f"{len(ordered)} parts ({reused} reused), {len(failures)} skipped, "
+          f"{time.perf_counter() - started:.1f} s -> {plan.path}")
+    return 0

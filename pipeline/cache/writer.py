@@ -1,0 +1,510 @@
+"""One cache task: run the frozen base over the M windows of a part's scenarios, write the part.
+
+Per scenario, the targets are the latest window's agents of the wanted categories (focal;
+focal and scored with ``agents="scored"``) that the base predicts there (observed at the
+current step, ``mask_dst``) and, where ground truth exists, with a valid step in the
+evaluation interval. For each of the variant's M frames the base runs in eval mode on the
+window, many windows per forward; for each target the task keeps the refined mode queries,
+the mode logits and ``loc_refine`` sliced to the horizon and moved from that frame's agent
+frame into the latest one. From the latest frame it keeps the decoder inputs of the targets
+and, per scene, of the neighbours and polygons within the decoder's radii of them (see
+``prune_scene``), so a decoder can be rerun without the encoder.
+
+The part is written under ``.tmp/`` and renamed into ``parts/`` when complete: a killed task
+leaves no part, a rerun computes it again with the same batching and the same bytes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+from torch import Tensor
+
+from model.batch import collate, to_device
+from model.checkpoint import load_base
+from model.config import QCNetConfig
+from model.graph import MAX_NEIGHBORS, radius_search
+from model.modules.decoder import DecoderInputs
+from model.qcnet import QCNet
+from pipeline.cache.store import (
+    GT_FIELDS,
+    NBR_FIELDS,
+    PL_FIELDS,
+    SAMPLE_FIELDS,
+    SCENE_FIELDS,
+    field_dtype,
+    part_name,
+    row_chunk,
+    write_array,
+)
+from pipeline.config import Variant, get_variant
+from pipeline.shards.reader import ShardStore
+from pipeline.shards.scenario import ScenarioRecord
+from pipeline.shards.windows import cut_window
+
+#: AV2 track categories of the targets (2 = SCORED, 3 = FOCAL).
+TARGET_CATEGORIES: dict[str, tuple[int, ...]] = {"focal": (3,), "scored": (2, 3)}
+
+# Loaded once per worker process: (checkpoint sha256, device) -> model, (root, split) -> store.
+_MODELS: dict[tuple[str, str], QCNet] = {}
+_SHARDS: dict[tuple[str, str], ShardStore] = {}
+
+
+@dataclass(frozen=True)
+class PartTask:
+    """Which scenarios go into which part, and how to compute it; plain data for Dask."""
+
+    index: int
+    scenarios: tuple[int, ...]  # indices into the ShardStore, in manifest order
+    shards: str
+    split: str
+    variant: str
+    store: str
+    base_ckpt: str
+    base_sha256: str
+    agents: str
+    dtype: str
+    device: str
+    windows_per_batch: int
+    sample_block: int
+    threads: int | None = None  # torch intra-op threads of the worker (None: leave as is)
+
+    @property
+    def name(self) -> str:
+        return part_name(self.index)
+
+    @property
+    def path(self) -> Path:
+        return Path(self.store) / "parts" / self.name
+
+
+@dataclass
+class Timing:
+    """Seconds spent per stage of a task (the benchmark's breakdown)."""
+
+    prepare: float = 0.0  # decode records, cut windows, pick targets
+    forward: float = 0.0  # collate + base forward
+    extract: float = 0.0  # pick rows, transform, prune
+    write: float = 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        return {"prepare_s": self.prepare, "forward_s": self.forward,
+                "extract_s": self.extract, "write_s": self.write}
+
+
+@dataclass
+class _Scenario:
+    """One scenario's targets and what the frames' forwards have produced for them so far."""
+
+    scenario_id: str
+    track_id: list[str]
+    category: np.ndarray  # [B] uint8
+    rows: list[np.ndarray]  # per frame: [B] row of each target in that window, -1 if absent
+    gt: np.ndarray | None  # [B, H, 2] city positions (float64)
+    gt_mask: np.ndarray | None  # [B, H]
+    queries: np.ndarray  # [B, M, K, D]
+    loc: np.ndarray  # [B, M, K, H, 2] in each frame's agent frame
+    pi: np.ndarray  # [B, M, K]
+    origin: np.ndarray  # [B, M, 2] each frame's agent-frame origin (city)
+    heading: np.ndarray  # [B, M]
+    latest: dict[str, np.ndarray] = field(default_factory=dict)
+    pending: int = 0  # windows not yet run
+
+
+def load_model(path: str, sha256: str, device: str) -> QCNet:
+    """The base in eval mode on ``device``, loaded once per process."""
+    key = (sha256, device)
+    if key not in _MODELS:
+        _MODELS[key] = load_base(path).eval().to(device)
+    return _MODELS[key]
+
+
+def shard_store(root: str, split: str) -> ShardStore:
+    key = (root, split)
+    if key not in _SHARDS:
+        _SHARDS[key] = ShardStore(root, split)
+    return _SHARDS[key]
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` -> cuda when this process sees a GPU, else cpu."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"--device {device} requested but this worker sees no GPU")
+    return device
+
+
+def field_shapes(variant: Variant, config: QCNetConfig, with_gt: bool) -> dict[str, tuple]:
+    """Trailing shape of every field of a part (after its leading sample/row/scene axis)."""
+    m, k, d = variant.num_frames, config.num_modes, config.hidden_dim
+    h, tm = variant.eval_steps, config.t2m_steps
+    shapes = {
+        "mode_queries": (m, k, d), "frame_mask": (m,), "traj": (m, k, h, 2), "pi": (m, k),
+        "gt": (h, 2), "gt_mask": (h,), "x_hist": (tm, d), "pos_hist": (tm, 2),
+        "head_hist": (tm,), "mask_hist": (tm,), "scene": (), "target_nbr": (), "category": (),
+        "nbr_offset": (), "pl_offset": (), "x_nbr": (d,), "pos_nbr": (2,), "head_nbr": (),
+        "valid_nbr": (), "x_pl": (d,), "pos_pl": (2,), "orient_pl": (),
+    }
+    if not with_gt:
+        for key in GT_FIELDS:
+            del shapes[key]
+    return shapes
+
+
+def to_frame(points: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """City points [B, ..., 2] -> each row's agent frame (origin [B, 2], heading [B])."""
+    shape = (-1,) + (1,) * (points.ndim - 2)
+    cos, sin = np.cos(heading).reshape(shape), np.sin(heading).reshape(shape)
+    d = points - origin.reshape(*shape, 2)
+    return np.stack([d[..., 0] * cos + d[..., 1] * sin, -d[..., 0] * sin + d[..., 1] * cos], -1)
+
+
+def from_frame(local: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Inverse of ``to_frame``."""
+    shape = (-1,) + (1,) * (local.ndim - 2)
+    cos, sin = np.cos(heading).reshape(shape), np.sin(heading).reshape(shape)
+    x, y = local[..., 0], local[..., 1]
+    return np.stack([x * cos - y * sin, x * sin + y * cos], -1) + origin.reshape(*shape, 2)
+
+
+def prune_scene(pos_m: Tensor, target_rows: Tensor, pos_nbr: Tensor, pos_pl: Tensor,
+                config: QCNetConfig) -> tuple[Tensor, Tensor]:
+    """Neighbour and polygon rows of one scene that any of its targets can attend to.
+
+    pos_m [B, 2] target positions, target_rows [B] their rows among the neighbours [N, 2],
+    pos_pl [P, 2]. Returns sorted kept neighbour and polygon indices. The searches are the
+    decoder's own (same float32 test, same cap, self excluded), without its validity and
+    ``mask_dst`` filters, which it applies after the cap: invalid rows inside the radius
+    still count towards the cap, so they are kept. A neighbour past one target's cap has a
+    higher index than all of that target's kept ones, so keeping it for another target does
+    not change the first target's edges: the pruned scene gives the decoder the same graph.
+    """
+    one = torch.zeros(pos_m.shape[0], dtype=torch.long)
+    nbr, _ = radius_search(pos_m, one, pos_nbr, torch.zeros(pos_nbr.shape[0], dtype=torch.long),
+                           1, config.a2m_radius, MAX_NEIGHBORS, exclude=target_rows)
+    _, pl = radius_search(pos_pl, torch.zeros(pos_pl.shape[0], dtype=torch.long), pos_m, one,
+                          1, config.pl2m_radius, MAX_NEIGHBORS)
+    return torch.unique(nbr), torch.unique(pl)
+
+
+@torch.inference_mode()
+def base_forward(model: QCNet, scenes: Sequence[dict], device: str,
+                 targets: Sequence[np.ndarray] | None = None
+                 ) -> tuple[DecoderInputs, dict[str, Tensor]]:
+    """The base forward (``QCNet.forward``) on a batch of windows, split where the decoder
+    inputs can be read: -> (decoder inputs of every agent, decoder outputs).
+
+    ``targets`` (agent rows of each window) restricts the decoder's work to those agents:
+    the others get ``mask_dst`` false, so no edges. The targets' outputs do not change: every
+    decoder edge ends at one target, each target's edges depend only on its own
+    ``mask_dst``, and the radius searches cap their candidates before that filter. The
+    encoder, which dominates the cost, is untouched.
+    """
+    batch = to_device(collate(scenes), device)
+    scene = model.encoder(batch)
+    inputs = DecoderInputs.from_scene(batch, scene, model.config)
+    if targets is not None:
+        first = np.cumsum([0] + [int(s["agent__num_nodes"]) for s in scenes[:-1]])
+        rows = torch.from_numpy(np.concatenate([f + r for f, r in zip(first, targets,
+                                                                      strict=True)]))
+        keep = torch.zeros_like(inputs.mask_dst)
+        keep[rows.to(keep.device)] = True
+        inputs = dataclasses.replace(inputs, mask_dst=inputs.mask_dst & keep)
+    return inputs, model.decoder.decode(inputs, model.decoder.build_graph(inputs))
+
+
+class PartBuilder:
+    """Accumulates the samples of one part, scenario by scenario, in order.
+
+    ``add(scenario_id, record)`` queues a scenario's M windows; forwards run whenever
+    ``windows_per_batch`` windows are queued (and at ``finish``), so the batching, and with it
+    every float, depends only on the part's scenarios.
+    """
+
+    def __init__(self, model: QCNet, variant: Variant, agents: str, with_gt: bool,
+                 device: str, windows_per_batch: int,
+                 on_batch: Callable[[list[dict]], None] | None = None):
+        self.model, self.variant, self.config = model, variant, model.config
+        self.on_batch = on_batch  # called with each batch's windows before its forward
+        self.categories = TARGET_CATEGORIES[agents]
+        self.with_gt, self.device, self.windows_per_batch = with_gt, device, windows_per_batch
+        self.queue: list[tuple[_Scenario, int, dict]] = []
+        self.open: list[_Scenario] = []  # scenarios with windows still to run, in order
+        self.samples: list[dict[str, np.ndarray]] = []
+        self.scenes: list[dict[str, np.ndarray]] = []
+        self.scenario_ids: list[str] = []  # per scene
+        self.track_ids: list[str] = []  # per sample
+        self.failures: list[dict] = []
+        self.timing = Timing()
+
+    # -- preparing ------------------------------------------------------------------------
+
+    def add(self, scenario_id: str, record: ScenarioRecord) -> None:
+        """Queue a scenario; a scenario whose windows cannot be prepared is recorded and skipped."""
+        start = time.perf_counter()
+        try:
+            prepared = self._prepare(scenario_id, record)
+        except Exception as err:  # any bad scenario is recorded and skipped, never fatal
+            self.failures.append({"scenario_id": scenario_id, "stage": "prepare",
+                                  "reason": f"{type(err).__name__}: {err}"})
+            prepared = None
+        self.timing.prepare += time.perf_counter() - start
+        if prepared is None:
+            return
+        job, windows = prepared
+        if job is not None:
+            job.pending = len(windows)
+            self.open.append(job)
+            self.queue.extend((job, f, w) for f, w in enumerate(windows))
+        while len(self.queue) >= self.windows_per_batch:
+            self._flush(self.windows_per_batch)
+
+    def _prepare(self, scenario_id: str, record: ScenarioRecord
+                 ) -> tuple[_Scenario | None, list[dict]]:
+        v, t = self.variant, self.variant.num_historical_steps
+        windows = [cut_window(record, t, v.num_future_steps, c) for c in v.frame_steps]
+        latest = windows[-1]
+        horizon = v.horizon_slice(v.latest_step)
+        predict = latest["agent__predict_mask"]
+        wanted = np.isin(latest["agent__category"], self.categories) & predict.any(axis=1)
+        if self.with_gt:
+            gt_mask = predict[:, t:][:, horizon]
+            wanted &= gt_mask.any(axis=1)
+        rows = np.flatnonzero(wanted)
+        if rows.size == 0:
+            return None, []
+        ids = [str(i) for i in latest["agent__id"][rows]]
+        frame_rows = []
+        for w in windows:
+            index = {str(a): r for r, a in enumerate(w["agent__id"])}
+            found = np.array([index.get(i, -1) for i in ids], dtype=np.int64)
+            # A frame counts only where the base predicts the target (observed at its step).
+            ok = found >= 0
+            ok[ok] = w["agent__predict_mask"][found[ok]].any(axis=1)
+            frame_rows.append(np.where(ok, found, -1))
+        b, m, k = rows.size, v.num_frames, self.config.num_modes
+        h, d = v.eval_steps, self.config.hidden_dim
+        gt = gt_mask_rows = None
+        if self.with_gt:
+            gt_mask_rows = gt_mask[rows]
+            gt = latest["agent__position"][rows, t:, :2][:, horizon].astype(np.float64)
+        job = _Scenario(
+            scenario_id=scenario_id, track_id=ids,
+            category=latest["agent__category"][rows].astype(np.uint8), rows=frame_rows,
+            gt=gt, gt_mask=gt_mask_rows,
+            queries=np.zeros((b, m, k, d), np.float32), loc=np.zeros((b, m, k, h, 2), np.float32),
+            pi=np.zeros((b, m, k), np.float32), origin=np.zeros((b, m, 2), np.float64),
+            heading=np.zeros((b, m), np.float64),
+        )
+        return job, windows
+
+    # -- running --------------------------------------------------------------------------
+
+    def _flush(self, count: int) -> None:
+        batch, self.queue = self.queue[:count], self.queue[count:]
+        if self.on_batch is not None:
+            self.on_batch([w for _, _, w in batch])
+        start = time.perf_counter()
+        inputs, out = base_forward(self.model, [w for _, _, w in batch], self.device,
+                                   [job.rows[f][job.rows[f] >= 0] for job, f, _ in batch])
+        self.timing.forward += time.perf_counter() - start
+        start = time.perf_counter()
+        inputs = DecoderInputs(**{k: v.cpu() if isinstance(v, Tensor) else v
+                                  for k, v in vars(inputs).items()})
+        out = {k: out[k].float().cpu().numpy() for k in ("mode_queries", "pi", "loc_refine")}
+        pos = inputs.pos_hist[:, -1].double().numpy()
+        head = inputs.head_hist[:, -1].double().numpy()
+        agent0 = pl0 = 0
+        for job, f, window in batch:
+            num_agents = int(window["agent__num_nodes"])
+            num_pl = len(window["map_polygon__position"])
+            rows = job.rows[f]
+            sel = np.flatnonzero(rows >= 0)
+            g = agent0 + rows[sel]
+            step = self.variant.frame_steps[f]
+            job.queries[sel, f] = out["mode_queries"][g]
+            job.pi[sel, f] = out["pi"][g]
+            job.loc[sel, f] = out["loc_refine"][g][:, :, self.variant.horizon_slice(step)]
+            job.origin[sel, f] = pos[g]
+            job.heading[sel, f] = head[g]
+            if f == self.variant.num_frames - 1:
+                self._keep_latest(job, inputs, agent0, num_agents, pl0, num_pl)
+            agent0 += num_agents
+            pl0 += num_pl
+            job.pending -= 1
+        while self.open and self.open[0].pending == 0:
+            self._close(self.open.pop(0))
+        self.timing.extract += time.perf_counter() - start
+
+    def _keep_latest(self, job: _Scenario, inputs: DecoderInputs, agent0: int, num_agents: int,
+                     pl0: int, num_pl: int) -> None:
+        """The latest frame's decoder inputs of the job's targets and their pruned scene."""
+        rows = torch.from_numpy(job.rows[-1])  # every target is present at the latest frame
+        g = agent0 + rows
+        nbr = slice(agent0, agent0 + num_agents)
+        pl = slice(pl0, pl0 + num_pl)
+        keep_nbr, keep_pl = prune_scene(inputs.pos_hist[g, -1], rows, inputs.pos_nbr[nbr],
+                                        inputs.pos_pl[pl], self.config)
+        new_row = torch.full((num_agents,), -1, dtype=torch.long)
+        new_row[keep_nbr] = torch.arange(keep_nbr.numel())
+        kept = {
+            "x_hist": inputs.x_hist[g], "pos_hist": inputs.pos_hist[g],
+            "head_hist": inputs.head_hist[g], "mask_hist": inputs.mask_hist[g],
+            "target_nbr": new_row[rows],
+            "x_nbr": inputs.x_nbr[nbr][keep_nbr], "pos_nbr": inputs.pos_nbr[nbr][keep_nbr],
+            "head_nbr": inputs.head_nbr[nbr][keep_nbr],
+            "valid_nbr": inputs.valid_nbr[nbr][keep_nbr],
+            "x_pl": inputs.x_pl[pl][keep_pl], "pos_pl": inputs.pos_pl[pl][keep_pl],
+            "orient_pl": inputs.orient_pl[pl][keep_pl],
+        }
+        job.latest = {k: (v.float() if v.is_floating_point() else v).numpy()
+                      for k, v in kept.items()}
+
+    def _close(self, job: _Scenario) -> None:
+        """All M frames of ``job`` ran: express them in the latest frame, append the samples."""
+        frame_mask = np.stack([r >= 0 for r in job.rows], axis=1)  # [B, M]
+        origin, heading = job.origin[:, -1], job.heading[:, -1]
+        traj = np.zeros_like(job.loc)
+        for f in range(self.variant.num_frames - 1):
+            world = from_frame(job.loc[:, f].astype(np.float64), job.origin[:, f],
+                               job.heading[:, f])
+            traj[:, f] = to_frame(world, origin, heading)
+        # The latest frame is already in its own frame: copied, so the decoder rerun from the
+        # cache can be compared with it exactly.
+        traj[:, -1] = job.loc[:, -1]
+        traj[~frame_mask] = 0.0
+        sample = {
+            "mode_queries": np.where(frame_mask[:, :, None, None], job.queries, 0.0),
+            "frame_mask": frame_mask, "traj": traj, "pi": np.where(frame_mask[:, :, None],
+                                                                   job.pi, 0.0),
+            "x_hist": job.latest["x_hist"], "pos_hist": job.latest["pos_hist"],
+            "head_hist": job.latest["head_hist"], "mask_hist": job.latest["mask_hist"],
+            "scene": np.full(len(job.track_id), len(self.scenes)),
+            "target_nbr": job.latest["target_nbr"], "category": job.category,
+        }
+        if self.with_gt:
+            local = to_frame(job.gt, origin, heading)
+            sample["gt"] = np.where(job.gt_mask[..., None], local, 0.0)
+            sample["gt_mask"] = job.gt_mask
+        scene = {k: job.latest[k] for k in (*NBR_FIELDS, *PL_FIELDS)}
+        floats = [sample[k] for k in ("mode_queries", "traj", "pi", "x_hist")]
+        floats += [scene["x_nbr"], scene["x_pl"]]
+        if not all(np.isfinite(a).all() for a in floats):
+            self.failures.append({"scenario_id": job.scenario_id, "stage": "forward",
+                                  "reason": "non-finite base outputs"})
+            return
+        self.samples.append(sample)
+        self.scenes.append(scene)
+        self.scenario_ids.append(job.scenario_id)
+        self.track_ids.extend(job.track_id)
+
+    def finish(self) -> dict[str, np.ndarray]:
+        """Run what is queued; -> the part's arrays (``write_part`` casts to store dtypes)."""
+        while self.queue:
+            self._flush(self.windows_per_batch)
+        shapes = field_shapes(self.variant, self.config, self.with_gt)
+        arrays: dict[str, np.ndarray] = {}
+        for key in SAMPLE_FIELDS:
+            if key in shapes:
+                arrays[key] = _stack([s[key] for s in self.samples], shapes[key])
+        for key in (*NBR_FIELDS, *PL_FIELDS):
+            arrays[key] = _stack([s[key] for s in self.scenes], shapes[key])
+        for key, rows in (("nbr_offset", "valid_nbr"), ("pl_offset", "orient_pl")):
+            counts = [len(s[rows]) for s in self.scenes]
+            arrays[key] = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+        return arrays
+
+
+def _stack(parts: list[np.ndarray], trailing: tuple) -> np.ndarray:
+    return np.concatenate(parts) if parts else np.zeros((0, *trailing))
+
+
+def part_complete(path: Path) -> bool:
+    """A part exists only once complete (renamed into place after its last write)."""
+    return (path / "zarr.json").is_file()
+
+
+def write_part(task: PartTask, arrays: dict[str, np.ndarray], attrs: dict) -> None:
+    """Write all arrays and attrs under ``.tmp/``, then rename the part into ``parts/``.
+
+    Chunks: ``task.sample_block`` samples for every per-sample array (aligned reads), about
+    ``CHUNK_BYTES`` for the ragged ones; each array is one shard, written in one call.
+    """
+    tmp = Path(task.store) / ".tmp" / f"{task.name}-{uuid.uuid4().hex}"
+    try:
+        group = zarr.open_group(str(tmp), mode="w-", zarr_format=3)
+        for key, data in arrays.items():
+            data = data.astype(field_dtype(key, task.dtype), copy=False)
+            if key in SAMPLE_FIELDS:
+                rows = task.sample_block
+            elif key in SCENE_FIELDS:
+                rows = max(1, data.shape[0])
+            else:
+                rows = row_chunk(data[:1].nbytes if data.shape[0] else data.itemsize)
+            write_array(group, key, data, rows)
+        group.attrs.put({**attrs, "complete": True})
+        try:
+            os.replace(tmp, task.path)
+        except OSError:
+            if not part_complete(task.path):  # a duplicate attempt finished first: keep it
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def build_part(task: PartTask, on_batch: Callable[[list[dict]], None] | None = None) -> dict:
+    """Compute and write one part unless it is complete; -> its summary (counts, failures).
+
+    ``on_batch`` sees each forward batch's windows first (the benchmark times the plain base
+    on them, interleaved with the cache's own forwards).
+    """
+    if part_complete(task.path):
+        attrs = zarr.open_group(str(task.path), mode="r").attrs.asdict()
+        return {"index": task.index, "reused": True, **_summary(attrs)}
+    if task.threads:
+        torch.set_num_threads(task.threads)
+    device = resolve_device(task.device)
+    model = load_model(task.base_ckpt, task.base_sha256, device)
+    shards = shard_store(task.shards, task.split)
+    variant = get_variant(task.variant)
+    builder = PartBuilder(model, variant, task.agents, task.split != "test", device,
+                          task.windows_per_batch, on_batch)
+    for i in task.scenarios:
+        sid = shards.scenario_ids[i]
+        try:
+            record = shards.record(i)
+        except Exception as err:  # an undecodable record is recorded and skipped
+            builder.failures.append({"scenario_id": sid, "stage": "read",
+                                     "reason": f"{type(err).__name__}: {err}"})
+            continue
+        builder.add(sid, record)
+    arrays = builder.finish()
+    attrs = {
+        "index": task.index,
+        "planned": [shards.scenario_ids[i] for i in task.scenarios],
+        "scenario_id": builder.scenario_ids,
+        "track_id": builder.track_ids,
+        "num_samples": len(builder.track_ids),
+        "failures": builder.failures,
+    }
+    start = time.perf_counter()
+    write_part(task, arrays, attrs)
+    builder.timing.write = time.perf_counter() - start
+    return {"index": task.index, "reused": False, **_summary(attrs),
+            "timing": builder.timing.as_dict()}
+
+
+def _summary(attrs: dict) -> dict:
+    return {"num_samples": attrs["num_samples"], "num_scenes": len(attrs["scenario_id"]),
+            "num_planned": len(attrs["planned"]), "failures": attrs["failures"]}

@@ -1,0 +1,117 @@
+"""The aggregation decoder: identity with the base, the three aggregations, frame masks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from model.aggregation.decoder import AGGREGATIONS, AggregationDecoder
+from model.aggregation.losses import aggregation_loss
+
+OUTPUT_KEYS = ("loc_propose", "scale_propose", "loc_refine", "scale_refine")
+
+
+def with_queries(batch, queries, frame_mask=None):
+    return dataclasses.replace(batch, mode_queries=queries,
+                               frame_mask=batch.frame_mask if frame_mask is None else frame_mask)
+
+
+def activate(decoder: AggregationDecoder) -> AggregationDecoder:
+    """Give cross_attn's zero-initialised residual branches unit gains (a trained layer)."""
+    if decoder.agg == "cross_attn":
+        for norm in (decoder.agg_attn_layer.attn_postnorm, decoder.agg_attn_layer.ff_postnorm):
+            torch.nn.init.ones_(norm.weight)
+    return decoder
+
+
+def base_reference(base, batch, horizon):
+    with torch.no_grad():
+        ref = base.decoder.decode(batch.inputs, base.decoder.build_graph(batch.inputs))
+    return {k: (v[:, :, horizon] if k in OUTPUT_KEYS else v) for k, v in ref.items()}
+
+
+@pytest.mark.parametrize("agg", ["add", "cross_attn"])
+def test_starts_as_the_base_decoder(agg, make_decoder, base, cache_batch, variant):
+    """add with zeroed queries, and cross_attn with any queries (zero-initialised residual
+    branches), reproduce the base decoder exactly on the same inputs."""
+    decoder = make_decoder(agg)
+    queries = torch.zeros_like(cache_batch.mode_queries)
+    if agg == "cross_attn":
+        queries = torch.randn_like(queries)
+    with torch.no_grad():
+        out = decoder(with_queries(cache_batch, queries))
+    ref = base_reference(base, cache_batch, variant.horizon_slice(variant.latest_step))
+    assert set(out) == set(ref)
+    for key in ref:
+        assert torch.equal(out[key], ref[key]), key
+
+
+def test_cached_inputs_reproduce_the_latest_frame(make_decoder, cache_batch):
+    """The decoder on a cache batch's inputs gives the base's latest-frame predictions, which
+    the batch caches as its last frame (the base ran on the whole scene there)."""
+    zero = with_queries(cache_batch, torch.zeros_like(cache_batch.mode_queries))
+    with torch.no_grad():
+        out = make_decoder("add")(zero)
+    assert cache_batch.frame_mask[:, -1].all()
+    torch.testing.assert_close(out["loc_refine"], cache_batch.traj[:, -1], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(out["pi"], cache_batch.pi[:, -1], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(out["mode_queries"], cache_batch.mode_queries[:, -1],
+                               atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("agg", AGGREGATIONS)
+def test_forward_backward_and_queries_matter(agg, make_decoder, cache_batch, variant):
+    decoder = activate(make_decoder(agg))
+    out = decoder(cache_batch)
+    b, k = cache_batch.frame_mask.shape[0], decoder.config.num_modes
+    assert out["loc_refine"].shape == (b, k, variant.eval_steps, 2)
+    assert out["pi"].shape == (b, k)
+    loss = aggregation_loss(out, cache_batch.gt, cache_batch.gt_mask)["total"]
+    assert torch.isfinite(loss)
+    loss.backward()
+    no_grad = [n for n, p in decoder.named_parameters() if p.grad is None]
+    assert not no_grad, no_grad
+    if agg == "cross_attn":
+        assert decoder.agg_attn_layer.to_k.weight.grad.abs().sum() > 0
+
+    with torch.no_grad():
+        other = decoder(with_queries(cache_batch, torch.randn_like(cache_batch.mode_queries)))
+    # The queries enter the refinement only: the proposal stays, the refined output moves.
+    assert torch.equal(other["loc_propose"], out["loc_propose"].detach())
+    assert not torch.allclose(other["loc_refine"], out["loc_refine"].detach())
+
+
+@pytest.mark.parametrize("agg", AGGREGATIONS)
+def test_masked_frames_do_not_contribute(agg, make_decoder, cache_batch):
+    decoder = activate(make_decoder(agg))
+    gen = torch.Generator().manual_seed(0)
+    mask = torch.rand(cache_batch.frame_mask.shape, generator=gen) < 0.5
+    mask[:, -1] = True
+    queries = cache_batch.mode_queries
+    garbage = torch.where(mask[:, :, None, None], queries, float("nan"))
+    zeroed = torch.where(mask[:, :, None, None], queries, 0.0)
+    with torch.no_grad():
+        a = decoder(with_queries(cache_batch, garbage, mask))
+        b = decoder(with_queries(cache_batch, zeroed, mask))
+        full = decoder(with_queries(cache_batch, queries, torch.ones_like(mask)))
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    assert not torch.allclose(a["loc_refine"], full["loc_refine"])
+
+
+def test_add_and_mean_formulas(make_decoder):
+    gen = torch.Generator().manual_seed(1)
+    m = torch.randn(3, 6, 64, generator=gen)
+    queries = torch.randn(3, 4, 6, 64, generator=gen)
+    mask = torch.tensor([[1, 1, 1, 1], [0, 1, 0, 1], [0, 0, 0, 0]], dtype=torch.bool)
+    kept = (queries * mask[:, :, None, None]).sum(1)
+    count = mask.sum(1).clamp(min=1)[:, None, None]
+    torch.testing.assert_close(make_decoder("add").aggregate(m, queries, mask), m + kept)
+    torch.testing.assert_close(make_decoder("mean").aggregate(m, queries, mask), m + kept / count)
+
+
+def test_unknown_aggregation_is_refused(base, variant):
+    with pytest.raises(ValueError, match="unknown aggregation"):
+        AggregationDecoder(base.config, "max", variant.horizon_slice(variant.latest_step))

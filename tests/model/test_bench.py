@@ -1,0 +1,27 @@
+"""``tempens bench-model`` smoke test: one scenario, one setting."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from qcnet_testing import AUSTIN
+
+from model import bench
+
+
+def test_bench_writes_json(tmp_path, parity_dir, capsys):
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    out = tmp_path / "model.json"
+    args = parser.parse_args([
+        "--fixtures", str(parity_dir), "--out", str(out), "--scenarios", AUSTIN,
+        "--threads", "1", "--modes", "eval", "--repeats", "1", "--warmup", "0",
+    ])
+    assert bench.run(args) == 0
+    report = json.loads(out.read_text())
+    (result,) = report["results"]
+    assert result["mode"] == "eval" and result["threads"] == 1 and result["agents"] == 38
+    assert result["median_s"] > 0 and result["peak_rss_mib"] > 0
+    assert "speedup_vs_reference" not in report["summary"]  # needs the 2-thread setting
+    assert "bench-model" in capsys.readouterr().out

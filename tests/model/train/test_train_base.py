@@ -1,0 +1,84 @@
+"""Base training end to end on shards of the real fixtures: fit, checkpoint, resume, NaN."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+import torch
+from av2_testing import replicate_fixtures
+
+from model.checkpoint import load_base
+from model.config import QCNetConfig
+from model.train import command
+from model.train.data import WindowDataModule, training_frames
+from model.train.module import BaseModule, parameter_groups
+from pipeline.cli import main
+from pipeline.config import V50_60
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    base = tmp_path_factory.mktemp("train")
+    replicate_fixtures(base / "av2" / "train", copies=1, tag="train")
+    replicate_fixtures(base / "av2" / "val", copies=1, tag="val")
+    assert main(["shards", "--root", str(base / "av2"), "--out", str(base / "shards"),
+                 "--workers", "1"]) == 0
+    return base / "shards"
+
+
+def train_args(shards, out, **over) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    args = parser.parse_args(["--shards", str(shards), "--out", str(out), "--epochs", "1",
+                              "--max-train-windows", "8", "--batch-size", "4",
+                              "--accelerator", "cpu", "--devices", "1"])
+    for key, value in over.items():
+        setattr(args, key, value)
+    return args
+
+
+def test_fit_writes_a_reference_layout_checkpoint(shards, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert command.run(train_args(shards, out)) == 0
+    model = load_base(out / "base.ckpt", expected=QCNetConfig.for_variant(V50_60, "small"))
+    assert not model.training
+    assert (out / "checkpoints" / "last.ckpt").is_file()
+    assert "constant velocity" in capsys.readouterr().out
+    # The Lightning checkpoint itself carries the reference's key names.
+    lightning_ckpt = torch.load(out / "checkpoints" / "last.ckpt", weights_only=False)
+    assert set(lightning_ckpt["state_dict"]) == set(model.state_dict())
+    # Resuming for one more epoch loads the optimiser state onto the right parameters.
+    assert command.run(train_args(shards, out, resume=True, epochs=2)) == 0
+
+
+def test_training_windows_cover_standard_and_streaming_frames(shards):
+    data = WindowDataModule(shards, V50_60, batch_size=2)
+    data.setup()
+    assert {c for _, c in data.train_set.index} == set(training_frames(V50_60))
+    assert {c for _, c in data.val_set.index} == {V50_60.latest_step}
+
+
+def test_parameter_groups_follow_the_reference_rules():
+    module = BaseModule(QCNetConfig.for_variant(V50_60, "small").to_hparams())
+    decay, no_decay = parameter_groups(module.net, 1e-4)
+    assert decay["weight_decay"] == 1e-4 and no_decay["weight_decay"] == 0.0
+    names = {id(p): n for n, p in module.net.named_parameters()}
+    decay_names = {names[id(p)] for p in decay["params"]}
+    assert "decoder.traj_emb.weight_ih_l0" in decay_names
+    assert "decoder.to_pi.mlp.0.weight" in decay_names
+    assert not any(n.endswith("bias") or "emb.weight" in n or "norm" in n
+                   for n in decay_names if "traj_emb.weight" not in n)
+    total = len(decay["params"]) + len(no_decay["params"])
+    assert total == len(list(module.net.parameters()))
+
+
+def test_nan_loss_names_the_scenarios(shards, monkeypatch):
+    data = WindowDataModule(shards, V50_60, batch_size=2)
+    data.setup()
+    batch = next(iter(data.train_dataloader()))
+    module = BaseModule(QCNetConfig.for_variant(V50_60, "small").to_hparams())
+    monkeypatch.setattr("model.train.module.qcnet_loss",
+                        lambda *a: {"total": torch.tensor(float("nan"))})
+    with pytest.raises(FloatingPointError, match=batch["scenario_id"][0]):
+        module.training_step(batch, 0)

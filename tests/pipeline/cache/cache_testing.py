@@ -1,0 +1,60 @@
+"""Helpers of the cache tests: the test base configuration, command lines, checksums.
+
+The base is the ``small`` configuration with narrower layers and shorter radii: on two CPU
+cores the ``small`` base needs ~2.5 s per window (the encoder's radius graphs dominate), and
+these tests run ~150 windows; this one needs ~0.2 s. The decoder radii stay below the scenes'
+extent, so the radius pruning of the cache is exercised.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+
+from model.checkpoint import save_base
+from model.config import QCNetConfig
+from model.qcnet import QCNet
+from pipeline.config import V50_60
+
+REPO = Path(__file__).resolve().parents[3]
+FIXTURES = REPO / ".." / "shared" / "av2-fixtures" / "val"
+
+TEST_CONFIG = dataclasses.replace(
+    QCNetConfig.for_variant(V50_60, "small"), hidden_dim=16, num_freq_bands=4, num_heads=2,
+    head_dim=8, pl2pl_radius=20, pl2a_radius=10, a2a_radius=10, time_span=3, pl2m_radius=30,
+    a2m_radius=30, num_t2m_steps=10,
+)
+#: The plan of the shared caches: one scenario per part, so a killed run has parts to lose.
+PLAN = ["--scenarios-per-part", "1", "--agents", "scored"]
+
+
+def make_base(path: Path, seed: int) -> Path:
+    torch.manual_seed(seed)
+    return save_base(QCNet(TEST_CONFIG), path)
+
+
+def cache_args(out: Path, ckpt: Path, shards: Path, *extra: str) -> list[str]:
+    """``tempens cache-queries`` arguments for 50_60/val with the shared plan."""
+    return ["cache-queries", "--variant", "50_60", "--split", "val", "--base-ckpt", str(ckpt),
+            "--shards", str(shards), "--out", str(out), *PLAN, *extra]
+
+
+def checksums(store: Path) -> dict[str, str]:
+    """sha256 of every array's decoded values (with shape and dtype) and of every group's attrs."""
+    out = {}
+    for path in sorted(store.rglob("zarr.json")):
+        node = zarr.open(str(path.parent), mode="r")
+        key = str(path.parent.relative_to(store))
+        if isinstance(node, zarr.Group):
+            out[key] = hashlib.sha256(repr(sorted(node.attrs.asdict().items())).encode()
+                                      ).hexdigest()
+        else:
+            data = np.ascontiguousarray(node[...])
+            out[key] = hashlib.sha256(f"{data.dtype}{data.shape}".encode() + data.tobytes()
+                                      ).hexdigest()
+    return out

@@ -1,0 +1,70 @@
+"""Shared fixtures of the cache tests: shards of the four AV2 fixtures, a base, built caches."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+from cache_testing import FIXTURES, cache_args, make_base
+from distributed import LocalCluster
+
+from pipeline.cli import main
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> Iterator[None]:
+    """In-process forwards on one thread, as the Dask workers run them: on two busy cores a
+    second intra-op thread makes the base ~10x slower, not faster."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def scheduler() -> Iterator[str]:
+    """The one LocalCluster of the cache tests (2 worker processes), by address."""
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        yield cluster.scheduler_address
+
+
+@pytest.fixture(scope="session")
+def workdir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="session")
+def base_ckpt(workdir) -> Path:
+    return make_base(workdir / "base.ckpt", seed=0)
+
+
+@pytest.fixture(scope="session")
+def shards(workdir, scheduler) -> Path:
+    """Shards of the four fixtures (read in place through a link to their folder)."""
+    if not FIXTURES.is_dir():
+        pytest.skip(f"AV2 fixtures not found at {FIXTURES}")
+    (workdir / "av2").mkdir()
+    (workdir / "av2" / "val").symlink_to(FIXTURES.resolve(), target_is_directory=True)
+    out = workdir / "shards"
+    assert main(["shards", "--root", str(workdir / "av2"), "--out", str(out), "--splits", "val",
+                 "--scheduler", scheduler]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def store(workdir, base_ckpt, shards, scheduler) -> Path:
+    """The float16 cache of 50_60/val, built on the cluster in one uninterrupted run."""
+    assert main(cache_args(workdir / "cache16", base_ckpt, shards,
+                                    "--scheduler", scheduler)) == 0
+    return workdir / "cache16" / "50_60" / "val.zarr"
+
+
+@pytest.fixture(scope="session")
+def store32(workdir, base_ckpt, shards, scheduler) -> Path:
+    """The same cache with float32 embeddings."""
+    assert main(cache_args(workdir / "cache32", base_ckpt, shards, "--dtype",
+                                    "float32", "--scheduler", scheduler)) == 0
+    return workdir / "cache32" / "50_60" / "val.zarr"
