@@ -77,16 +77,26 @@ eval-val: $(STAMP)
 		--shards $(SHARDS) --agg-ckpts $(foreach a,$(AGGS),$(CKPTS)/agg-$(VARIANT)-$(a)/agg.ckpt) \
 		--av2-root $(AV2_ROOT) --out $(REPORTS)
 
+# The test-split submission needs the 40_70 variant (the only one within steps 0-49).
+SUBMIT_BASE ?= $(CKPTS)/base-40_70-$(CONFIG)-s2023/base.ckpt
+submit: $(STAMP)
+	$(TEMPENS) cache-queries --variant 40_70 --split test --base-ckpt $(SUBMIT_BASE) \
+		--shards $(SHARDS) --out $(CACHE) $(CACHE_ARGS)
+	$(TEMPENS) submit --cache $(CACHE) --shards $(SHARDS) --base-ckpt $(SUBMIT_BASE) \
+		--agg-ckpt $(CKPTS)/agg-40_70-$(AGG)/agg.ckpt --out $(REPORTS)/submission-40_70.parquet
+
 # The main job on the embedded default, sized to finish within 30 minutes on 2 cores: a
 # smaller synthetic world, a short `small` base, caches of a few hundred scenarios. Each stage
 # skips work that is already done, so a second `make demo` only prints the report again.
 DEMO := AV2_ROOT=data/demo/av2-synth SHARDS=data/demo/shards CACHE=data/demo/cache \
 	CKPTS=data/demo/checkpoints REPORTS=reports \
 	SYNTH_ARGS="--train 1000 --val 300 --test 100" \
-	TRAIN_BASE_ARGS="--epochs 3 --max-train-windows 800" \
-	CACHE_ARGS="--limit 200" TRAIN_AGG_ARGS="--epochs 4"
+	TRAIN_BASE_ARGS="--epochs 2 --max-train-windows 320 --max-val-windows 200" \
+	CACHE_ARGS="--limit 100" TRAIN_AGG_ARGS="--epochs 3"
+# One intra-op thread per process: torch's default of one per core oversubscribes a 2-core
+# machine as soon as anything else runs, which made training an order of magnitude slower.
 demo: $(STAMP)
-	$(MAKE) --no-print-directory synth synth-report shards train-base cache-queries \
+	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory synth synth-report shards train-base cache-queries \
 		train-aggs eval-val $(DEMO)
 
 bench: bench-shards bench-model bench-cache bench-agg

@@ -35,3 +35,19 @@ def replicate_fixtures(split_dir: Path, copies: int, tag: str = "") -> list[str]
             copy_scenario(fixture, split_dir, new_id)
             ids.append(new_id)
     return ids
+
+
+def tiny_base_config(variant):
+    """The ``small`` base with narrower layers and shorter radii, for tests that run many windows.
+
+    On two CPU cores ``small`` needs seconds per window; this one about 0.2 s. The decoder
+    radii stay below the scenes' extent, so the cache's radius pruning is exercised.
+    """
+    import dataclasses
+
+    from model.config import QCNetConfig
+
+    return dataclasses.replace(
+        QCNetConfig.for_variant(variant, "small"), hidden_dim=16, num_freq_bands=4,
+        num_heads=2, head_dim=8, pl2pl_radius=20, pl2a_radius=10, a2a_radius=10, time_span=3,
+        pl2m_radius=30, a2m_radius=30, num_t2m_steps=10)

@@ -68,7 +68,8 @@ def collect(cache: QueryCache, indices: np.ndarray, decoders: dict, batch_size: 
             out = decoder(batch)
             arrays[f"{name}/traj"], arrays[f"{name}/pi"] = out["loc_refine"], out["pi"]
         for key, value in arrays.items():
-            parts.setdefault(key, []).append(value.numpy())
+            if value is not None:  # no ground truth on the test split
+                parts.setdefault(key, []).append(value.numpy())
         parts.setdefault("scenario_id", []).extend(batch.scenario_id)
         parts.setdefault("track_id", []).extend(batch.track_id)
     return {k: v if k in ("scenario_id", "track_id") else np.concatenate(v)

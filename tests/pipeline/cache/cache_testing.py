@@ -1,34 +1,26 @@
 """Helpers of the cache tests: the test base configuration, command lines, checksums.
 
-The base is the ``small`` configuration with narrower layers and shorter radii: on two CPU
-cores the ``small`` base needs ~2.5 s per window (the encoder's radius graphs dominate), and
-these tests run ~150 windows; this one needs ~0.2 s. The decoder radii stay below the scenes'
-extent, so the radius pruning of the cache is exercised.
+The base is ``av2_testing.tiny_base_config``: these tests run ~150 windows.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 from pathlib import Path
 
 import numpy as np
 import torch
 import zarr
+from av2_testing import tiny_base_config
 
 from model.checkpoint import save_base
-from model.config import QCNetConfig
 from model.qcnet import QCNet
 from pipeline.config import V50_60
 
 REPO = Path(__file__).resolve().parents[3]
 FIXTURES = REPO / ".." / "shared" / "av2-fixtures" / "val"
 
-TEST_CONFIG = dataclasses.replace(
-    QCNetConfig.for_variant(V50_60, "small"), hidden_dim=16, num_freq_bands=4, num_heads=2,
-    head_dim=8, pl2pl_radius=20, pl2a_radius=10, a2a_radius=10, time_span=3, pl2m_radius=30,
-    a2m_radius=30, num_t2m_steps=10,
-)
+TEST_CONFIG = tiny_base_config(V50_60)
 #: The plan of the shared caches: one scenario per part, so a killed run has parts to lose.
 PLAN = ["--scenarios-per-part", "1", "--agents", "scored"]
 
