@@ -20,12 +20,11 @@ strict=False)`` initialises every shared weight; only ``cross_attn`` adds a modu
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from model.config import QCNetConfig
 from model.layers import AttentionLayer
-from model.modules.decoder import DecoderGraph, DecoderInputs, QCNetDecoder
+from model.modules.decoder import DecoderInputs, QCNetDecoder
 from pipeline.cache.batch import CacheBatch
 
 AGGREGATIONS: tuple[str, ...] = ("add", "cross_attn", "mean")
@@ -86,47 +85,6 @@ class AggregationDecoder(QCNetDecoder):
             out[key] = out[key][:, :, self.horizon]
         return out
 
-    def propose(self, inputs: DecoderInputs, graph: DecoderGraph) -> dict[str, Tensor]:
-        """The base's proposal stage -> loc_propose, scale_propose [A, K, F, 2]."""
-        cfg = self.config
-        num_targets = inputs.mask_hist.shape[0]
-        k, f, h = cfg.num_modes, cfg.num_future_steps, cfg.hidden_dim
-        x_t = inputs.x_hist.reshape(-1, h)
-        prop = [
-            (lt.project_r(graph.r_t2m), lp.project_r(graph.r_pl2m), la.project_r(graph.r_a2m))
-            for lt, lp, la in zip(
-                self.t2m_propose_attn_layers,
-                self.pl2m_propose_attn_layers,
-                self.a2m_propose_attn_layers,
-                strict=True,
-            )
-        ]
-        m = self.mode_emb.weight.unsqueeze(0).expand(num_targets, -1, -1)  # [A, K, H]
-        locs, scales = [], []
-        for _ in range(cfg.num_recurrent_steps):
-            for l_idx, (rt, rp, ra) in enumerate(prop):
-                m = self.t2m_propose_attn_layers[l_idx](x_t, m, graph.edge_index_t2m, rt)
-                m = self.pl2m_propose_attn_layers[l_idx](inputs.x_pl, m, graph.edge_index_pl2m, rp)
-                m = self.a2m_propose_attn_layers[l_idx](inputs.x_nbr, m, graph.edge_index_a2m, ra)
-            m = self.m2m_propose_attn_layer(m.reshape(-1, h), None, graph.edge_index_m2m)
-            m = m.view(num_targets, k, h)
-            locs.append(self.to_loc_propose_pos(m))
-            scales.append(self.to_scale_propose_pos(m))
-        loc_propose = torch.cumsum(torch.cat(locs, dim=-1).view(num_targets, k, f, 2), dim=-2)
-        scale_propose = (
-            torch.cumsum(F.elu(torch.cat(scales, dim=-1).view(num_targets, k, f, 2)) + 1.0, dim=-2)
-            + 0.1
-        )
-        return {"loc_propose": loc_propose, "scale_propose": scale_propose}
-
-    def embed_proposal(self, loc_propose: Tensor) -> Tensor:
-        """GRU embedding of the detached proposal [A, K, F, 2] -> refinement queries [A, K, D]."""
-        num_targets, k, f, _ = loc_propose.shape
-        h = self.config.hidden_dim
-        y = self.y_emb(loc_propose.detach().reshape(-1, 2)).view(num_targets * k, f, h)
-        h0 = self.traj_emb_h0.unsqueeze(1).expand(1, num_targets * k, h).contiguous()
-        return self.traj_emb(y.transpose(0, 1), h0)[1].view(num_targets, k, h)
-
     def aggregate(self, m: Tensor, queries: Tensor, frame_mask: Tensor) -> Tensor:
         """Combine the refinement queries with the cached ones of the valid frames.
 
@@ -147,34 +105,3 @@ class AggregationDecoder(QCNetDecoder):
         src = ((target * num_frames + frame)[:, None] * k + modes).reshape(-1)
         dst = target[:, None].expand(-1, k).reshape(-1)
         return self.agg_attn_layer(queries.reshape(-1, h), m, torch.stack([src, dst]))
-
-    def refine(
-        self, inputs: DecoderInputs, graph: DecoderGraph, m: Tensor, loc_propose: Tensor
-    ) -> dict[str, Tensor]:
-        """The base's refinement stage from queries m [A, K, D].
-
-        Returns mode_queries [A, K, D], loc_refine, scale_refine [A, K, F, 2] (anchored on the
-        detached proposal [A, K, F, 2]) and pi [A, K].
-        """
-        num_targets, k, f, _ = loc_propose.shape
-        h = self.config.hidden_dim
-        x_t = inputs.x_hist.reshape(-1, h)
-        for lt, lp, la in zip(
-            self.t2m_refine_attn_layers,
-            self.pl2m_refine_attn_layers,
-            self.a2m_refine_attn_layers,
-            strict=True,
-        ):
-            m = lt(x_t, m, graph.edge_index_t2m, graph.r_t2m)
-            m = lp(inputs.x_pl, m, graph.edge_index_pl2m, graph.r_pl2m)
-            m = la(inputs.x_nbr, m, graph.edge_index_a2m, graph.r_a2m)
-        m = self.m2m_refine_attn_layer(m.reshape(-1, h), None, graph.edge_index_m2m)
-        m = m.view(num_targets, k, h)
-        loc_refine = self.to_loc_refine_pos(m).view(num_targets, k, f, 2) + loc_propose.detach()
-        scale_refine = F.elu(self.to_scale_refine_pos(m).view(num_targets, k, f, 2)) + 1.0 + 0.1
-        return {
-            "mode_queries": m,
-            "loc_refine": loc_refine,
-            "scale_refine": scale_refine,
-            "pi": self.to_pi(m).squeeze(-1),
-        }
