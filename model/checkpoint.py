@@ -127,11 +127,17 @@ def save_base(
         if key in hparams and hparams[key] != value:
             raise ValueError(f"extra hyperparameter {key}={value!r} contradicts the config")
         hparams[key] = value
-    state_dict = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    return write_checkpoint(model, hparams, path)
+
+
+def write_checkpoint(module: torch.nn.Module, hparams: Mapping[str, Any],
+                     path: str | os.PathLike) -> Path:
+    """``{"state_dict", "hyper_parameters"}`` of ``module`` at ``path``, written atomically."""
+    state_dict = {k: v.detach().cpu() for k, v in module.state_dict().items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"state_dict": state_dict, "hyper_parameters": hparams}, tmp)
+    torch.save({"state_dict": state_dict, "hyper_parameters": dict(hparams)}, tmp)
     os.replace(tmp, path)
     return path
 

@@ -14,12 +14,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch import Tensor
 
 from model.aggregation.decoder import AggregationDecoder
 from model.aggregation.module import PROVENANCE_KEYS
-from model.checkpoint import CheckpointError, _read, check_state_dict
+from model.checkpoint import CheckpointError, _read, check_state_dict, write_checkpoint
 from model.config import QCNetConfig
 from model.modules.decoder import QCNetDecoder
 from pipeline.config import get_variant
@@ -69,13 +68,7 @@ def save_aggregation(decoder: AggregationDecoder, path: str | os.PathLike,
         raise ValueError(f"provenance lacks {missing}")
     hparams = {"agg": decoder.agg, "base_hparams": decoder.config.to_hparams(),
                **{k: provenance[k] for k in PROVENANCE_KEYS}}
-    state_dict = {k: v.detach().cpu() for k, v in decoder.state_dict().items()}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"state_dict": state_dict, "hyper_parameters": hparams}, tmp)
-    os.replace(tmp, path)
-    return path
+    return write_checkpoint(decoder, hparams, path)
 
 
 def check_provenance(hparams: Mapping[str, Any], source: str, expect_base_sha: str | None,
