@@ -31,7 +31,7 @@ def _first(names: list[str]) -> str:
     return ", ".join(names[:_SHOWN]) + more
 
 
-def _read(path: str | os.PathLike, trusted: bool) -> Mapping[str, Any]:
+def read_checkpoint(path: str | os.PathLike, trusted: bool) -> Mapping[str, Any]:
     """Load a checkpoint dict; unpickling arbitrary objects only when ``trusted``."""
     if trusted:
         return torch.load(path, map_location="cpu", weights_only=False)
@@ -90,7 +90,7 @@ def load_base(
     ``expected`` (architecture fields; the optimiser fields are ignored), or if any key or
     shape of the state_dict does not match the model those hyperparameters build.
     """
-    ckpt = _read(path, trusted)
+    ckpt = read_checkpoint(path, trusted)
     if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
         raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
     try:

@@ -18,7 +18,12 @@ from torch import Tensor
 
 from model.aggregation.decoder import AggregationDecoder
 from model.aggregation.module import PROVENANCE_KEYS
-from model.checkpoint import CheckpointError, _read, check_state_dict, write_checkpoint
+from model.checkpoint import (
+    CheckpointError,
+    check_state_dict,
+    read_checkpoint,
+    write_checkpoint,
+)
 from model.config import QCNetConfig
 from model.modules.decoder import QCNetDecoder
 from pipeline.config import get_variant
@@ -35,7 +40,7 @@ def read_base_decoder(path: str | os.PathLike) -> tuple[QCNetConfig, dict[str, T
 
     Raises ``CheckpointError`` if the decoder weights do not match the configuration.
     """
-    ckpt = _read(path, trusted=False)
+    ckpt = read_checkpoint(path, trusted=False)
     if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
         raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
     config = QCNetConfig.from_hparams(ckpt["hyper_parameters"])
@@ -91,7 +96,7 @@ def load_aggregation(path: str | os.PathLike, expect_base_sha: str | None = None
     Raises ``ProvenanceError`` if it was trained with another base checkpoint or cache than
     expected, ``CheckpointError`` if the file does not hold such a decoder.
     """
-    ckpt = _read(path, trusted=False)
+    ckpt = read_checkpoint(path, trusted=False)
     if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
         raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
     hparams = dict(ckpt["hyper_parameters"])

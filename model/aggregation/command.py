@@ -30,7 +30,7 @@ from model.aggregation.checkpoint import (
 )
 from model.aggregation.decoder import AGGREGATIONS
 from model.aggregation.module import AggregationModule, CacheDataModule, RankedCacheDataset
-from model.checkpoint import _read, sha256_file
+from model.checkpoint import read_checkpoint, sha256_file
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.config import Variant, get_variant
@@ -100,7 +100,7 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
     resume = resume and last.exists()
     if resume:
         # Lightning would restore the weights silently; they must come from the same inputs.
-        previous = _read(last, trusted=True)["hyper_parameters"]
+        previous = read_checkpoint(last, trusted=True)["hyper_parameters"]
         check_provenance(previous, str(last), hparams["base_sha256"],
                          hparams["cache_fingerprint"])
     checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", monitor="val_minFDE",
