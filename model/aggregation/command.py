@@ -18,8 +18,6 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import lightning as L
-from lightning.pytorch.callbacks import ModelCheckpoint
-from lightning.pytorch.loggers import CSVLogger
 from torch import Tensor
 
 from model.aggregation.checkpoint import (
@@ -31,6 +29,7 @@ from model.aggregation.checkpoint import (
 from model.aggregation.decoder import AGGREGATIONS
 from model.aggregation.module import AggregationModule, CacheDataModule, RankedCacheDataset
 from model.checkpoint import read_checkpoint, sha256_file
+from model.train.module import run_outputs
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.config import Variant, get_variant
@@ -103,15 +102,7 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
         previous = read_checkpoint(last, trusted=True)["hyper_parameters"]
         check_provenance(previous, str(last), hparams["base_sha256"],
                          hparams["cache_fingerprint"])
-    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", monitor="val_minFDE",
-                                  save_top_k=3, save_last=True, filename="{epoch}-{val_minFDE:.3f}")
-    loggers = [CSVLogger(out, name="logs")]
-    try:
-        from lightning.pytorch.loggers import TensorBoardLogger
-
-        loggers.append(TensorBoardLogger(out, name="tb"))
-    except ModuleNotFoundError:  # tensorboard is optional
-        pass
+    checkpoints, loggers = run_outputs(out)
     trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
     trainer = L.Trainer(callbacks=[checkpoints], logger=loggers, deterministic=True,
                         reload_dataloaders_every_n_epochs=1, **trainer_args)

@@ -9,13 +9,11 @@ import time
 from pathlib import Path
 
 import lightning as L
-from lightning.pytorch.callbacks import ModelCheckpoint
-from lightning.pytorch.loggers import CSVLogger
 
 from model.checkpoint import save_base
 from model.config import QCNetConfig
 from model.train.data import WindowDataModule
-from model.train.module import BaseModule
+from model.train.module import BaseModule, run_outputs
 from pipeline.config import get_variant
 
 # Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
@@ -68,15 +66,7 @@ def run(args: argparse.Namespace) -> int:
     data = WindowDataModule(
         args.shards, variant, args.batch_size or recipe["batch_size"], args.num_workers,
         args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed)
-    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", monitor="val_minFDE",
-                                  save_top_k=3, save_last=True, filename="{epoch}-{val_minFDE:.3f}")
-    loggers = [CSVLogger(out, name="logs")]
-    try:
-        from lightning.pytorch.loggers import TensorBoardLogger
-
-        loggers.append(TensorBoardLogger(out, name="tb"))
-    except ModuleNotFoundError:  # tensorboard is optional
-        pass
+    checkpoints, loggers = run_outputs(out)
     trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=args.accelerator,
                         devices=args.devices, num_nodes=args.num_nodes, callbacks=[checkpoints],
                         logger=loggers, deterministic=True, gradient_clip_val=None,

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger, Logger
 from torch import nn
 
 from model.config import QCNetConfig
@@ -98,3 +102,18 @@ class BaseModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["state_dict"] = {f"net.{k}": v for k, v in checkpoint["state_dict"].items()}
+
+
+def run_outputs(out: Path) -> tuple[ModelCheckpoint, list[Logger]]:
+    """What a training run writes under ``out``: top-3 and last checkpoints by val minFDE, CSV
+    logs, and TensorBoard logs when tensorboard is installed."""
+    checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", monitor="val_minFDE",
+                                  save_top_k=3, save_last=True, filename="{epoch}-{val_minFDE:.3f}")
+    loggers: list[Logger] = [CSVLogger(out, name="logs")]
+    try:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers.append(TensorBoardLogger(out, name="tb"))
+    except ModuleNotFoundError:  # tensorboard is optional
+        pass
+    return checkpoints, loggers

@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 import torch
 from cache_testing import FIXTURES, cache_args, make_base
-from distributed import LocalCluster
 
 from pipeline.cli import main
 
@@ -21,14 +20,6 @@ def one_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="session")
-def scheduler() -> Iterator[str]:
-    """The one LocalCluster of the cache tests (2 worker processes), by address."""
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster:
-        yield cluster.scheduler_address
 
 
 @pytest.fixture(scope="session")
