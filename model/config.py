@@ -81,6 +81,18 @@ class QCNetConfig:
         """History steps the decoder attends to (``num_t2m_steps``, None means T)."""
         return self.num_historical_steps if self.num_t2m_steps is None else self.num_t2m_steps
 
+    @property
+    def first_encoded_step(self) -> int:
+        """First history step any output depends on: the agent encoder skips earlier ones.
+
+        The decoder reads the last ``t2m_steps`` agent-steps and each of the
+        ``num_agent_layers`` temporal attentions looks back ``span`` steps, so no output
+        depends on a step before ``T - t2m_steps - num_agent_layers * span``. The reference
+        configurations reach back to step 0; ``small`` skips 70 % of its history.
+        """
+        reach = self.t2m_steps + self.num_agent_layers * self.span
+        return max(0, self.num_historical_steps - reach)
+
     def to_hparams(self) -> dict[str, Any]:
         """The Lightning ``hyper_parameters`` dict (reference names first, then extras)."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}

@@ -70,6 +70,8 @@ class FourierEmbedding(nn.Module):
 
     def _continuous(self, c: Tensor, repeated_dims: Sequence[int]) -> Tensor:
         """[N, D] -> sum over dimensions of the per-dimension MLPs, [N, H], in row blocks."""
+        if c.shape[0] == 0:  # e.g. no two agents within a2a_radius at any encoded step
+            return c.new_zeros(0, self.hidden_dim)
         tables: dict[int, tuple[Tensor, Tensor]] = {}
         if not c.requires_grad:  # unique() would cut the gradient to the raw inputs
             for d in repeated_dims:

@@ -57,19 +57,28 @@ class AgentEncoder(nn.Module):
         self.a2a_attn_layers = layers(False)
 
     def forward(self, batch: dict, x_pl: Tensor) -> Tensor:
-        """Batch and polygon encodings [P, H] -> agent encodings ``x_a`` [A, T, H]."""
+        """Batch and polygon encodings [P, H] -> agent encodings ``x_a`` [A, T, H].
+
+        Steps before ``config.first_encoded_step`` lie outside every output's receptive
+        field; they are not encoded and come back as zeros.
+        """
         cfg = self.config
-        steps = cfg.num_historical_steps
+        first, history = cfg.first_encoded_step, cfg.num_historical_steps
+        steps = history - first
         num_scenes = batch["num_scenes"]
-        mask = batch["agent__valid_mask"][:, :steps]
-        pos = batch["agent__position"][:, :steps, :2]
-        head = batch["agent__heading"][:, :steps]
-        vel = batch["agent__velocity"][:, :steps, :2]
-        num_agents = pos.shape[0]
-        head_vec = unit_vector(head)
+        pos_all = batch["agent__position"][:, :history, :2]
+        num_agents = pos_all.shape[0]
         # Motion vectors for every step, valid or not: a step next to a zero-padded one
-        # gets a huge vector, and that is part of the reference's numbers.
-        motion = torch.cat([pos.new_zeros(num_agents, 1, 2), pos[:, 1:] - pos[:, :-1]], dim=1)
+        # gets a huge vector, and that is part of the reference's numbers. They are taken
+        # before trimming so that the first encoded step keeps its true motion and validity.
+        motion = torch.cat(
+            [pos_all.new_zeros(num_agents, 1, 2), pos_all[:, 1:] - pos_all[:, :-1]], dim=1
+        )[:, first:]
+        mask = batch["agent__valid_mask"][:, first:history]
+        pos = pos_all[:, first:]
+        head = batch["agent__heading"][:, first:history]
+        vel = batch["agent__velocity"][:, first:history, :2]
+        head_vec = unit_vector(head)
         feats = torch.stack(
             [
                 norm2d(motion),
@@ -132,4 +141,7 @@ class AgentEncoder(nn.Module):
             x_a = t_attn(x_a, None, edge_index_t, r_t)
             x_a = pl2a_attn(x_pl, x_a, edge_index_pl2a, r_pl2a)
             x_a = a2a_attn(x_a, None, edge_index_a2a, r_a2a)
-        return x_a.view(num_agents, steps, -1)
+        x_a = x_a.view(num_agents, steps, -1)
+        if first:
+            x_a = torch.cat([x_a.new_zeros(num_agents, first, x_a.shape[-1]), x_a], dim=1)
+        return x_a

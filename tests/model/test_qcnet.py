@@ -35,7 +35,8 @@ def test_small_config_trains(make_scene):
     config = QCNetConfig.for_variant(V50_60, size="small")
     torch.manual_seed(0)
     model = QCNet(config).train()
-    batch = collate([make_scene(s, 6, 10, 110, 50) for s in range(2)])
+    # Dense enough that some agents meet within the small a2a radius at the encoded steps.
+    batch = collate([make_scene(s, 24, 10, 110, 50) for s in range(2)])
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
     losses = []
     for _ in range(3):
