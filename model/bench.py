@@ -37,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenarios", nargs="*", default=None, help="scenario ids (all)")
     parser.add_argument("--modes", nargs="+", choices=["eval", "train"],
                         default=["eval", "train"])
+    parser.add_argument("--memory-epochs", type=int, default=8,
+                        help="epochs over all fixtures for the memory-growth run (0: skip)")
 
 
 def _build_model(fixtures: Path, size: str) -> torch.nn.Module:
@@ -95,6 +97,40 @@ def _measure(setting: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _memory_growth(setting: dict[str, Any]) -> dict[str, Any]:
+    """Train on every fixture scene for some epochs; resident memory after each epoch.
+
+    Scenes of different sizes in a shuffled order are what fragments an allocator, so each
+    epoch visits all of them, one per step, in a new order.
+    """
+    from model.batch import collate
+    from model.losses import qcnet_loss
+    from model.train.memory import peak_resident_mib, resident_mib
+
+    torch.set_num_threads(setting["threads"])
+    fixtures = Path(setting["fixtures"])
+    model = _build_model(fixtures, setting["size"]).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
+    batches = []
+    for scenario in setting["scenarios"]:
+        with np.load(fixtures / f"features_{scenario}.npz") as data:
+            batches.append(collate([{k: data[k] for k in data.files
+                                     if not k.startswith("vocab_")}]))
+    rng = np.random.default_rng(0)
+    rss, times = [], []
+    for _ in range(setting["epochs"]):
+        start = time.perf_counter()
+        for i in rng.permutation(len(batches)):
+            optimizer.zero_grad(set_to_none=True)
+            qcnet_loss(model(batches[i]), batches[i], model.config)["total"].backward()
+            optimizer.step()
+        times.append(time.perf_counter() - start)
+        rss.append(resident_mib())
+    return {"mode": "memory", "size": setting["size"], "threads": setting["threads"],
+            "scenarios": len(batches), "epoch_s": times, "rss_mib_per_epoch": rss,
+            "peak_rss_mib": peak_resident_mib()}
+
+
 def _run_subprocess(setting: dict[str, Any]) -> dict[str, Any]:
     proc = subprocess.run(
         [sys.executable, "-m", "model.bench", "--worker", json.dumps(setting)],
@@ -128,9 +164,22 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{scenario[:8]:10} {res['agents']:4} {res['polygons']:4} {mode:5} "
                       f"{threads:3} {res['median_s']:9.3f} {res['min_s']:7.3f} "
                       f"{res['peak_rss_mib']:9.0f}", flush=True)
+    summary: dict[str, Any] = {"reference_forward_s": REFERENCE_FORWARD_S}
+    if args.memory_epochs:
+        memory = _run_subprocess({"mode": "memory", "size": args.size, "threads": 1,
+                                  "fixtures": str(fixtures), "scenarios": scenarios,
+                                  "epochs": args.memory_epochs})
+        rss = memory["rss_mib_per_epoch"]
+        # The first epoch allocates the optimiser state and the allocator's pools; growth is
+        # what comes after it.
+        memory["growth_after_first_epoch_mib"] = rss[-1] - rss[0]
+        memory["growth_after_first_epoch_frac"] = (rss[-1] - rss[0]) / rss[0]
+        summary["training_memory"] = memory
+        print(f"memory: resident MiB after each of {len(rss)} training epochs: "
+              f"{' '.join(f'{r:.0f}' for r in rss)} (growth after the first "
+              f"{memory['growth_after_first_epoch_mib']:+.0f} MiB)", flush=True)
     ref = [r for r in results if r["scenario"] == REFERENCE_SCENARIO and r["mode"] == "eval"
            and r["threads"] == 2 and r["size"] == "full"]
-    summary: dict[str, Any] = {"reference_forward_s": REFERENCE_FORWARD_S}
     if ref:
         summary["austin_forward_2threads_s"] = ref[0]["median_s"]
         summary["speedup_vs_reference"] = REFERENCE_FORWARD_S / ref[0]["median_s"]
@@ -153,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--worker":
-        print(json.dumps(_measure(json.loads(sys.argv[2]))))
+        task = json.loads(sys.argv[2])
+        print(json.dumps(_memory_growth(task) if task["mode"] == "memory" else _measure(task)))
     else:
         sys.exit("usage: tempens bench-model [options]")

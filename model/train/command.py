@@ -13,6 +13,7 @@ import lightning as L
 from model.checkpoint import save_base
 from model.config import QCNetConfig
 from model.train.data import WindowDataModule
+from model.train.memory import MemoryMonitor
 from model.train.module import BaseModule, run_outputs
 from pipeline.config import get_variant
 
@@ -67,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
         args.shards, variant, args.batch_size or recipe["batch_size"], args.num_workers,
         args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed)
     checkpoints, loggers = run_outputs(out)
+    memory = MemoryMonitor()
     trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=args.accelerator,
-                        devices=args.devices, num_nodes=args.num_nodes, callbacks=[checkpoints],
+                        devices=args.devices, num_nodes=args.num_nodes,
+                        callbacks=[checkpoints, memory],
                         logger=loggers, deterministic=True, gradient_clip_val=None,
                         log_every_n_steps=10)
     module = BaseModule(hparams)
@@ -81,8 +84,11 @@ def run(args: argparse.Namespace) -> int:
         save_base(best_module.net, final)
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items()
                    if k.startswith("val_")}
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True))
         elapsed = time.perf_counter() - started
+        best_score = checkpoints.best_model_score
+        summary = {**metrics, "best_val_minFDE": None if best_score is None else float(best_score),
+                   "memory_per_epoch": memory.history, "wall_s": elapsed}
+        (out / "metrics.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
         print(f"train-base: {variant.name}/{args.config} {hparams['T_max']} epochs in "
               f"{elapsed:.0f} s; last-epoch val minFDE {metrics.get('val_minFDE', 0):.3f} "
               f"(constant velocity {metrics.get('val_cv_minFDE', 0):.3f}) -> {final}")
