@@ -17,14 +17,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "shards": ("pipeline.shards.command", "convert AV2 scenarios into streaming shards"),
     "bench-shards": ("pipeline.shards.bench", "benchmark shard preprocessing"),
     "train-base": ("model.train.command", "train the QCNet base model"),
+    "train-bases": ("pipeline.ensemble.train_bases", "train K base instances as Dask tasks"),
     "base-outputs": ("model.export", "export base-model tensors in the parity layout"),
     "bench-model": ("model.bench", "benchmark the base model"),
     "cache-queries": ("pipeline.cache.command", "run the frozen base and cache its mode queries"),
     "bench-cache": ("pipeline.cache.bench", "benchmark the query cache"),
+    "cache-ensemble": ("pipeline.ensemble.cache_ensemble", "cache the queries of K bases"),
     "train-agg": ("model.aggregation.command", "train the aggregation decoder from the cache"),
     "bench-agg": ("model.aggregation.bench", "benchmark aggregation training vs on-the-fly base"),
     "eval-val": ("pipeline.evaluate.command", "evaluate every method on val and write the report"),
     "submit": ("pipeline.evaluate.submit", "write the AV2 test submission (40_70)"),
+    "replay": ("model.online.replay", "replay a scenario online and write a prediction GIF"),
+    "bench-online": ("model.online.bench", "benchmark online single-frame vs TE latency"),
 }
 
 

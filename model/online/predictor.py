@@ -386,6 +386,18 @@ class OnlinePredictor:
     # -- prediction ----------------------------------------------------------------------
 
     @torch.no_grad()
+    def observe(self, frame: Frame) -> None:
+        """Consume a frame without predicting: its states enter the window (and, with
+        incremental encoding, the caches), but it adds no mode queries.
+
+        Filling the history before the first prediction skips the decoder; a later ensemble
+        then has no query of this frame (its ``frame_mask`` entry is false).
+        """
+        self._ingest(frame)
+        if self.encoding == "incremental" and frame.track_id:
+            self._encode_incremental(int(frame.step))
+
+    @torch.no_grad()
     def step(self, frame: Frame, tracks: Sequence[str] | None = None) -> Prediction:
         """Consume one frame and predict ``tracks`` (default: every track in the frame).
 
