@@ -28,7 +28,8 @@ CACHE_ARGS ?=
 TRAIN_AGG_ARGS ?=
 
 .PHONY: setup test lint synth synth-report shards train-base cache-queries train-agg \
-	train-aggs eval-val submit demo bench bench-shards bench-model bench-cache bench-agg clean
+	train-aggs eval-val submit demo bench bench-shards bench-model bench-cache bench-agg \
+	bench-online clean
 
 setup: $(STAMP)
 
@@ -99,7 +100,45 @@ demo: $(STAMP)
 	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory synth synth-report shards train-base cache-queries \
 		train-aggs eval-val $(DEMO)
 
-bench: bench-shards bench-model bench-cache bench-agg
+# Model and dual ensembling (the paper's Table VII). BASE_CKPT is the primary (its scene
+# encoding and decoder weights serve the learned ensemble rows); ENSEMBLE_SEEDS train more
+# bases with the same TRAIN_BASE_ARGS, each cached under its own root in ENSEMBLE_CACHE with
+# the same CACHE_ARGS (so their samples align), as Dask tasks.
+ENSEMBLE_SEEDS ?= 2024 2025
+ENSEMBLE_CACHE ?= $(CACHE)/ens
+ENSEMBLE_AGG ?= add
+ENSEMBLE_CKPTS = $(foreach s,$(ENSEMBLE_SEEDS),$(CKPTS)/base-$(VARIANT)-$(CONFIG)-s$(s)/base.ckpt)
+ENSEMBLE_OPTS = --ensemble-base-ckpts $(ENSEMBLE_CKPTS) --ensemble-cache $(ENSEMBLE_CACHE)
+.PHONY: train-bases cache-ensemble train-agg-ensemble eval-ensemble demo-ensemble
+
+train-bases: $(STAMP)
+	$(TEMPENS) train-bases --seeds $(ENSEMBLE_SEEDS) --out-root $(CKPTS) -- \
+		--variant $(VARIANT) --config $(CONFIG) --shards $(SHARDS) $(TRAIN_BASE_ARGS)
+
+cache-ensemble: $(STAMP)
+	$(TEMPENS) cache-ensemble --base-ckpts $(ENSEMBLE_CKPTS) --out $(ENSEMBLE_CACHE) \
+		--splits train val -- --variant $(VARIANT) --shards $(SHARDS) $(CACHE_ARGS)
+
+train-agg-ensemble: $(STAMP)
+	for input in model dual; do $(TEMPENS) train-agg --variant $(VARIANT) \
+		--agg $(ENSEMBLE_AGG) --input $$input --cache $(CACHE) --base-ckpt $(BASE_CKPT) \
+		$(ENSEMBLE_OPTS) --out $(CKPTS)/agg-$(VARIANT)-$$input-$(ENSEMBLE_AGG) \
+		$(TRAIN_AGG_ARGS) || exit 1; done
+
+eval-ensemble: $(STAMP)
+	$(TEMPENS) eval-val --variant $(VARIANT) --cache $(CACHE) --base-ckpt $(BASE_CKPT) \
+		--shards $(SHARDS) $(ENSEMBLE_OPTS) --agg-ckpts \
+		$(foreach a,$(AGGS),$(CKPTS)/agg-$(VARIANT)-$(a)/agg.ckpt) \
+		$(foreach i,model dual,$(CKPTS)/agg-$(VARIANT)-$(i)-$(ENSEMBLE_AGG)/agg.ckpt) \
+		--av2-root $(AV2_ROOT) --out $(REPORTS) --name $(VARIANT)-val-ensemble
+
+# After (or including) `make demo`: its shards, base (model 1), caches and decoders are
+# reused; 2 more bases, their caches, 2 decoders -> reports/50_60-val-ensemble.md.
+demo-ensemble: demo
+	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory train-bases cache-ensemble \
+		train-agg-ensemble eval-ensemble $(DEMO)
+
+bench: bench-shards bench-model bench-cache bench-agg bench-online
 
 bench-shards: $(STAMP)
 	$(TEMPENS) bench-shards --out $(BENCH)/shards.json
@@ -112,6 +151,9 @@ bench-cache: $(STAMP)
 
 bench-agg: $(STAMP)
 	$(TEMPENS) bench-agg --out $(BENCH)/agg.json
+
+bench-online: $(STAMP)
+	$(TEMPENS) bench-online --out $(BENCH)/online.json
 
 clean:
 	rm -rf data/av2-synth data/av2-synth-report data/shards data/cache data/checkpoints \

@@ -5,12 +5,17 @@ hyperparameters naming the aggregation, the base configuration and the provenanc
 checkpoint's sha256 and the fingerprints of the caches it was trained and validated on. A
 decoder only makes sense on the mode queries of the base it was trained with, so loading
 with ``expect_base_sha`` refuses any other base.
+
+A model- or dual-ensemble decoder (``input``: ``model``/``dual``, see
+``pipeline.cache.ensemble``) also records the other members of its ensemble (``ensemble``:
+each one's name, base sha256 and cache fingerprints); ``check_ensemble`` refuses it on another
+set of bases. The primary base is the one of ``base_sha256``.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +31,12 @@ from model.checkpoint import (
 )
 from model.config import QCNetConfig
 from model.modules.decoder import QCNetDecoder
+from pipeline.cache.ensemble import INPUTS
 from pipeline.config import get_variant
 
 _PREFIX = "decoder."
+#: Ensemble provenance; decoders saved before model ensembling existed read as temporal ones.
+ENSEMBLE_DEFAULTS: dict[str, Any] = {"input": "temporal", "ensemble": ()}
 
 
 class ProvenanceError(CheckpointError):
@@ -72,20 +80,41 @@ def save_aggregation(decoder: AggregationDecoder, path: str | os.PathLike,
     if missing:
         raise ValueError(f"provenance lacks {missing}")
     hparams = {"agg": decoder.agg, "base_hparams": decoder.config.to_hparams(),
-               **{k: provenance[k] for k in PROVENANCE_KEYS}}
+               **{k: provenance[k] for k in PROVENANCE_KEYS},
+               "input": provenance.get("input", ENSEMBLE_DEFAULTS["input"]),
+               "ensemble": [dict(m) for m in provenance.get("ensemble", ())]}
     return write_checkpoint(decoder, hparams, path)
 
 
 def check_provenance(hparams: Mapping[str, Any], source: str, expect_base_sha: str | None,
-                     expect_cache_fingerprint: str | None = None) -> None:
+                     expect_cache_fingerprint: str | None = None,
+                     expect_input: str | None = None) -> None:
     """Raise ``ProvenanceError`` naming the field if ``hparams`` come from other inputs."""
+    what = {"base_sha256": "the mode queries of another base checkpoint",
+            "cache_fingerprint": "the mode queries of another cache",
+            "input": "another input (temporal, model or dual ensemble)"}
     for key, wanted in (("base_sha256", expect_base_sha),
-                        ("cache_fingerprint", expect_cache_fingerprint)):
-        if wanted is not None and hparams.get(key) != wanted:
-            raise ProvenanceError(
-                f"{source}: {key} is {hparams.get(key)!r}, expected {wanted!r}: the decoder was "
-                "trained on the mode queries of another "
-                f"{'base checkpoint' if key == 'base_sha256' else 'cache'}")
+                        ("cache_fingerprint", expect_cache_fingerprint),
+                        ("input", expect_input)):
+        have = hparams.get(key, ENSEMBLE_DEFAULTS.get(key))
+        if wanted is not None and have != wanted:
+            raise ProvenanceError(f"{source}: {key} is {have!r}, expected {wanted!r}: the "
+                                  f"decoder was trained on {what[key]}")
+
+
+def check_ensemble(hparams: Mapping[str, Any], source: str,
+                   expect_members: Sequence[Mapping[str, str]]) -> None:
+    """Raise ``ProvenanceError`` unless the decoder's other ensemble members are
+    ``expect_members`` (in any order), compared on the keys the expected members give:
+    ``base_sha256``, and e.g. ``cache_fingerprint`` to also pin their caches."""
+    keys = sorted({k for m in expect_members for k in m} or {"base_sha256"})
+    recorded = hparams.get("ensemble", ENSEMBLE_DEFAULTS["ensemble"])
+    have = sorted(tuple(m.get(k) for k in keys) for m in recorded)
+    want = sorted(tuple(m.get(k) for k in keys) for m in expect_members)
+    if have != want:
+        raise ProvenanceError(f"{source}: trained with the ensemble members {have} "
+                              f"({', '.join(keys)}), expected {want}: the decoder was trained "
+                              "on the mode queries of another set of bases")
 
 
 def load_aggregation(path: str | os.PathLike, expect_base_sha: str | None = None,
@@ -99,10 +128,12 @@ def load_aggregation(path: str | os.PathLike, expect_base_sha: str | None = None
     ckpt = read_checkpoint(path, trusted=False)
     if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
         raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
-    hparams = dict(ckpt["hyper_parameters"])
+    hparams = {**ENSEMBLE_DEFAULTS, **ckpt["hyper_parameters"]}
     missing = [k for k in ("agg", "base_hparams", *PROVENANCE_KEYS) if k not in hparams]
     if missing:
         raise CheckpointError(f"{path}: not an aggregation decoder (no {', '.join(missing)})")
+    if hparams["input"] not in INPUTS:
+        raise CheckpointError(f"{path}: unknown input {hparams['input']!r}")
     check_provenance(hparams, str(path), expect_base_sha, expect_cache_fingerprint)
     variant = get_variant(hparams["variant"])
     decoder = AggregationDecoder(QCNetConfig.from_hparams(hparams["base_hparams"]),

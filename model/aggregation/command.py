@@ -5,6 +5,12 @@ the base checkpoint the cache was built with; the base is never run. The run fol
 Lightning checkpoints (top 3 by val minFDE, and last), CSV logs, ``metrics.json`` and the final
 ``agg.ckpt`` (the best epoch), which records the base checkpoint's sha256 and the caches'
 fingerprints.
+
+``--input model|dual`` trains on a model ensemble instead (``pipeline.cache.ensemble``): the
+``--base-ckpt`` and ``--cache`` are the primary's (its scene encoding, its decoder weights to
+start from, its ground truth), ``--ensemble-base-ckpts`` the other members, whose caches are
+found under ``--ensemble-cache`` as ``cache-ensemble`` wrote them. ``agg.ckpt`` then also
+records every member's base sha256 and cache fingerprints.
 """
 
 from __future__ import annotations
@@ -14,25 +20,30 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import lightning as L
 from torch import Tensor
 
 from model.aggregation.checkpoint import (
+    ENSEMBLE_DEFAULTS,
+    check_ensemble,
     check_provenance,
     init_from_base,
     read_base_decoder,
     save_aggregation,
 )
 from model.aggregation.decoder import AGGREGATIONS
+from model.aggregation.ensemble import EnsembleCacheDataset
 from model.aggregation.module import AggregationModule, CacheDataModule, RankedCacheDataset
 from model.checkpoint import read_checkpoint, sha256_file
 from model.train.module import run_outputs
+from pipeline.cache.ensemble import INPUTS, open_ensemble
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.config import Variant, get_variant
+from pipeline.ensemble.members import member_cache_root, member_name
 
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
 # base's weight decay and cosine annealing, batch 32.
@@ -48,7 +59,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the base the cache was built with "
                              "(default data/checkpoints/base-<variant>-small-s2023/base.ckpt)")
     parser.add_argument("--out", type=Path, default=None,
-                        help="run folder (default data/checkpoints/agg-<variant>-<agg>)")
+                        help="run folder (default data/checkpoints/agg-<variant>-<agg>, "
+                             "agg-<variant>-<input>-<agg> for an ensemble)")
+    parser.add_argument("--input", choices=INPUTS, default="temporal",
+                        help="temporal: the base's M frames; model: the mean over the ensemble's "
+                             "bases at the latest frame; dual: that mean at every frame")
+    parser.add_argument("--ensemble-base-ckpts", type=Path, nargs="*", default=[],
+                        help="the ensemble's other bases (--base-ckpt is the primary)")
+    parser.add_argument("--ensemble-cache", type=Path, default=None,
+                        help="root of their caches, as cache-ensemble --out (default "
+                             "<cache>/ens)")
     parser.add_argument("--seed", type=int, default=2023)
     parser.add_argument("--epochs", type=int, default=DEFAULTS["epochs"])
     parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
@@ -74,18 +94,27 @@ def cache_fingerprint(cache: QueryCache) -> str:
 
 
 def open_split(root: Path, variant: Variant, split: str, base_sha: str, batch_size: int,
-               num_workers: int, seed: int, max_samples: int | None = None
-               ) -> tuple[RankedCacheDataset, str]:
-    """The split's batches and the cache's fingerprint; refuses a cache of another base."""
+               num_workers: int, seed: int, max_samples: int | None = None, *,
+               input: str = "temporal", members: Sequence[Path] = (),
+               member_shas: Sequence[str] = ()) -> tuple[RankedCacheDataset, list[str]]:
+    """The split's batches and the fingerprints of its caches (the primary's first).
+
+    ``members`` are the other bases' cache roots (for ``input`` model or dual). Refuses a
+    cache of another base and member caches that do not align with the primary's.
+    """
     path = cache_path(root, variant, split)
     expect = {"variant": variant.name, "split": split, "base_sha256": base_sha}
-    fingerprint = cache_fingerprint(QueryCache(path, expect))
+    paths = [cache_path(m, variant, split) for m in members]
+    ensemble = open_ensemble(path, expect, paths, member_shas)
+    fingerprints = [cache_fingerprint(c) for c in ensemble.caches]
     train = split == "train"
-    dataset = RankedCacheDataset(
-        path, batch_size, shuffle=train, seed=seed, expect=expect, num_workers=num_workers,
-        equalize=train,
-        max_batches=None if max_samples is None else math.ceil(max_samples / batch_size))
-    return dataset, fingerprint
+    options = dict(shuffle=train, seed=seed, expect=expect, num_workers=num_workers,
+                   equalize=train,
+                   max_batches=None if max_samples is None else math.ceil(max_samples / batch_size))
+    if input == "temporal":
+        return RankedCacheDataset(path, batch_size, **options), fingerprints
+    return EnsembleCacheDataset(path, batch_size, input=input, members=paths,
+                                member_shas=member_shas, **options), fingerprints
 
 
 def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, out: Path,
@@ -100,8 +129,10 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
     if resume:
         # Lightning would restore the weights silently; they must come from the same inputs.
         previous = read_checkpoint(last, trusted=True)["hyper_parameters"]
+        ensemble = {**ENSEMBLE_DEFAULTS, **hparams}
         check_provenance(previous, str(last), hparams["base_sha256"],
-                         hparams["cache_fingerprint"])
+                         hparams["cache_fingerprint"], ensemble["input"])
+        check_ensemble(previous, str(last), ensemble["ensemble"])
     checkpoints, loggers = run_outputs(out)
     trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
     trainer = L.Trainer(callbacks=[checkpoints], logger=loggers, deterministic=True,
@@ -121,10 +152,20 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
     return metrics
 
 
+def check_input(args: argparse.Namespace) -> None:
+    """An ensemble input needs other bases; the temporal one takes none."""
+    if args.input == "temporal" and args.ensemble_base_ckpts:
+        raise SystemExit("train-agg: --ensemble-base-ckpts needs --input model or dual")
+    if args.input != "temporal" and not args.ensemble_base_ckpts:
+        raise SystemExit(f"train-agg: --input {args.input} needs --ensemble-base-ckpts")
+
+
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
+    check_input(args)
     variant = get_variant(args.variant)
-    out = args.out or Path("data/checkpoints") / f"agg-{variant.name}-{args.agg}"
+    kind = "" if args.input == "temporal" else f"{args.input}-"
+    out = args.out or Path("data/checkpoints") / f"agg-{variant.name}-{kind}{args.agg}"
     final = out / "agg.ckpt"
     if final.exists() and not args.resume:
         print(f"train-agg: {final} exists, nothing to do (delete it or pass --resume)")
@@ -134,21 +175,30 @@ def run(args: argparse.Namespace) -> int:
     L.seed_everything(args.seed, workers=True)
     base_sha = sha256_file(base_ckpt)
     config, base_state = read_base_decoder(base_ckpt)
+    ensemble_root = args.ensemble_cache or args.cache / "ens"
+    member_shas = [sha256_file(c) for c in args.ensemble_base_ckpts]
     common = (args.cache, variant)
-    train, train_fp = open_split(*common, "train", base_sha, args.batch_size, args.num_workers,
-                                 args.seed, args.max_train_samples)
-    val, val_fp = open_split(*common, "val", base_sha, args.batch_size, args.num_workers,
-                             args.seed)
+    ensemble = {"input": args.input, "member_shas": member_shas,
+                "members": [member_cache_root(ensemble_root, c) for c in args.ensemble_base_ckpts]}
+    train, train_fps = open_split(*common, "train", base_sha, args.batch_size, args.num_workers,
+                                  args.seed, args.max_train_samples, **ensemble)
+    val, val_fps = open_split(*common, "val", base_sha, args.batch_size, args.num_workers,
+                              args.seed, **ensemble)
     hparams = {
         "agg": args.agg, "variant": variant.name, "base_sha256": base_sha,
-        "cache_fingerprint": train_fp, "val_cache_fingerprint": val_fp,
+        "cache_fingerprint": train_fps[0], "val_cache_fingerprint": val_fps[0],
+        "input": args.input,
+        "ensemble": [{"name": member_name(c), "base_sha256": sha, "cache_fingerprint": t,
+                      "val_cache_fingerprint": v} for c, sha, t, v in zip(
+                          args.ensemble_base_ckpts, member_shas, train_fps[1:], val_fps[1:],
+                          strict=True)],
         "base_hparams": config.to_hparams(), "lr": args.lr, "weight_decay": args.weight_decay,
         "T_max": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
     }
     metrics = fit(hparams, base_state, CacheDataModule(train, val, args.num_workers, args.seed),
                   out, resume=args.resume, accelerator=args.accelerator, devices=args.devices,
                   num_nodes=args.num_nodes)
-    print(f"train-agg: {variant.name}/{args.agg} {args.epochs} epochs in "
+    print(f"train-agg: {variant.name}/{kind}{args.agg} {args.epochs} epochs in "
           f"{time.perf_counter() - started:.0f} s; val minFDE "
           f"{metrics.get('val_minFDE_best', float('nan')):.3f} (single frame "
           f"{metrics.get('val_single_minFDE', float('nan')):.3f}) -> {final}")

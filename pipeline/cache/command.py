@@ -14,11 +14,12 @@ import argparse
 import math
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import zarr
-from distributed import as_completed
+from distributed import Client, as_completed
 from tqdm import tqdm
 
 from model.checkpoint import load_base, sha256_file
@@ -161,21 +162,33 @@ def finish_cache(plan: CachePlan, summaries: list[dict]) -> dict:
     return attrs
 
 
-def run(args: argparse.Namespace) -> int:
-    started = time.perf_counter()
-    plan = plan_cache(args)
-    summaries: dict[int, dict] = {}
-    desc = f"cache {plan.attrs['variant']}/{plan.attrs['split']}"
-    with dask_client(args) as client, tqdm(total=len(plan.tasks), unit="part",
-                                           desc=desc) as bar:
-        futures = client.map(build_part, plan.tasks, retries=2, pure=False)
-        for future in as_completed(futures):
+def build_caches(client: Client, plans: Sequence[CachePlan]) -> list[tuple[dict, list[dict]]]:
+    """Run the parts of every plan on ``client`` at once, then finish each cache.
+
+    Returns, per plan, its final root attrs and its parts' summaries in part order.
+    """
+    summaries: list[dict[int, dict]] = [{} for _ in plans]
+    owner = {}
+    desc = (f"cache {plans[0].attrs['variant']}/{plans[0].attrs['split']}" if len(plans) == 1
+            else f"cache {len(plans)} stores")
+    with tqdm(total=sum(len(p.tasks) for p in plans), unit="part", desc=desc) as bar:
+        for i, plan in enumerate(plans):
+            for future in client.map(build_part, plan.tasks, retries=2, pure=False):
+                owner[future] = i
+        for future in as_completed(list(owner)):
             summary = future.result()
-            summaries[summary["index"]] = summary
+            summaries[owner.pop(future)][summary["index"]] = summary
             bar.update(1)
             future.release()
-    ordered = [summaries[i] for i in range(len(plan.tasks))]
-    attrs = finish_cache(plan, ordered)
+    out = []
+    for plan, done in zip(plans, summaries, strict=True):
+        ordered = [done[i] for i in range(len(plan.tasks))]
+        out.append((finish_cache(plan, ordered), ordered))
+    return out
+
+
+def print_summary(plan: CachePlan, attrs: dict, ordered: list[dict], seconds: float) -> None:
+    """The skipped scenarios and one line of counts."""
     failures = attrs["failures"]
     for f in failures:
         print(f"  skipped {f['scenario_id']} ({f['stage']}): {f['reason']}")
@@ -183,5 +196,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"cache-queries: {attrs['variant']}/{attrs['split']}: {attrs['num_samples']} samples "
           f"from {sum(s['num_planned'] for s in ordered) - len(failures)} scenarios in "
           f"{len(ordered)} parts ({reused} reused), {len(failures)} skipped, "
-          f"{time.perf_counter() - started:.1f} s -> {plan.path}")
+          f"{seconds:.1f} s -> {plan.path}")
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    plan = plan_cache(args)
+    with dask_client(args) as client:
+        [(attrs, ordered)] = build_caches(client, [plan])
+    print_summary(plan, attrs, ordered, time.perf_counter() - started)
     return 0

@@ -4,26 +4,42 @@ Reads the val query cache (checked against the base checkpoint and the shards), 
 trained aggregation decoder on it (no base forward: the cache holds what they read), scores
 the single-frame baseline, the trajectory-level aggregations and the learned rows with av2's
 metrics, and writes ``<out>/<variant>-val.{md,json}`` and figures under ``<out>/figures/``.
+
+With ``--ensemble-base-ckpts`` the other bases' val caches (under ``--ensemble-cache``, as
+``cache-ensemble`` wrote them) are read beside the primary's (``--cache``, ``--base-ckpt``),
+and the report gains the model-ensemble rows: K-means over the R bases' latest-frame modes,
+and the model- and dual-ensemble decoders among ``--agg-ckpts`` (the paper's Table VII).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.aggregation.checkpoint import load_aggregation
+from model.aggregation.checkpoint import check_ensemble, load_aggregation
+from model.aggregation.decoder import AggregationDecoder
 from model.checkpoint import sha256_file
+from pipeline.cache.ensemble import EnsembleCache, open_ensemble
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.config import Variant, get_variant
+from pipeline.ensemble.members import member_cache_root, member_name
 from pipeline.evaluate.errors import EvaluationError
 from pipeline.evaluate.figures import plot_case, plot_metric_bars, select_cases
-from pipeline.evaluate.report import BASELINE, DatasetInfo, evaluate, to_markdown, write_report
+from pipeline.evaluate.report import (
+    BASELINE,
+    DatasetInfo,
+    evaluate,
+    learned_row,
+    to_markdown,
+    write_report,
+)
 from pipeline.evaluate.submission import agent_to_world
 from pipeline.shards.reader import ShardStore
 
@@ -38,7 +54,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--base-ckpt", type=Path, required=True,
                         help="the base checkpoint the cache was built with")
     parser.add_argument("--agg-ckpts", type=Path, nargs="*", default=[],
-                        help="trained aggregation decoders (agg.ckpt), one row each")
+                        help="trained aggregation decoders (agg.ckpt), one row each; model- "
+                             "and dual-ensemble ones need --ensemble-base-ckpts")
+    parser.add_argument("--ensemble-base-ckpts", type=Path, nargs="*", default=[],
+                        help="the model ensemble's other bases (--base-ckpt is the primary)")
+    parser.add_argument("--ensemble-cache", type=Path, default=None,
+                        help="root of their caches, as cache-ensemble --out (default "
+                             "<cache>/ens)")
+    parser.add_argument("--name", default=None,
+                        help="report file stem (default <variant>-<split>); also prefixes "
+                             "its figures")
     parser.add_argument("--av2-root", type=Path, default=None,
                         help="the AV2 folder the shards came from (labels the report)")
     parser.add_argument("--out", type=Path, default=Path("reports"))
@@ -56,16 +81,31 @@ def focal_indices(cache: QueryCache, batch_size: int) -> np.ndarray:
     return np.concatenate(found) if found else np.zeros(0, dtype=np.int64)
 
 
+@dataclass
+class Learned:
+    """A trained decoder and the input it reads (``pipeline.cache.ensemble.INPUTS``)."""
+
+    decoder: AggregationDecoder
+    input: str
+
+
 @torch.inference_mode()
-def collect(cache: QueryCache, indices: np.ndarray, decoders: dict, batch_size: int) -> dict:
-    """Arrays over the focal samples: candidates, ground truth, frames, learned outputs."""
+def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
+            decoders: dict[str, Learned], batch_size: int) -> dict:
+    """Arrays over the focal samples: candidates, ground truth, frames, learned outputs and,
+    for an ensemble of R > 1 bases, their latest-frame modes (``members/traj``
+    [S, R, K, H, 2], ``members/pi`` [S, R, K])."""
+    ensemble = cache if isinstance(cache, EnsembleCache) else EnsembleCache(cache)
     parts: dict[str, list] = {}
     for start in tqdm(range(0, len(indices), batch_size), desc="eval-val", unit="batch"):
-        batch = cache.read(indices[start:start + batch_size])
+        both = ensemble.read(indices[start:start + batch_size])
+        batch = both.primary
         arrays = {"traj": batch.traj, "pi": batch.pi, "gt": batch.gt, "gt_mask": batch.gt_mask,
                   "origin": batch.inputs.pos_hist[:, -1], "heading": batch.inputs.head_hist[:, -1]}
-        for name, decoder in decoders.items():
-            out = decoder(batch)
+        if ensemble.members:
+            arrays["members/traj"], arrays["members/pi"] = both.traj[:, :, -1], both.pi[:, :, -1]
+        for name, learned in decoders.items():
+            out = learned.decoder(both.input(learned.input))
             arrays[f"{name}/traj"], arrays[f"{name}/pi"] = out["loc_refine"], out["pi"]
         for key, value in arrays.items():
             if value is not None:  # no ground truth on the test split
@@ -76,20 +116,30 @@ def collect(cache: QueryCache, indices: np.ndarray, decoders: dict, batch_size: 
             for k, v in parts.items()}
 
 
-def load_decoders(paths: list[Path], base_sha: str, variant: Variant) -> dict:
-    """``learned_<agg>`` -> decoder; refuses decoders trained on another base or variant."""
+def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
+                  member_shas: list[str] | None = None) -> dict[str, Learned]:
+    """Row name (``report.learned_row``) -> decoder. Refuses decoders trained on another base
+    or variant, and ensemble decoders trained with other bases than ``member_shas``."""
     decoders = {}
     for path in paths:
         decoder, hparams = load_aggregation(path, expect_base_sha=base_sha)
         if hparams["variant"] != variant.name:
             raise EvaluationError(f"{path}: trained for variant {hparams['variant']}, "
                                   f"not {variant.name}")
-        decoders[f"learned_{hparams['agg']}"] = decoder
+        if hparams["input"] != "temporal":
+            if not member_shas:
+                raise EvaluationError(f"{path}: a {hparams['input']}-ensemble decoder; pass "
+                                      "its other bases with --ensemble-base-ckpts")
+            check_ensemble(hparams, str(path), [{"base_sha256": s} for s in member_shas])
+        name = learned_row(hparams["input"], hparams["agg"])
+        if name in decoders:
+            raise EvaluationError(f"{path}: a second decoder for the row {name}")
+        decoders[name] = Learned(decoder, hparams["input"])
     return decoders
 
 
 def draw_cases(out: Path, arrays: dict, evaluation, store: ShardStore, variant: Variant,
-               method: str, n: int) -> list[Path]:
+               method: str, n: int, prefix: str) -> list[Path]:
     """Fig. 6-like cases: scenarios the baseline misses and ``method`` hits."""
     kept = np.flatnonzero(evaluation.kept)
     chosen = select_cases(evaluation.rows[BASELINE]["minFDE6"],
@@ -110,7 +160,7 @@ def draw_cases(out: Path, arrays: dict, evaluation, store: ShardStore, variant: 
         seen = record.observed[track, start:variant.latest_step + 1]
         history = record.position[track, start:variant.latest_step + 1][seen]
         gt = world(arrays["gt"][i])[arrays["gt_mask"][i]]
-        path = out / "figures" / f"{variant.name}-case-{sid[:8]}.png"
+        path = out / "figures" / f"{prefix}-case-{sid[:8]}.png"
         path.parent.mkdir(parents=True, exist_ok=True)
         plot_case(path, lanes[2::3], history, gt, world(arrays["traj"][i, -1]),
                   world(arrays[f"{method}/traj"][i]), world(arrays["traj"][i].reshape(
@@ -119,32 +169,50 @@ def draw_cases(out: Path, arrays: dict, evaluation, store: ShardStore, variant: 
     return paths
 
 
+def open_val(args: argparse.Namespace, variant: Variant) -> tuple[EnsembleCache, list[dict]]:
+    """The primary's cache and the ensemble members' (checked against their bases and the
+    shards), and the R bases' names and sha256s, the primary first."""
+    expect = expected_provenance(args.base_ckpt, args.shards, args.split, variant)
+    root = args.ensemble_cache or args.cache / "ens"
+    ckpts = [args.base_ckpt, *args.ensemble_base_ckpts]
+    members = [{"name": member_name(c), "base_sha256": sha256_file(c)} for c in ckpts]
+    cache = open_ensemble(cache_path(args.cache, variant, args.split), expect,
+                          [cache_path(member_cache_root(root, c), variant, args.split)
+                           for c in args.ensemble_base_ckpts],
+                          [m["base_sha256"] for m in members[1:]])
+    return cache, members if args.ensemble_base_ckpts else []
+
+
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     variant = get_variant(args.variant)
-    expect = expected_provenance(args.base_ckpt, args.shards, args.split, variant)
-    cache = QueryCache(cache_path(args.cache, variant, args.split), expect)
-    if not cache.has_gt:
-        raise EvaluationError(f"{cache.path}: the {args.split} split has no ground truth")
-    decoders = load_decoders(args.agg_ckpts, sha256_file(args.base_ckpt), variant)
-    indices = focal_indices(cache, args.batch_size)
+    cache, members = open_val(args, variant)
+    if not cache.primary.has_gt:
+        raise EvaluationError(f"{cache.primary.path}: the {args.split} split has no ground "
+                              "truth")
+    decoders = load_decoders(args.agg_ckpts, sha256_file(args.base_ckpt), variant,
+                             [m["base_sha256"] for m in members[1:]])
+    indices = focal_indices(cache.primary, args.batch_size)
     arrays = collect(cache, indices, decoders, args.batch_size)
     synthetic = args.av2_root is not None and (args.av2_root / "synth.json").is_file()
     dataset = DatasetInfo(args.split, len(indices), synthetic,
                           source=str(args.av2_root or args.shards))
     learned = {name: (arrays[f"{name}/traj"], arrays[f"{name}/pi"]) for name in decoders}
+    ensemble = (arrays["members/traj"], arrays["members/pi"]) if members else None
     evaluation = evaluate(variant, arrays["traj"], arrays["pi"], arrays["gt"],
                           arrays["gt_mask"], learned, arrays["scenario_id"], dataset,
+                          ensemble=ensemble, ensemble_members=members,
                           n_resamples=args.n_resamples)
+    prefix = args.name or variant.name
     figures = []
     if decoders:
         method = "learned_add" if "learned_add" in decoders else next(iter(decoders))
         figures = draw_cases(args.out, arrays, evaluation, ShardStore(args.shards, args.split),
-                             variant, method, args.num_figures)
+                             variant, method, args.num_figures, prefix)
     means = {name: row["means"] for name, row in evaluation.report["methods"].items()}
-    figures.append(plot_metric_bars(means, args.out / "figures" / f"{variant.name}-bars.png"))
+    figures.append(plot_metric_bars(means, args.out / "figures" / f"{prefix}-bars.png"))
     report = {**evaluation.report, "figures": [str(f) for f in figures]}
-    md, js = write_report(report, args.out)
+    md, js = write_report(report, args.out, args.name)
     print(to_markdown(report, link_base=args.out))
     print(f"eval-val: {variant.name}/{args.split}: {len(indices)} focal agents, "
           f"{len(means)} methods in {time.perf_counter() - started:.0f} s -> {md}, {js}")

@@ -2,8 +2,8 @@
 miss counts, and the paper's own figures beside ours (always labelled as the paper's).
 
 :func:`evaluate` is the whole evaluation from arrays: baseline, the four trajectory-level
-aggregations and the learned rows, scored and compared. :func:`write_report` writes the
-Markdown and JSON files.
+aggregations, the learned rows and, given a model ensemble, its rows (the paper's Table VII),
+scored and compared. :func:`write_report` writes the Markdown and JSON files.
 """
 
 from __future__ import annotations
@@ -37,21 +37,40 @@ from pipeline.evaluate.metrics import (
     summarise,
 )
 
-#: Row names. Learned rows are named by the caller; these three have fixed meanings.
+#: Row-name prefixes of the model-ensemble rows (R bases, the latest frame) and the dual ones.
+MODEL_ENS = "model_ens_"
+DUAL_ENS = "dual_ens_"
+_LEARNED_PREFIX = {"temporal": "", "model": MODEL_ENS, "dual": DUAL_ENS}
+
+
+def learned_row(input: str, agg: str) -> str:
+    """The row of a decoder trained with aggregation ``agg`` on ``input`` (temporal, model or
+    dual; see ``pipeline.cache.ensemble``), e.g. ``learned_add``, ``dual_ens_learned_add``."""
+    return f"{_LEARNED_PREFIX[input]}learned_{agg}"
+
+
+#: Row names. Learned rows are named by the caller; these have fixed meanings.
 BASELINE = "single_frame"
-LEARNED_ADD = "learned_add"
-LEARNED_CROSS_ATTN = "learned_cross_attn"
-LEARNED_MEAN = "learned_mean"
+LEARNED_ADD = learned_row("temporal", "add")
+LEARNED_CROSS_ATTN = learned_row("temporal", "cross_attn")
+LEARNED_MEAN = learned_row("temporal", "mean")
 TRAJECTORY_METHODS: tuple[str, ...] = tuple(AGGREGATIONS)
+#: Trajectory-level model ensembling: the R bases' latest-frame modes pooled, then K-means
+#: (QCNet's ensembling); the paper describes its K-means as confidence-weighted.
+ENSEMBLE_TRAJECTORY_METHODS: tuple[str, ...] = ("kmeans", "weighted_kmeans")
 
 METRIC_LABELS = {"minADE6": "minADE6", "minFDE6": "minFDE6", "MR6": "MR6",
                  "brier_minFDE6": "b-minFDE6", "minADE1": "minADE1", "minFDE1": "minFDE1"}
+_OPERATIONS = {"add": "element-wise add", "cross_attn": "cross-attention",
+               "mean": "mean, ablation"}
+_INPUT_LABELS = {"temporal": "TempEns", "model": "ModelEns", "dual": "ModelEns & TempEns"}
 METHOD_LABELS = {BASELINE: "Single frame (latest frame's 6 modes)",
                  "top_k": "TempEns w/ Top-K", "nms": "TempEns w/ NMS",
                  "kmeans": "TempEns w/ K-means", "weighted_kmeans": "TempEns w/ weighted K-means",
-                 LEARNED_ADD: "TempEns w/ LearnAgg (element-wise add)",
-                 LEARNED_CROSS_ATTN: "TempEns w/ LearnAgg (cross-attention)",
-                 LEARNED_MEAN: "TempEns w/ LearnAgg (mean, ablation)"}
+                 MODEL_ENS + "kmeans": "ModelEns w/ TrajAgg (K-means)",
+                 MODEL_ENS + "weighted_kmeans": "ModelEns w/ TrajAgg (weighted K-means)",
+                 **{learned_row(i, a): f"{text} w/ LearnAgg ({op})"
+                    for i, text in _INPUT_LABELS.items() for a, op in _OPERATIONS.items()}}
 
 # The paper's own figures, copied from its tables as data: K.-Y. Hong, C.-C. Wang, W.-C. Lin,
 # "Multi-modal Motion Prediction using Temporal Ensembling with Learning-based Aggregation"
@@ -93,19 +112,25 @@ PAPER_TABLES: dict[str, dict[str, Any]] = {
             "title": "Model and temporal ensembling",
             "setting": "QCNet 50/60, AV2 validation set, evaluated on [10, 60)",
             "rows": [("Baseline", (0.50, 0.99, 0.1073), BASELINE),
-                     ("+ ModelEns w/ TrajAgg", (0.50, 0.98, 0.1020), None),
-                     ("+ ModelEns w/ LearnAgg", (0.49, 0.96, 0.0984), None),
+                     # QCNet's confidence-weighted K-means, as in Table I.
+                     ("+ ModelEns w/ TrajAgg", (0.50, 0.98, 0.1020),
+                      MODEL_ENS + "weighted_kmeans"),
+                     ("+ ModelEns w/ LearnAgg", (0.49, 0.96, 0.0984),
+                      learned_row("model", "add")),
                      ("+ TempEns w/ LearnAgg", (0.48, 0.94, 0.0957), LEARNED_ADD),
-                     ("+ ModelEns & TempEns w/ LearnAgg", (0.48, 0.94, 0.0952), None)]},
+                     ("+ ModelEns & TempEns w/ LearnAgg", (0.48, 0.94, 0.0952),
+                      learned_row("dual", "add"))]},
 }
 PAPER_METRICS = ("minADE", "minFDE", "MissRate")
 
 #: Which paper table sits beside each of our tables, per variant. The paper reports 40/70
 #: only in Tables IV and V (no 40/70 validation numbers for Tables I-III).
 PAPER_BESIDE: dict[str, dict[str, str]] = {
-    "50_60": {"trajectory_aggregation": "I", "learned_aggregation": "II", "main": "III"},
+    "50_60": {"trajectory_aggregation": "I", "learned_aggregation": "II", "main": "III",
+              "ensembling": "VII"},
     "40_70": {"main": "IV"},
 }
+#: Shown at the end of the report unless one of our tables already has it beside it.
 PAPER_CONTEXT: dict[str, tuple[str, ...]] = {"50_60": ("VII",), "40_70": ("V",)}
 
 CONVENTIONS = (
@@ -123,6 +148,11 @@ CONVENTIONS = (
     "Lloyd); NMS suppresses endpoints within 2.5 m and fills up with the best suppressed ones.",
     "Paired differences are method - baseline per scenario, averaged; intervals are bootstrap "
     "percentile intervals over scenarios, one fixed set of resamples for every row.",
+    "Model ensembling (rows model_ens_*, dual_ens_*): R bases cached on the same samples. "
+    "Trajectory level: the R x 6 latest-frame modes pooled (per-model softmax divided by R), "
+    "then K-means. Learned: one decoder on the primary base's scene encoding, initialised "
+    "from its decoder, fed the mode queries averaged over the R bases (model: the latest "
+    "frame only; dual: every frame, then temporal ensembling over the M frames).",
 )
 
 
@@ -154,6 +184,8 @@ class Evaluation:
 def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray | None,
              gt_mask: NDArray | None, learned: Mapping[str, tuple[NDArray, NDArray]],
              scenario_ids: Sequence[str], dataset: DatasetInfo, *,
+             ensemble: tuple[NDArray, NDArray] | None = None,
+             ensemble_members: Sequence[Mapping[str, str]] = (),
              n_resamples: int = N_RESAMPLES, seed: int = SEED, chunk: int = 2048,
              figures: Sequence[str | Path] = ()) -> Evaluation:
     """Score the baseline, the trajectory-level aggregations and the learned rows.
@@ -161,8 +193,11 @@ def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray
     ``candidates [S, M, K, H, 2]`` and ``logits [S, M, K]`` are the base's predictions at the
     M frames (oldest first) in the latest frame's agent frame; ``gt [S, H, 2]`` in the same
     frame with ``gt_mask [S, H]`` (None: all valid); ``learned[name] = (traj [S, K, H, 2],
-    logits [S, K])``. The baseline is the latest frame's K modes. Agents are processed in
-    chunks of ``chunk`` to bound memory.
+    logits [S, K])``, model-ensemble rows named by ``learned_row``. ``ensemble`` is the R
+    bases' latest-frame modes ``(traj [S, R, K, H, 2], logits [S, R, K])``, the primary first,
+    for the trajectory-level model-ensemble rows; ``ensemble_members`` describes the R bases
+    (name, base_sha256) for the report. The baseline is the latest frame's K modes. Agents
+    are processed in chunks of ``chunk`` to bound memory.
     """
     if gt is None:
         raise EvaluationError(f"the {dataset.split} split has no ground truth to evaluate "
@@ -176,8 +211,13 @@ def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray
     check_shape("ground-truth mask", mask, (s, h))
     if len(scenario_ids) != s:
         raise EvaluationError(f"{len(scenario_ids)} scenario ids for {s} scenarios")
+    ensemble_rows = {}
+    if ensemble is not None:
+        check_shape("ensemble candidates", ensemble[0], (s, None, k, h, 2))
+        check_shape("ensemble logits", ensemble[1], ensemble[0].shape[:3])
+        ensemble_rows = {MODEL_ENS + m: AGGREGATIONS[m] for m in ENSEMBLE_TRAJECTORY_METHODS}
     for name, (traj, lg) in learned.items():
-        if name == BASELINE or name in AGGREGATIONS:
+        if name == BASELINE or name in AGGREGATIONS or name in ensemble_rows:
             raise EvaluationError(f"learned row {name!r} clashes with a built-in row")
         check_shape(f"{name} trajectories", traj, (s, k, h, 2))
         check_shape(f"{name} logits", lg, (s, k))
@@ -200,6 +240,9 @@ def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray
         preds = {BASELINE: (candidates[sl, -1], softmax(logits[sl, -1]))}
         for name, method in AGGREGATIONS.items():
             preds[name] = method(candidates[sl], logits[sl])
+        for name, method in ensemble_rows.items():
+            # The R models take the place of the M frames: each model's softmax, pooled.
+            preds[name] = method(ensemble[0][sl], ensemble[1][sl])
         for name, (traj, lg) in learned.items():
             preds[name] = (traj[sl], softmax(lg[sl]))
         for name, (traj, prob) in preds.items():
@@ -207,15 +250,20 @@ def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray
     rows = {name: {metric: np.concatenate([p[metric] for p in chunks]) for metric in METRICS}
             for name, chunks in parts.items()}
     ids = [sid for sid, keep in zip(scenario_ids, kept, strict=True) if keep]
-    report = build_report(variant, rows, dataset=dataset, learned=list(learned),
-                          num_dropped=int((~kept).sum()), n_resamples=n_resamples, seed=seed,
-                          figures=figures)
+    report = build_report(variant, rows, dataset=dataset,
+                          learned=[n for n in learned if _kind(n) == "learned"],
+                          ensemble_members=ensemble_members, num_dropped=int((~kept).sum()),
+                          n_resamples=n_resamples, seed=seed, figures=figures)
     return Evaluation(report=report, rows=rows, scenario_ids=ids, kept=kept)
 
 
 def _kind(name: str) -> str:
     if name == BASELINE:
         return "baseline"
+    if name.startswith(MODEL_ENS):
+        return "model_ensemble"
+    if name.startswith(DUAL_ENS):
+        return "dual_ensemble"
     return "trajectory" if name in TRAJECTORY_METHODS else "learned"
 
 
@@ -229,12 +277,14 @@ def _paper_block(key: str) -> dict[str, Any]:
 
 def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
                  dataset: DatasetInfo, learned: Sequence[str] | None = None,
-                 baseline: str = BASELINE, num_dropped: int = 0,
-                 n_resamples: int = N_RESAMPLES, seed: int = SEED, level: float = LEVEL,
-                 figures: Sequence[str | Path] = ()) -> dict[str, Any]:
+                 baseline: str = BASELINE, ensemble_members: Sequence[Mapping[str, str]] = (),
+                 num_dropped: int = 0, n_resamples: int = N_RESAMPLES, seed: int = SEED,
+                 level: float = LEVEL, figures: Sequence[str | Path] = ()) -> dict[str, Any]:
     """The report as a JSON-ready dict from ``rows[method][metric]`` (arrays over the same
-    scenarios, :data:`METRICS` each). ``learned`` lists the learned rows (default: every row
-    that is neither the baseline nor a trajectory-level method)."""
+    scenarios, :data:`METRICS` each). ``learned`` lists the temporal learned rows (default:
+    every row that is neither the baseline, a trajectory-level method nor a model-ensemble
+    row). Model-ensemble rows (``MODEL_ENS``, ``DUAL_ENS`` names) get the ensembling table,
+    laid out like the paper's Table VII."""
     if baseline not in rows:
         raise EvaluationError(f"rows lack the baseline {baseline!r}")
     learned = [n for n in rows if _kind(n) == "learned"] if learned is None else list(learned)
@@ -248,13 +298,19 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
     main = [baseline] + ([LEARNED_ADD] if LEARNED_ADD in learned else learned[:1])
     tables = {"trajectory_aggregation": traj_rows, "learned_aggregation": [baseline, *learned],
               "main": main}
+    model_rows = [n for n in rows if _kind(n) == "model_ensemble"]
+    dual_rows = [n for n in rows if _kind(n) == "dual_ensemble"]
+    if model_rows or dual_rows:
+        tables["ensembling"] = [baseline, *model_rows, *main[1:], *dual_rows]
     beside = PAPER_BESIDE.get(variant.name, {})
+    shown = {beside[t] for t in tables if t in beside}
     return {
         "variant": {"name": variant.name, "observed_steps": variant.num_historical_steps,
                     "predicted_steps": variant.num_future_steps, "frames": variant.num_frames,
                     "modes": variant.num_modes, "evaluated_steps": variant.eval_steps,
                     "eval_interval": list(variant.eval_interval)},
         "dataset": asdict(dataset),
+        "ensemble_members": [dict(m) for m in ensemble_members],
         "num_scenarios_scored": int(len(rows[baseline][METRICS[0]])),
         "num_scenarios_dropped": num_dropped,
         "conventions": list(CONVENTIONS),
@@ -269,7 +325,8 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
                         for name, r in others.items()},
         "tables": {name: {"rows": names, "paper": _paper_block(beside[name])
                           if name in beside else None} for name, names in tables.items()},
-        "paper_context": [_paper_block(key) for key in PAPER_CONTEXT.get(variant.name, ())],
+        "paper_context": [_paper_block(key) for key in PAPER_CONTEXT.get(variant.name, ())
+                          if key not in shown],
         "figures": [str(f) for f in figures],
     }
 
@@ -278,7 +335,10 @@ TABLE_TITLES = {
     "trajectory_aggregation": "Trajectory-level aggregation (laid out like the paper's Table I)",
     "learned_aggregation": "Learning-based aggregation operations (like the paper's Table II)",
     "main": "Main comparison (like the paper's Table III)",
+    "ensembling": "Model and dual ensembling (like the paper's Table VII)",
 }
+#: The ensembling table's columns: the paper's three metrics, then their paired differences.
+ENSEMBLE_METRICS = ("minADE6", "minFDE6", "MR6")
 
 
 def _fmt(metric: str, value: float) -> str:
@@ -306,6 +366,32 @@ def _paper_markdown(block: Mapping[str, Any], report: Mapping[str, Any]) -> list
     return lines + [""]
 
 
+def _rows(report: Mapping[str, Any], names: Sequence[str]) -> list[str]:
+    """A table of every metric's mean."""
+    lines = ["| Method | " + " | ".join(METRIC_LABELS[m] for m in METRICS) + " |",
+             "|---" * (len(METRICS) + 1) + "|"]
+    for name in names:
+        means = report["methods"][name]["means"]
+        lines.append(f"| {report['methods'][name]['label']} (`{name}`) | "
+                     + " | ".join(_fmt(m, means[m]) for m in METRICS) + " |")
+    return lines
+
+
+def _ensemble_rows(report: Mapping[str, Any], names: Sequence[str]) -> list[str]:
+    """The paper's three metrics and their paired differences vs the baseline."""
+    lines = ["| Method | " + " | ".join(METRIC_LABELS[m] for m in ENSEMBLE_METRICS) + " | "
+             + " | ".join(f"{METRIC_LABELS[m]} vs baseline [95% CI]" for m in ENSEMBLE_METRICS)
+             + " |", "|---" * (2 * len(ENSEMBLE_METRICS) + 1) + "|"]
+    for name in names:
+        means = report["methods"][name]["means"]
+        diffs = report["paired_differences"].get(name)
+        lines.append(f"| {report['methods'][name]['label']} (`{name}`) | "
+                     + " | ".join(_fmt(m, means[m]) for m in ENSEMBLE_METRICS) + " | "
+                     + " | ".join(_fmt_diff(m, diffs[m]) if diffs else "-"
+                                  for m in ENSEMBLE_METRICS) + " |")
+    return lines
+
+
 def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) -> str:
     """The report as Markdown; figure links are made relative to ``link_base`` if given."""
     v, d, b = report["variant"], report["dataset"], report["bootstrap"]
@@ -320,15 +406,18 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
              f"{report['num_scenarios_scored']} scored, {report['num_scenarios_dropped']} "
              "dropped (no valid ground-truth step)." + (f" {d['notes']}" if d["notes"] else ""),
              f"- Baseline: `{report['baseline']}`. Intervals: {100 * b['level']:g}% bootstrap "
-             f"over scenarios, {b['n_resamples']} resamples, seed {b['seed']}.", ""]
-    header = "| Method | " + " | ".join(METRIC_LABELS[m] for m in METRICS) + " |"
+             f"over scenarios, {b['n_resamples']} resamples, seed {b['seed']}."]
+    if report["ensemble_members"]:
+        names = ", ".join(f"`{m['name']}` ({m['base_sha256'][:12]})"
+                          for m in report["ensemble_members"])
+        lines.append(f"- Model ensemble: {len(report['ensemble_members'])} bases, the primary "
+                     f"first (its scene encoding and decoder weights serve the learned "
+                     f"ensemble rows): {names}.")
+    lines.append("")
     for key, table in report["tables"].items():
-        lines += [f"## {TABLE_TITLES[key]}", "", "*Ours:*", "", header,
-                  "|---" * (len(METRICS) + 1) + "|"]
-        for name in table["rows"]:
-            means = report["methods"][name]["means"]
-            lines.append(f"| {report['methods'][name]['label']} (`{name}`) | "
-                         + " | ".join(_fmt(m, means[m]) for m in METRICS) + " |")
+        lines += [f"## {TABLE_TITLES[key]}", "", "*Ours:*", ""]
+        lines += _ensemble_rows(report, table["rows"]) if key == "ensembling" else _rows(
+            report, table["rows"])
         lines.append("")
         if table["paper"] is not None:
             lines += _paper_markdown(table["paper"], report)
@@ -361,11 +450,13 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
     return "\n".join(lines) + "\n"
 
 
-def write_report(report: Mapping[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``<variant>-<split>.md`` and ``.json`` under ``out_dir``; returns both paths."""
+def write_report(report: Mapping[str, Any], out_dir: str | Path, stem: str | None = None
+                 ) -> tuple[Path, Path]:
+    """Write ``<stem>.md`` and ``.json`` under ``out_dir`` (default stem
+    ``<variant>-<split>``); returns both paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"{report['variant']['name']}-{report['dataset']['split']}"
+    stem = stem or f"{report['variant']['name']}-{report['dataset']['split']}"
     md, js = out / f"{stem}.md", out / f"{stem}.json"
     md.write_text(to_markdown(report, link_base=out))
     js.write_text(json.dumps(report, indent=2) + "\n")

@@ -1,0 +1,67 @@
+"""``tempens cache-ensemble``: the query caches of K base checkpoints, on one Dask cluster.
+
+Each (base, split) is one ``cache-queries`` plan with the options after ``--`` (the same for
+every member, so their samples align), written under the member's own root
+``<out>/<member name>``; the parts of all plans are independent Dask tasks submitted at once.
+Like ``cache-queries``, a rerun resumes: finished parts are reused.
+
+    tempens cache-ensemble --base-ckpts A/base.ckpt B/base.ckpt --out data/cache/ens \\
+        --splits train val -- --variant 50_60 --shards data/shards --limit 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from pipeline.cache import command as cache_queries
+from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.ensemble.members import forwarded, member_cache_root
+from pipeline.shards.layout import SPLITS
+
+#: Set per member and split here, or by this command's cluster options.
+OWNED = ("--base-ckpt", "--split", "--out", "--scheduler", "--workers", "--threads-per-worker")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--base-ckpts", type=Path, nargs="+", required=True,
+                        help="the members' base checkpoints")
+    parser.add_argument("--out", type=Path, default=Path("data/cache/ens"),
+                        help="ensemble cache root: a member's caches go to <out>/<member name>/")
+    parser.add_argument("--splits", nargs="+", choices=SPLITS, default=["train", "val"])
+    add_cluster_arguments(parser)
+    parser.add_argument("cache_args", nargs=argparse.REMAINDER,
+                        help="after --: cache-queries options shared by every member "
+                             "(--variant, --shards, --limit, ...)")
+
+
+def member_args(args: argparse.Namespace) -> list[argparse.Namespace]:
+    """One ``cache-queries`` namespace per (member, split), members in the given order."""
+    shared = forwarded(args.cache_args, OWNED, "cache-ensemble")
+    parser = argparse.ArgumentParser(prog="tempens cache-ensemble -- (cache-queries options)")
+    cache_queries.add_arguments(parser)
+    roots = [member_cache_root(args.out, ckpt) for ckpt in args.base_ckpts]
+    if len(set(roots)) < len(roots):
+        raise SystemExit(f"cache-ensemble: a base is listed twice ({[r.name for r in roots]})")
+    out = []
+    for ckpt, root in zip(args.base_ckpts, roots, strict=True):
+        for split in args.splits:
+            ns = parser.parse_args([*shared, "--base-ckpt", str(ckpt), "--split", split,
+                                    "--out", str(root)])
+            ns.threads_per_worker = args.threads_per_worker  # the workers' torch threads
+            out.append(ns)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    plans = [cache_queries.plan_cache(ns) for ns in member_args(args)]
+    with dask_client(args) as client:
+        results = cache_queries.build_caches(client, plans)
+    seconds = time.perf_counter() - started
+    for plan, (attrs, ordered) in zip(plans, results, strict=True):
+        cache_queries.print_summary(plan, attrs, ordered, seconds)
+    print(f"cache-ensemble: {len(args.base_ckpts)} bases x {len(args.splits)} splits in "
+          f"{seconds:.0f} s -> {args.out}")
+    return 0
