@@ -9,19 +9,33 @@ fixtures, each processed ``--repeat`` times round-robin. Times are this thread's
 (wall time counts the waits when other processes share the core); per-fixture times are
 medians (``ours_min_ms``: sums of the per-stage minima, what an unshared core gives), the
 summary averages them over fixtures.
+
+Then, on one shard of the fixtures written by ``process_shard``: its bytes on disk per
+scenario (shard file, sidecar and manifest; the three ``pit`` fixtures share one map, which
+the shard stores once) and ``WindowDataset.__getitem__`` per window, in order and shuffled.
+Last, the memory of a shard conversion as the dataset grows: ``tempens shards`` on a
+LocalCluster of one worker process, for ``--memory-sizes`` scenarios (fixtures replicated
+by symlinks under new ids), and the worker's peak RSS for each.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import os
 import platform
+import random
 import statistics
+import tempfile
 import time
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 
+import psutil
+import pyarrow as pa
 from av2.datasets.motion_forecasting.scenario_serialization import (
     load_argoverse_scenario_parquet,
 )
@@ -47,6 +61,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--av2-repeat", type=int, default=5,
                         help="passes over the scenarios for av2's loaders")
     parser.add_argument("--cores", type=int, default=16, help="cores of the projected run")
+    parser.add_argument("--reader-repeat", type=int, default=10,
+                        help="passes over the shard's windows for the reader timing")
+    parser.add_argument("--memory-sizes", type=int, nargs="*", default=[256, 1024, 4096],
+                        help="dataset sizes (scenarios) of the memory runs, by default 1, 4 and "
+                             "16 full shards; none to skip them")
+    parser.add_argument("--batch-size", type=int, default=256,
+                        help="scenarios per shard in the memory runs (as `tempens shards`)")
     parser.add_argument("--out", type=Path, default=Path("data/bench/shards.json"))
 
 
@@ -71,6 +92,107 @@ def _pin_one_core() -> int | None:
     core = min(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {core})
     return core
+
+
+def _disk_and_reader(folders: list[Path], repeat: int) -> dict:
+    """Bytes on disk per scenario of one shard of ``folders``, and reader CPU time per window."""
+    # Imported here, after the timings above: torch and Dask's many objects would slow the
+    # garbage collector that av2's object-per-point loaders keep running.
+    from pipeline.shards import command
+    from pipeline.shards.reader import WindowDataset
+    from pipeline.shards.writer import ShardTask, process_shard
+
+    with tempfile.TemporaryDirectory() as tmp:
+        split_dir = Path(tmp) / "val"
+        split_dir.mkdir()
+        task = ShardTask("val", 0, tuple(map(str, folders)), str(split_dir),
+                         command.variants_for("val"))
+        entry = process_shard(task)
+        command.write_manifest(split_dir, "val", [entry])
+        files = {"shard": task.shard_path, "sidecar": task.sidecar_path,
+                 "manifest": split_dir / "manifest.json"}
+        sizes = {name: path.stat().st_size for name, path in files.items()}
+        maps = pa.ipc.open_file(str(task.shard_path)).read_all().column("map").drop_null()
+        reader = {}
+        for variant in _VARIANTS:
+            dataset = WindowDataset(Path(tmp), "val", variant)
+            order = list(range(len(dataset)))
+            for i in order:  # maps the file, compiles what the windows need
+                dataset[i]
+            shuffled = order.copy()
+            random.Random(0).shuffle(shuffled)
+            for name, indices in (("sequential", order), ("shuffled", shuffled)):
+                per_window = []
+                for _ in range(repeat):
+                    fresh = WindowDataset(Path(tmp), "val", variant)  # no record kept yet
+                    per_window.append(_timed(lambda f=fresh, ix=indices: [f[i] for i in ix])[0]
+                                      / len(indices))
+                reader[f"{variant.name}_{name}_ms"] = round(1e3 * statistics.median(per_window),
+                                                            4)
+    return {"scenarios": len(folders), "maps_stored": len(maps), **sizes,
+            "bytes_per_scenario": round(sum(sizes.values()) / len(folders)), "reader": reader}
+
+
+def _replicate(fixtures: list[Path], split_dir: Path, count: int) -> None:
+    """``count`` scenario folders under new ids, their files symlinks to the fixtures'."""
+    for i in range(count):
+        source = fixtures[i % len(fixtures)]
+        new_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"{source.name}/{i}"))
+        folder = split_dir / new_id
+        folder.mkdir(parents=True)
+        for kind, path in zip(("scenario_{}.parquet", "log_map_archive_{}.json"),
+                              scenario_paths(source), strict=True):
+            (folder / kind.format(new_id)).symlink_to(path.resolve())
+
+
+def _memory_mb(pid: int) -> dict[str, float | None]:
+    """Current and peak RSS of process ``pid`` in MB.
+
+    The peak is the kernel's high-water mark of the process's current address space
+    (``VmHWM``, Linux only): ``getrusage``'s ``ru_maxrss`` would also count the parent's
+    memory that a spawned Dask worker carried over fork and exec.
+    """
+    status = Path(f"/proc/{pid}/status")
+    fields = dict(line.split(":", 1) for line in status.read_text().splitlines()) \
+        if status.exists() else {}
+    peak = int(fields["VmHWM"].split()[0]) / 1024 if "VmHWM" in fields else None  # kB
+    return {"rss_mb": round(psutil.Process(pid).memory_info().rss / 2**20, 1),
+            "peak_rss_mb": None if peak is None else round(peak, 1)}
+
+
+def _memory_scaling(folders: list[Path], sizes: list[int], batch_size: int) -> list[dict]:
+    """Peak RSS of the one worker process of a LocalCluster running ``tempens shards`` on
+    ``n`` scenarios, for each ``n`` of ``sizes`` (a fresh cluster each: peaks do not carry)."""
+    from distributed import Client, LocalCluster
+
+    from pipeline.shards import command
+
+    out = []
+    for n in sizes:
+        with tempfile.TemporaryDirectory() as tmp, LocalCluster(
+                n_workers=1, threads_per_worker=1, processes=True,
+                dashboard_address=None) as cluster, Client(cluster) as client:
+            root = Path(tmp) / "av2"
+            _replicate(folders, root / "val", n)
+            [pid] = client.run(os.getpid).values()  # a builtin: imports nothing there
+            before = _memory_mb(pid)
+            args = argparse.Namespace(
+                root=root, out=Path(tmp) / "shards", splits=["val"], batch_size=batch_size,
+                limit=None, strict=False, scheduler=cluster.scheduler_address, workers=None,
+                threads_per_worker=1)
+            start = time.perf_counter()
+            with contextlib.redirect_stdout(io.StringIO()), \
+                    contextlib.redirect_stderr(io.StringIO()):
+                command.run(args)
+            wall = time.perf_counter() - start
+            after = _memory_mb(pid)
+            shards = sorted((root.parent / "shards" / "val").glob("shard-*.arrow"))
+            out.append({"scenarios": n, "shards": len(shards), "wall_s": round(wall, 1),
+                        "worker_rss_before_mb": before["rss_mb"],
+                        "worker_peak_rss_mb": after["peak_rss_mb"],
+                        "worker_rss_after_mb": after["rss_mb"],
+                        "client_rss_mb": _memory_mb(os.getpid())["rss_mb"]})
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,6 +228,10 @@ def run(args: argparse.Namespace) -> int:
                 ArgoverseStaticMap.from_json(map_json)))[0])
 
     wall = time.perf_counter() - wall
+    disk = _disk_and_reader(folders, args.reader_repeat)
+    memory = _memory_scaling(folders, args.memory_sizes, args.batch_size)
+    peaks = [m["worker_peak_rss_mb"] for m in memory if m["worker_peak_rss_mb"] is not None]
+    growth = round(peaks[-1] - peaks[0], 1) if peaks else None
     per_fixture = {}
     for folder in folders:
         median = {s: 1e3 * statistics.median(v) for s, v in times[folder.name].items()}
@@ -133,13 +259,25 @@ def run(args: argparse.Namespace) -> int:
                    "ours": "load_scenario + encode_record + cut_window for all frames of "
                            + ", ".join(v.name for v in _VARIANTS),
                    "reader": "decode_record + the same windows",
+                   "encoded_bytes": "encode_record: scene + map part, no map shared",
+                   "disk": "one shard of the fixtures: shard file + sidecar + manifest bytes "
+                           "per scenario (maps shared within the shard); reader: "
+                           "WindowDataset.__getitem__ thread CPU ms per window, median of "
+                           f"{args.reader_repeat} passes, each from a fresh dataset",
+                   "memory": "tempens shards on a LocalCluster of 1 worker process per size "
+                             f"(batch size {args.batch_size}); the worker's peak RSS is its "
+                             "VmHWM",
                    "warmup_s": round(warm, 3)},
         "per_fixture": per_fixture,
         "average": mean,
+        "disk": disk,
+        "memory": {"runs": memory, "peak_growth_mb": growth},
         "targets": {"ms_per_scenario": TARGET_MS, "bytes_per_scenario": TARGET_BYTES,
                     "ms_met": mean["ours_ms"] <= TARGET_MS,
                     "ms_met_best": mean["ours_min_ms"] <= TARGET_MS,
-                    "bytes_met": mean["encoded_bytes"] <= TARGET_BYTES},
+                    "bytes_met": disk["bytes_per_scenario"] <= TARGET_BYTES,
+                    "bytes_met_without_shared_maps": mean["encoded_bytes"] <= TARGET_BYTES,
+                    "memory_flat": growth is not None and growth <= 0.1 * peaks[0]},
         "projection": {"scenarios": AV2_SCENARIOS, "cores": args.cores,
                        "hours": round(hours, 3),
                        "encoded_gb": round(AV2_SCENARIOS * mean["encoded_bytes"] / 1e9, 2)},
@@ -155,10 +293,20 @@ def run(args: argparse.Namespace) -> int:
               f"{f['ours_ms']:6.2f} {f['ours_min_ms']:6.2f} {f['av2_loaders_ms']:7.2f} "
               f"{f['reader_ms']:6.2f} "
               f"{f['encoded_bytes']:7.0f} {f['raw_bytes']:8.0f}")
+    print(f"on disk: {disk['bytes_per_scenario'] / 1e3:.1f} KB/scenario ({disk['scenarios']} "
+          f"scenarios, {disk['maps_stored']} maps stored); reader ms/window: "
+          + ", ".join(f"{k.removesuffix('_ms')} {v:.3f}" for k, v in disk["reader"].items()))
+    for m in memory:
+        print(f"memory: {m['scenarios']:6d} scenarios, {m['shards']:3d} shards, "
+              f"{m['wall_s']:6.1f} s: worker peak RSS {m['worker_peak_rss_mb']} MB "
+              f"(idle {m['worker_rss_before_mb']:.0f}, after {m['worker_rss_after_mb']:.0f}), "
+              f"client {m['client_rss_mb']:.0f} MB")
     print(f"bench-shards: {mean['ours_ms']:.2f} ms/scenario on one core, median "
           f"({mean['ours_min_ms']:.2f} best; target {TARGET_MS}), "
           f"{mean['av2_loaders_ms'] / mean['ours_ms']:.0f}x faster than av2's loaders alone; "
-          f"{mean['encoded_bytes'] / 1e3:.1f} KB/scenario (target {TARGET_BYTES / 1e3:.0f}); "
+          f"{disk['bytes_per_scenario'] / 1e3:.1f} KB/scenario on disk, "
+          f"{mean['encoded_bytes'] / 1e3:.1f} without shared maps (target "
+          f"{TARGET_BYTES / 1e3:.0f}); worker peak RSS growth {growth} MB; "
           f"AV2 ({AV2_SCENARIOS} scenarios) on {args.cores} cores: {hours * 60:.1f} min -> "
           f"{args.out}")
     return 0

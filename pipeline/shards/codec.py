@@ -1,51 +1,75 @@
-"""Compact, lossless binary encoding of a ScenarioRecord (one blob per scenario in a shard).
+"""Compact, lossless binary encoding of a ScenarioRecord.
 
-Layout: ``MAGIC, version (u8), raw size (u32)`` then one zstd frame holding ``header size
-(u32), JSON header, streams``. The header has the scalars, the track ids and, per stream, its
-name, transform, dtype and length. Every stream is an unsigned integer array stored as byte
-planes (all first bytes, then all second bytes, ...), so that zstd's entropy coder sees the
-mostly-zero high bytes of small residuals.
+A record is two parts, so that a shard can store a map shared by several scenarios once:
+the *scene* (scalars, tracks, the per-step agent arrays) and the *map* (polylines, lane
+attributes, topology). Each part is ``magic, version (u8), frame size, frame content size,
+crc32 of the raw bits (u32 each)``, one zstd frame (JSON header, byte arrays, tokens), then
+the raw bits. A whole record is ``MAGIC, version, scene size (u32)``, scene part, map part.
 
-Float32 values are stored as integer residuals of their bit patterns (arithmetic modulo
-2**32), so decoding is exact whatever the values:
+Integer streams (every residual below, counts, indices) are hybrid integers: one token per
+value (values below 4 themselves, else the bit length and the bit below the leading one),
+stored as the difference to the previous token (a peaked distribution for zstd's entropy
+coder), and the remaining low bits, packed in the raw section: zstd cannot shrink those.
 
-- agent x, y, heading, velocity at the observed steps only, track by track in time order:
-  second differences (``d2``) or first differences (``d1``) of the bit patterns, or for
-  velocity the difference to the central-difference velocity of the decoded positions
-  (``grad``: files made from positions by finite differences have exactly that), whichever
-  is smaller;
-- map polylines: integer centimetres or millimetres with first differences when every value
-  round-trips through them (AV2 maps store decimals), else ``d2`` of the bit patterns.
+Float32 values are stored as integer residuals of their bit patterns (modulo 2**32), so
+decoding is exact whatever the values:
+
+- agent x, y, heading, velocity at the observed steps, per track and array the smallest of:
+  first, second or third differences, or for velocity the difference to the
+  central-difference velocity of the decoded positions (files made from positions by finite
+  differences have nearly that);
+- map polylines, per axis: integer centimetres or millimetres when every value round-trips
+  through them (AV2 maps store decimals), else bit patterns. Lane boundaries and crosswalk
+  edges: an endpoint equal to an earlier polyline's endpoint as a reference to it (lanes
+  share boundaries and meet end to start), the other points by first (integers) or second
+  (bit patterns) differences along the polyline. Lane centrelines by differences too, or as
+  the difference to the midline av2's ``compute_midpoint_line`` gets from the two boundaries
+  (how AV2 made them: zero residuals on its maps), whichever is smaller.
 
 Derived map features (orientations, magnitudes, crosswalk midlines) are not stored: the
-decoded record recomputes them with the same code as ``load_scenario``.
+decoded record recomputes them with the same code as ``load_scenario``. Predictors are
+computed with explicit IEEE operations in numba, so that encoder and decoder agree bit for
+bit on any machine; a non-finite prediction is replaced by zero for the same reason.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 import struct
+import zlib
 
 import numba as nb
 import numpy as np
 import pyarrow as pa
 from av2.datasets.motion_forecasting.constants import AV2_SCENARIO_STEP_HZ
+from llvmlite import ir
+from numba.extending import intrinsic
 
 from pipeline.config import TOTAL_STEPS
 from pipeline.shards.scenario import ScenarioRecord
 
 MAGIC = b"TEsr"
-VERSION = 1
-_PREFIX = struct.Struct("<4sBI")
+SCENE_MAGIC = b"TEsc"
+MAP_MAGIC = b"TEmp"
+VERSION = 2
+_RECORD = struct.Struct("<4sBI")
+_PART = struct.Struct("<4sBIII")
 _U32 = struct.Struct("<I")
 _ZSTD = pa.Codec("zstd", compression_level=1)  # level 3: ~1% smaller, twice the time
 _DT = 1.0 / AV2_SCENARIO_STEP_HZ
 _F32_MAX = float(np.finfo(np.float32).max)
+_MASK = 0xFFFFFFFF
 _SCALES = np.array([100.0, 1000.0])  # centimetres, millimetres
-_D1, _D2, _GRAD = 0, 1, 2  # float-stream transforms; quantised ones are "q<scale>"
-_METHODS = ("d1", "d2", "grad")
+_D1, _D2, _D3, _GRAD = 0, 1, 2, 3  # per-track agent predictors
 _SCALAR_FIELDS = ("scenario_id", "city", "num_steps", "focal_index", "av_index")
+_AV = "AV"
+_GROUPS = (("lane", True), ("crosswalk", False))  # polyline groups: with a centreline?
+_UUID = "[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}"
+_UUIDS = re.compile(f"(?:{_UUID},)*{_UUID}")  # comma-joined canonical UUIDs
+_HEX_DIGITS = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
+_UUID_HEX = np.array([i for i in range(36) if i not in (8, 13, 18, 23)])  # digit positions
 
 
 class CodecError(ValueError):
@@ -53,64 +77,146 @@ class CodecError(ValueError):
 
 
 # --------------------------------------------------------------------------------------------
-# Integer transforms (numba). Arithmetic is modulo 2**32: numba widens uint32 operations to
-# 64 bits, so every result is cast back explicitly.
+# Integer kernels (numba). Bit patterns and residuals are int64 holding 0 .. 2**32 - 1:
+# numba promotes mixed unsigned/signed arithmetic to float, int64 alone stays exact.
 # --------------------------------------------------------------------------------------------
+
+@intrinsic
+def _bit_length(typingctx, value):
+    """Number of significant bits of a non-negative int64 (0 for 0)."""
+    sig = nb.int64(nb.int64)
+
+    def codegen(context, builder, signature, args):
+        zeros = builder.ctlz(args[0], ir.Constant(ir.IntType(1), 0))
+        return builder.sub(ir.Constant(ir.IntType(64), 64), zeros)
+
+    return sig, codegen
+
 
 @nb.njit(cache=True, inline="always")
 def _zigzag(r):
-    r = np.uint32(r)
-    return np.uint32((r << np.uint32(1)) ^ np.uint32(np.uint32(0) - (r >> np.uint32(31))))
+    """A residual modulo 2**32 as 0, 1, 2, ... for 0, -1, 1, ... (read as int32)."""
+    signed = (r << 32) >> 32  # the low 32 bits, sign-extended
+    return (signed << 1) ^ (signed >> 63)
 
 
 @nb.njit(cache=True, inline="always")
 def _unzigzag(z):
-    z = np.uint32(z)
-    return np.uint32((z >> np.uint32(1)) ^ np.uint32(np.uint32(0) - (z & np.uint32(1))))
+    """Inverse of ``_zigzag``, modulo 2**32."""
+    return ((z >> 1) ^ -(z & 1)) & _MASK
 
 
 @nb.njit(cache=True)
 def _differences(u, order):
-    """Zigzagged ``order``-th differences (1 or 2) of a uint32 sequence."""
-    out = np.empty(u.size, dtype=np.uint32)
-    prev = np.uint32(0)
-    step = np.uint32(0)
+    """Zigzagged ``order``-th differences (1 or 2) of a sequence of values < 2**32."""
+    out = np.empty(u.size, dtype=np.int64)
+    prev = 0
+    step = 0
     for i in range(u.size):
-        d = np.uint32(u[i] - prev)
-        out[i] = _zigzag(np.uint32(d - step) if order == 2 else d)
+        d = (u[i] - prev) & _MASK
+        out[i] = _zigzag(d - step if order == 2 else d)
         step = d
-        prev = np.uint32(u[i])
+        prev = u[i]
     return out
 
 
 @nb.njit(cache=True)
 def _sums(z, order):
     """Inverse of ``_differences``."""
-    out = np.empty(z.size, dtype=np.uint32)
-    value = np.uint32(0)
-    step = np.uint32(0)
+    out = np.empty(z.size, dtype=np.int64)
+    value = 0
+    step = 0
     for i in range(z.size):
         r = _unzigzag(z[i])
-        step = np.uint32(step + r) if order == 2 else r
-        value = np.uint32(value + step)
+        step = (step + r) & _MASK if order == 2 else r
+        value = (value + step) & _MASK
         out[i] = value
     return out
 
 
 @nb.njit(cache=True)
 def _bit_cost(z):
-    """Approximate coded size in byte planes: how many bytes above the lowest are nonzero."""
+    """Approximate coded size of a residual stream: the sum of its bit lengths."""
     total = 0
     for v in z:
-        total += (v > 0xFF) + (v > 0xFFFF) + (v > 0xFFFFFF)
+        total += _bit_length(v)
     return total
 
 
 @nb.njit(cache=True)
+def _tokenize(z):
+    """Hybrid-integer tokens (delta-coded, uint8) and packed low bits of values < 2**32."""
+    n = z.size
+    tokens = np.empty(n, dtype=np.uint8)
+    raw = np.zeros(4 * n + 4, dtype=np.uint8)  # at most 30 bits a value, plus a spill
+    acc = 0  # bits not yet written whole: fewer than 8
+    held = 0
+    pos = 0
+    prev = 0
+    for i in range(n):
+        v = z[i]
+        token = v
+        if v >= 4:
+            k = _bit_length(v)
+            e = k - 2
+            token = 4 + 2 * (k - 3) + ((v >> e) & 1)
+            acc |= (v & ((1 << e) - 1)) << held
+            held += e
+            # Store 4 bytes whatever their count (no data-dependent branch): up to 37 bits.
+            raw[pos] = acc & 0xFF
+            raw[pos + 1] = (acc >> 8) & 0xFF
+            raw[pos + 2] = (acc >> 16) & 0xFF
+            raw[pos + 3] = (acc >> 24) & 0xFF
+            whole = held >> 3
+            pos += whole
+            acc >>= 8 * whole
+            held &= 7
+        tokens[i] = (token - prev) & 0xFF
+        prev = token
+    if held:
+        raw[pos] = acc
+        pos += 1
+    return tokens, raw[:pos]
+
+
+@nb.njit(cache=True)
+def _untokenize(tokens, raw, pos, out):
+    """Inverse of ``_tokenize`` into ``out``, reading the low bits from ``raw[pos:]``: (end of
+    the bits, ok); not ok for a token no encoder writes or bits past the end."""
+    bit = 8 * pos
+    end = 8 * raw.size
+    prev = 0
+    for i in range(tokens.size):
+        token = (np.int64(tokens[i]) + prev) & 0xFF
+        prev = token
+        out[i] = token
+        if token >= 4:
+            e = (token - 2) >> 1
+            if token > 63 or bit + e > end:
+                return pos, False
+            # Up to 30 bits at any bit offset lie in 5 bytes (fewer at the end of ``raw``).
+            b = bit >> 3
+            if b + 5 <= raw.size:
+                word = (np.int64(raw[b]) | np.int64(raw[b + 1]) << 8 | np.int64(raw[b + 2]) << 16
+                        | np.int64(raw[b + 3]) << 24 | np.int64(raw[b + 4]) << 32)
+            else:
+                word = 0
+                for j in range(raw.size - b):
+                    word |= np.int64(raw[b + j]) << (8 * j)
+            out[i] = ((2 | (token & 1)) << e) | ((word >> (bit & 7)) & ((1 << e) - 1))
+            bit += e
+    return (bit + 7) >> 3, True
+
+
+# --------------------------------------------------------------------------------------------
+# Agents
+# --------------------------------------------------------------------------------------------
+
+@nb.njit(cache=True)
 def _gradient(x, first, last):
     """Central-difference velocity (one-sided at track ends, 0 for single steps) of the
-    ragged float32 positions ``x``, as float32 bit patterns: a predictor, so only its
-    determinism matters (clipped: no inf or NaN whose bits could vary by platform)."""
+    ragged float32 positions ``x``, as bit patterns: a predictor, so only its determinism
+    matters (clipped: no inf or NaN whose bits could vary by platform)."""
     out = np.empty(x.size, dtype=np.float32)
     for i in range(x.size):
         ahead = np.float64(x[i]) if last[i] else np.float64(x[i + 1])
@@ -122,7 +228,7 @@ def _gradient(x, first, last):
         else:
             grad = (ahead - behind) / (2 * _DT)
         out[i] = min(max(grad, -_F32_MAX), _F32_MAX)
-    return out.view(np.uint32)
+    return out.view(np.uint32).astype(np.int64)
 
 
 @nb.njit(cache=True)
@@ -131,7 +237,7 @@ def _ragged(observed, bits):
     count = observed.sum()
     flat = bits.reshape(observed.size, bits.shape[2])
     mask = observed.ravel()
-    out = np.empty((flat.shape[1], count), dtype=np.uint32)
+    out = np.empty((flat.shape[1], count), dtype=np.int64)
     n = 0
     for i in range(mask.size):
         if mask[i]:
@@ -142,66 +248,149 @@ def _ragged(observed, bits):
 
 
 @nb.njit(cache=True)
-def _track_ends(observed):
-    """Flags of each track's first and last observed step in the ragged sequence."""
+def _track_layout(observed):
+    """Offsets [N + 1] of each track's steps in the ragged sequence, and flags of each
+    track's first and last observed step there."""
     count = observed.sum()
+    bounds = np.zeros(observed.shape[0] + 1, dtype=np.int64)
     first = np.zeros(count, dtype=np.bool_)
     last = np.zeros(count, dtype=np.bool_)
-    n = 0
     for k in range(observed.shape[0]):
         m = observed[k].sum()
+        bounds[k + 1] = bounds[k] + m
         if m:
-            first[n] = True
-            last[n + m - 1] = True
-            n += m
-    return first, last
+            first[bounds[k]] = True
+            last[bounds[k + 1] - 1] = True
+    return bounds, first, last
+
+
+@nb.njit(cache=True, inline="always")
+def _prediction(u, i, start, order, start_value):
+    """``u[i]`` predicted by differences of ``order`` over the track that begins at ``start``
+    (lower orders near its start; the previous track's first value for its first)."""
+    k = i - start
+    if k == 0:
+        return start_value
+    order = min(order, k)
+    if order == 1:
+        return u[i - 1]
+    if order == 2:
+        return 2 * u[i - 1] - u[i - 2]
+    return 3 * (u[i - 1] - u[i - 2]) + u[i - 3]
+
+
+@nb.njit(cache=True)
+def _encode_tracks(u, bounds, grad, z, methods):
+    """Residuals ``z`` of the ragged bit patterns ``u``, each track by its cheapest predictor
+    (``methods``): differences of order 1 to 3, or ``grad`` if not empty."""
+    start_value = 0
+    for k in range(bounds.size - 1):
+        a, b = bounds[k], bounds[k + 1]
+        if a == b:
+            continue
+        head = min(b, a + 3)
+        c1 = c2 = c3 = 0
+        for i in range(a, head):
+            c1 += _bit_length(_zigzag(u[i] - _prediction(u, i, a, 1, start_value)))
+            c2 += _bit_length(_zigzag(u[i] - _prediction(u, i, a, 2, start_value)))
+            c3 += _bit_length(_zigzag(u[i] - _prediction(u, i, a, 3, start_value)))
+        for i in range(head, b):  # the bulk, branch-free
+            d1 = u[i] - u[i - 1]
+            e1 = u[i - 1] - u[i - 2]
+            c1 += _bit_length(_zigzag(d1))
+            c2 += _bit_length(_zigzag(d1 - e1))
+            c3 += _bit_length(_zigzag(d1 - 2 * e1 + u[i - 2] - u[i - 3]))
+        best, cost = _D1, c1
+        if c2 < cost:
+            best, cost = _D2, c2
+        if c3 < cost:
+            best, cost = _D3, c3
+        if grad.size:
+            cg = 0
+            for i in range(a, b):
+                cg += _bit_length(_zigzag(u[i] - grad[i]))
+            if cg < cost:
+                best = _GRAD
+        methods[k] = best
+        if best == _GRAD:
+            for i in range(a, b):
+                z[i] = _zigzag(u[i] - grad[i])
+        else:
+            for i in range(a, head):
+                z[i] = _zigzag(u[i] - _prediction(u, i, a, best + 1, start_value))
+            if best == _D1:  # the bulk, one loop per predictor
+                for i in range(head, b):
+                    z[i] = _zigzag(u[i] - u[i - 1])
+            elif best == _D2:
+                for i in range(head, b):
+                    z[i] = _zigzag(u[i] - 2 * u[i - 1] + u[i - 2])
+            else:
+                for i in range(head, b):
+                    z[i] = _zigzag(u[i] - 3 * (u[i - 1] - u[i - 2]) - u[i - 3])
+        start_value = u[a]
+
+
+@nb.njit(cache=True)
+def _decode_tracks(z, bounds, grad, methods, u):
+    """Inverse of ``_encode_tracks``, into ``u``."""
+    start_value = 0
+    for k in range(bounds.size - 1):
+        a, b = bounds[k], bounds[k + 1]
+        if a == b:
+            continue
+        m = methods[k]
+        if m == _GRAD:
+            for i in range(a, b):
+                u[i] = (grad[i] + _unzigzag(z[i])) & _MASK
+        else:
+            head = min(b, a + 3)
+            for i in range(a, head):
+                u[i] = (_prediction(u, i, a, m + 1, start_value) + _unzigzag(z[i])) & _MASK
+            if m == _D1:  # the bulk, one loop per predictor
+                for i in range(head, b):
+                    u[i] = (u[i - 1] + _unzigzag(z[i])) & _MASK
+            elif m == _D2:
+                for i in range(head, b):
+                    u[i] = (2 * u[i - 1] - u[i - 2] + _unzigzag(z[i])) & _MASK
+            else:
+                for i in range(head, b):
+                    u[i] = (3 * (u[i - 1] - u[i - 2]) + u[i - 3] + _unzigzag(z[i])) & _MASK
+        start_value = u[a]
 
 
 @nb.njit(cache=True)
 def _encode_agents(observed, position, velocity, heading):
-    """Residual streams [5, R] (x, y, heading, vx, vy) and their transforms [5], from the
-    bit patterns of the record's arrays (position, velocity [N, S, 2], heading [N, S, 1])."""
-    first, last = _track_ends(observed)
+    """Residual streams [5, R] (x, y, heading, vx, vy) and per-track predictors [5, N] from
+    the bit patterns of the record's arrays (position, velocity [N, S, 2], heading [N, S, 1])."""
+    bounds, first, last = _track_layout(observed)
     pos = _ragged(observed, position)
     vel = _ragged(observed, velocity)
-    head = _ragged(observed, heading)[0]
-    streams = np.empty((5, head.size), dtype=np.uint32)
-    methods = np.empty(5, dtype=np.int64)
-    for axis in range(2):
-        x = pos[axis]
-        streams[axis] = _differences(x, 2)
-        methods[axis] = _D2
-        v = vel[axis]
-        by_diff = _differences(v, 2)
-        grad = _gradient(x.view(np.float32), first, last)
-        by_grad = np.empty_like(v)
-        for i in range(v.size):
-            by_grad[i] = _zigzag(np.uint32(v[i] - grad[i]))
-        use_grad = _bit_cost(by_grad) < _bit_cost(by_diff)
-        streams[3 + axis] = by_grad if use_grad else by_diff
-        methods[3 + axis] = _GRAD if use_grad else _D2
-    d1 = _differences(head, 1)
-    d2 = _differences(head, 2)
-    use_d1 = _bit_cost(d1) <= _bit_cost(d2)
-    streams[2] = d1 if use_d1 else d2
-    methods[2] = _D1 if use_d1 else _D2
-    return streams, methods
+    values = (pos[0], pos[1], _ragged(observed, heading)[0], vel[0], vel[1])
+    count = pos.shape[1]
+    z = np.empty((5, count), dtype=np.int64)
+    methods = np.zeros((5, observed.shape[0]), dtype=np.uint8)
+    none = np.zeros(0, dtype=np.int64)
+    for s in range(5):
+        grad = none
+        if s >= 3:
+            grad = _gradient(pos[s - 3].astype(np.uint32).view(np.float32), first, last)
+        _encode_tracks(values[s], bounds, grad, z[s], methods[s])
+    return z, methods
 
 
 @nb.njit(cache=True)
-def _decode_agents(observed, streams, methods):
+def _decode_agents(observed, z, methods):
     """Inverse of ``_encode_agents``: position [N, S, 2], velocity [N, S, 2], heading [N, S]."""
     num_tracks, steps = observed.shape
-    first, last = _track_ends(observed)
-    values = np.empty((5, streams.shape[1]), dtype=np.uint32)
-    for s in (0, 1, 2, 3, 4):  # positions before the velocities predicted from them
-        if methods[s] == _GRAD:
-            grad = _gradient(values[s - 3].view(np.float32), first, last)
-            for i in range(grad.size):
-                values[s, i] = np.uint32(grad[i] + _unzigzag(streams[s, i]))
-        else:
-            values[s] = _sums(streams[s], 1 if methods[s] == _D1 else 2)
-    floats = values.view(np.float32)
+    bounds, first, last = _track_layout(observed)
+    values = np.empty((5, z.shape[1]), dtype=np.int64)
+    none = np.zeros(0, dtype=np.int64)
+    for s in range(5):  # positions before the velocities predicted from them
+        grad = none
+        if s >= 3:
+            grad = _gradient(values[s - 3].astype(np.uint32).view(np.float32), first, last)
+        _decode_tracks(z[s], bounds, grad, methods[s], values[s])
+    floats = values.astype(np.uint32).view(np.float32)
     position = np.zeros((num_tracks, steps, 2), dtype=np.float32)
     velocity = np.zeros((num_tracks, steps, 2), dtype=np.float32)
     heading = np.zeros((num_tracks, steps), dtype=np.float32)
@@ -218,219 +407,707 @@ def _decode_agents(observed, streams, methods):
     return position, velocity, heading
 
 
+# --------------------------------------------------------------------------------------------
+# Map polylines
+# --------------------------------------------------------------------------------------------
+
 @nb.njit(cache=True)
-def _encode_coordinates(values, scales):
-    """(method, stream) of one coordinate of a polyline set: index of the first scale at
-    which every value is an exact integer (first differences of those), else -1 (``d2`` of
-    the bit patterns)."""
-    k = np.empty(values.size, dtype=np.int64)
+def _quantise(values, scales):
+    """(index of the first scale at which every float32 value is an exact integer, those
+    integers), or (-1, bit patterns)."""
+    q = np.empty(values.size, dtype=np.int64)
     for s in range(scales.size):
         scale = scales[s]
         exact = True
         for i in range(values.size):
-            q = np.rint(np.float64(values[i]) * scale)
+            k = np.rint(np.float64(values[i]) * scale)
             # -0.0 == 0.0, but an integer cannot carry the sign: treat it as not exact.
-            if abs(q) >= 2.0**31 or np.float32(q / scale) != values[i] or (
+            if abs(k) >= 2.0**31 or np.float32(k / scale) != values[i] or (
                     values[i] == 0 and math.copysign(1.0, values[i]) < 0):
                 exact = False
                 break
-            k[i] = np.int64(q)
+            q[i] = np.int64(k)
         if exact:
-            return s, _differences(k.astype(np.uint32), 1)
-    return -1, _differences(values.view(np.uint32), 2)
+            return s, q
+    return -1, values.view(np.uint32).astype(np.int64)
 
 
 @nb.njit(cache=True)
-def _decode_coordinates(method, z, scales):
-    if method < 0:
-        return _sums(z, 2).view(np.float32)
-    k = _sums(z, 1).view(np.int32)
-    out = np.empty(z.size, dtype=np.float32)
-    for i in range(z.size):
-        out[i] = np.float32(np.float64(k[i]) / scales[method])
+def _as_float64(scale, q):
+    """The float64 values of ``_quantise``'s output: the decimals themselves when quantised
+    (what the map JSON held), else the float32 values."""
+    if scale < 0:
+        return q.astype(np.uint32).view(np.float32).astype(np.float64)
+    return q.astype(np.float64) / _SCALES[scale]
+
+
+@nb.njit(cache=True)
+def _as_float32(scale, q):
+    if scale < 0:
+        return q.astype(np.uint32).view(np.float32)
+    out = np.empty(q.size, dtype=np.float32)
+    for i in range(q.size):
+        out[i] = np.float32(np.float64(q[i]) / _SCALES[scale])
     return out
 
 
 @nb.njit(cache=True)
-def _encode_polylines(points, on_center, scales):
-    """Coordinate streams of a flat polyline array [K, 3]: for the edge points, then the
-    centreline points, the x, y, z streams concatenated, with their methods and sizes [6]."""
-    methods = np.empty(6, dtype=np.int64)
-    sizes = np.empty(6, dtype=np.int64)
-    out = np.empty(points.size, dtype=np.uint32)
-    n = 0
-    for part in range(2):
-        mask = on_center if part else ~on_center
-        selected = points[mask]
-        for axis in range(3):
-            values = np.ascontiguousarray(selected[:, axis])
-            method, z = _encode_coordinates(values, scales)
-            methods[3 * part + axis] = method
-            sizes[3 * part + axis] = z.size
-            out[n:n + z.size] = z
-            n += z.size
-    return out, methods, sizes
+def _predicted(scale, pred):
+    """The prediction in ``_quantise``'s terms: rounded integers or float32 bit patterns
+    (modulo 2**32)."""
+    if scale < 0:
+        bits = np.zeros(pred.size, dtype=np.float32)
+        for i in range(pred.size):
+            if np.isfinite(pred[i]) and abs(pred[i]) <= _F32_MAX:
+                bits[i] = np.float32(pred[i])
+        return bits.view(np.uint32).astype(np.int64)
+    out = np.zeros(pred.size, dtype=np.int64)
+    for i in range(pred.size):
+        k = np.rint(pred[i] * _SCALES[scale])
+        if np.isfinite(k) and abs(k) < 2.0**31:
+            out[i] = np.int64(k) & _MASK
+    return out
 
 
 @nb.njit(cache=True)
-def _decode_polylines(z, methods, sizes, on_center, scales):
-    points = np.empty((on_center.size, 3), dtype=np.float32)
-    n = 0
-    for part in range(2):
-        rows = np.flatnonzero(on_center if part else ~on_center)
-        for axis in range(3):
-            k = 3 * part + axis
-            values = _decode_coordinates(methods[k], z[n:n + sizes[k]], scales)
-            n += sizes[k]
-            for i in range(rows.size):
-                points[rows[i], axis] = values[i]
+def _block_sum(a, lo, hi):
+    """numpy's pairwise sum of at most 128 values: 8 accumulators, then the rest in order."""
+    n = hi - lo
+    if n < 8:
+        s = 0.0
+        for i in range(lo, hi):
+            s += a[i]
+        return s
+    r0, r1, r2, r3, r4, r5, r6, r7 = a[lo:lo + 8]
+    i = 8
+    while i < n - n % 8:
+        j = lo + i
+        r0, r1, r2, r3 = r0 + a[j], r1 + a[j + 1], r2 + a[j + 2], r3 + a[j + 3]
+        r4, r5, r6, r7 = r4 + a[j + 4], r5 + a[j + 5], r6 + a[j + 6], r7 + a[j + 7]
+        i += 8
+    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        s += a[lo + i]
+        i += 1
+    return s
+
+
+@nb.njit(cache=True)
+def _pairwise_sum(a, lo, hi):
+    """``np.sum(a[lo:hi])`` in numpy's order: longer ranges split in halves (rounded down to
+    a multiple of 8) and summed recursively. The recursion runs on an explicit stack, as
+    numba cannot reload a cached recursive function."""
+    if hi - lo <= 128:
+        return _block_sum(a, lo, hi)
+    los = np.empty(64, dtype=np.int64)
+    his = np.empty(64, dtype=np.int64)
+    left = np.empty(64)
+    waiting = np.zeros(64, dtype=np.bool_)  # frame has its left half's sum, runs its right
+    los[0], his[0], waiting[0] = lo, hi, False
+    top = 0
+    while True:
+        l, h = los[top], his[top]
+        if h - l > 128:
+            half = (h - l) // 2
+            top += 1
+            los[top], his[top], waiting[top] = l, l + half - half % 8, False
+            continue
+        value = _block_sum(a, l, h)
+        top -= 1
+        while top >= 0 and waiting[top]:  # a right half done: its frame is done too
+            value = left[top] + value
+            top -= 1
+        if top < 0:
+            return value
+        left[top], waiting[top] = value, True  # a left half done: run the right half
+        l, h = los[top], his[top]
+        half = (h - l) // 2
+        top += 1
+        los[top], his[top], waiting[top] = l + half - half % 8, h, False
+
+
+@nb.njit(cache=True, error_model="numpy")  # degenerate polylines divide by zero: NaN
+def _add_interp_arc(points, lo, hi, out, first, num, chord, cumulative):
+    """Add half of av2's ``interp_arc(num, points[:, lo:hi].T)`` (float64, same operations)
+    to ``out[:, first:first + num]`` ([3, n] arrays); ``chord``, ``cumulative``: scratch."""
+    n = hi - lo
+    if n < 2:  # av2 is undefined here; any deterministic value predicts
+        for k in range(first, first + num):
+            for a in range(3):
+                out[a, k] += points[a, lo] / 2.0 if n else 0.0
+        return
+    for i in range(n - 1):
+        dx = points[0, lo + i + 1] - points[0, lo + i]
+        dy = points[1, lo + i + 1] - points[1, lo + i]
+        dz = points[2, lo + i + 1] - points[2, lo + i]
+        chord[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    total = _pairwise_sum(chord, 0, n - 1)
+    cumulative[0] = 0.0
+    for i in range(n - 1):
+        chord[i] = chord[i] / total
+        cumulative[i + 1] = cumulative[i] + chord[i]
+    step = 1.0 / (num - 1) if num > 1 else 0.0
+    b = 0
+    for k in range(num):
+        t = 1.0 if k == num - 1 and num > 1 else k * step  # numpy's linspace(0, 1, num)
+        while b < n and cumulative[b] <= t:  # np.digitize: t rises, cumulative is sorted
+            b += 1
+        j = b
+        if j <= 0 or t <= 0:
+            j = 1
+        if j >= n or t >= 1:
+            j = n - 1
+        s = (t - cumulative[j - 1]) / chord[j - 1]
+        for a in range(3):
+            start = points[a, lo + j - 1]
+            out[a, first + k] += (start + (points[a, lo + j] - start) * s) / 2.0
+
+
+@nb.njit(cache=True)
+def _midlines(edges, counts):
+    """Per lane, av2's ``compute_midpoint_line`` of its two boundaries (``edges``, float64
+    [3, sum(counts[:, :2])]) with its centreline's point count: [3, sum(counts[:, 2])].
+
+    av2 halves the sum of the interpolated boundaries; halving each (exact in binary) and
+    adding them in place gives the same values but for overflow and the sign of zero."""
+    out = np.zeros((3, counts[:, 2].sum()))
+    longest = max(counts[:, 0].max(), counts[:, 1].max()) if counts.shape[0] else 0
+    chord = np.empty(longest)
+    cumulative = np.empty(longest)
+    e = 0
+    c = 0
+    for i in range(counts.shape[0]):
+        _add_interp_arc(edges, e, e + counts[i, 0], out, c, counts[i, 2], chord, cumulative)
+        e += counts[i, 0]
+        _add_interp_arc(edges, e, e + counts[i, 1], out, c, counts[i, 2], chord, cumulative)
+        e += counts[i, 1]
+        c += counts[i, 2]
+    return out
+
+
+@nb.njit(cache=True)
+def _encode_axis(values, pred):
+    """(scale index, predicted, residuals, ``_quantise``'s values) of one coordinate of a set
+    of polylines: plain differences, or residuals to ``pred`` (float64, or empty) if cheaper."""
+    scale, q = _quantise(values, _SCALES)
+    z = _differences(q, 1 if scale >= 0 else 2)
+    if pred.size:
+        against = q - _predicted(scale, pred)
+        for i in range(against.size):
+            against[i] = _zigzag(against[i])
+        if _bit_cost(against) < _bit_cost(z):
+            return scale, True, against, q
+    return scale, False, z, q
+
+
+@nb.njit(cache=True)
+def _decode_axis(scale, predicted, z, pred):
+    """Inverse of ``_encode_axis``: the integers or bit patterns ``_quantise`` gave."""
+    if predicted:
+        q = _predicted(scale, pred)
+        for i in range(q.size):
+            q[i] = (q[i] + _unzigzag(z[i])) & _MASK
+    else:
+        q = _sums(z, 1 if scale >= 0 else 2)
+    if scale >= 0:  # integers modulo 2**32 back to signed ones
+        for i in range(q.size):
+            if q[i] >= 1 << 31:
+                q[i] -= 1 << 32
+    return q
+
+
+@nb.njit(cache=True)
+def _split_polylines(points, counts, centreline):
+    """Coordinates [3, n] of the edge points (every count column but the centreline's, the
+    last when ``centreline``) and of the centreline points, each in polyline order."""
+    columns = counts.shape[1]
+    num_centre = counts[:, columns - 1].sum() if centreline else 0
+    edges = np.empty((3, points.shape[0] - num_centre), dtype=np.float32)
+    centre = np.empty((3, num_centre), dtype=np.float32)
+    p = e = c = 0
+    for i in range(counts.shape[0]):
+        for j in range(columns):
+            on_centre = centreline and j == columns - 1
+            for _ in range(counts[i, j]):
+                for a in range(3):
+                    if on_centre:
+                        centre[a, c] = points[p, a]
+                    else:
+                        edges[a, e] = points[p, a]
+                p += 1
+                if on_centre:
+                    c += 1
+                else:
+                    e += 1
+    return edges, centre
+
+
+@nb.njit(cache=True)
+def _merge_polylines(edges, centre, counts, centreline):
+    """Inverse of ``_split_polylines``."""
+    columns = counts.shape[1]
+    points = np.empty((edges.shape[1] + centre.shape[1], 3), dtype=np.float32)
+    p = e = c = 0
+    for i in range(counts.shape[0]):
+        for j in range(columns):
+            on_centre = centreline and j == columns - 1
+            for _ in range(counts[i, j]):
+                for a in range(3):
+                    points[p, a] = centre[a, c] if on_centre else edges[a, e]
+                p += 1
+                if on_centre:
+                    c += 1
+                else:
+                    e += 1
     return points
 
 
-def _narrow(values: np.ndarray) -> np.ndarray:
-    """Non-negative integers in the narrowest unsigned dtype."""
-    top = int(values.max(initial=0))
-    dtype = np.uint8 if top < 2**8 else np.uint16 if top < 2**16 else np.uint32
-    return values.astype(dtype)
+@nb.njit(cache=True)
+def _edge_lengths(counts, centreline):
+    """Point counts of the edge polylines (boundaries, crosswalk edges) in order."""
+    return np.ascontiguousarray(counts[:, :counts.shape[1] - 1] if centreline else counts).ravel()
 
 
-def _planes(values: np.ndarray) -> bytes:
-    values = np.ascontiguousarray(values)
-    if values.itemsize == 1:
-        return values.tobytes()
-    return values.view(np.uint8).reshape(-1, values.itemsize).T.tobytes()
+@nb.njit(cache=True, inline="always")
+def _slot(table, anchors, q, i):
+    """The open-addressing slot of point ``i``'s coordinates ``q[:, i]``: where an anchor with
+    them is, or the empty slot for one (``table``: anchor or -1, ``anchors``: point index)."""
+    mask = table.size - 1
+    h = (q[0, i] * -7046029254386353131) ^ (q[1, i] * -4658895280553007687) ^ (
+        q[2, i] * 6364136223846793005)  # int64 products wrap
+    h = (h ^ (h >> 29)) & mask
+    while True:
+        anchor = table[h]
+        if anchor < 0:
+            return h
+        j = anchors[anchor]
+        if q[0, j] == q[0, i] and q[1, j] == q[1, i] and q[2, j] == q[2, i]:
+            return h
+        h = (h + 1) & mask
 
 
-def _unplanes(raw: memoryview, dtype: np.dtype, count: int) -> np.ndarray:
-    planes = np.frombuffer(raw, dtype=np.uint8).reshape(dtype.itemsize, count)
-    out = np.empty((count, dtype.itemsize), dtype=np.uint8)
-    for byte in range(dtype.itemsize):
-        out[:, byte] = planes[byte]
-    return out.view(dtype).ravel()
+@nb.njit(cache=True)
+def _endpoint_refs(q, lengths):
+    """Per edge polyline ``p``, for its first and last point (slots ``2p``, ``2p + 1``): the
+    distance back to the latest endpoint of an earlier polyline with the same coordinates
+    (``q`` [3, n]), or 0. Neighbouring lanes share boundaries and a lane starts where its
+    predecessor ends, so most endpoints are repeats."""
+    refs = np.zeros(2 * lengths.size, dtype=np.int64)
+    size = 16
+    while size < 4 * lengths.size:
+        size *= 2
+    table = np.full(size, -1, dtype=np.int64)  # at most half full
+    anchors = np.empty(2 * lengths.size, dtype=np.int64)
+    s = 0
+    for p in range(lengths.size):
+        e = s + lengths[p]
+        if e == s:
+            continue
+        for side in range(2 if e - s > 1 else 1):
+            h = _slot(table, anchors, q, s if side == 0 else e - 1)
+            if table[h] >= 0:
+                refs[2 * p + side] = 2 * p + side - table[h]
+        for side in range(2):
+            anchors[2 * p + side] = s if side == 0 else e - 1
+            table[_slot(table, anchors, q, anchors[2 * p + side])] = 2 * p + side
+        s = e
+    return refs
 
 
-def _roles(counts: np.ndarray, center_column: int | None) -> np.ndarray:
-    """Per point of a flat polyline array: whether it lies on a centreline."""
-    role = np.zeros(counts.shape, dtype=bool)
-    if center_column is not None:
-        role[:, center_column] = True
-    return np.repeat(role.ravel(), counts.ravel().astype(np.int64))
+@nb.njit(cache=True)
+def _coded_points(refs, lengths):
+    """How many edge points ``refs`` leaves to code, or -1 for a reference no encoder writes."""
+    starts = np.zeros(lengths.size, dtype=np.int64)
+    coded = lengths.sum()
+    s = 0
+    for p in range(lengths.size):
+        starts[p] = s
+        for side in range(2):
+            d = refs[2 * p + side]
+            if d == 0:
+                continue
+            m = 2 * p + side - d
+            if (side == 1 and lengths[p] < 2) or lengths[p] == 0 or m < 0 or m >= 2 * p or \
+                    lengths[m // 2] == 0:
+                return -1
+            coded -= 1
+        s += lengths[p]
+    return coded
 
 
-_POLYLINES = (("lane", 3, 2), ("crosswalk", 2, None))  # group, columns, centreline column
+@nb.njit(cache=True, inline="always")
+def _edge_prediction(q, a, i, start, order, first_value):
+    """Edge point ``i`` of the polyline beginning at ``start``, axis ``a``: from its previous
+    point (order 2: previous two), a polyline's first from the previous polyline's first."""
+    if i == start:
+        return first_value
+    if order == 2 and i - 2 >= start:
+        return 2 * q[a, i - 1] - q[a, i - 2]
+    return q[a, i - 1]
+
+
+@nb.njit(cache=True)
+def _encode_edges(q, lengths, refs, orders):
+    """Residuals [3, coded] of the edge points no endpoint reference covers."""
+    z = np.empty((3, q.shape[1]), dtype=np.int64)
+    first = np.zeros(3, dtype=np.int64)
+    k = 0
+    s = 0
+    for p in range(lengths.size):
+        e = s + lengths[p]
+        for i in range(s, e):
+            if (i == s and refs[2 * p]) or (i == e - 1 and i > s and refs[2 * p + 1]):
+                continue
+            for a in range(3):
+                z[a, k] = _zigzag(q[a, i] - _edge_prediction(q, a, i, s, orders[a], first[a]))
+            k += 1
+        if e > s:
+            first[:] = q[:, s]
+        s = e
+    return z[:, :k].copy()
+
+
+@nb.njit(cache=True)
+def _decode_edges(z, lengths, refs, orders):
+    """Inverse of ``_encode_edges``: the values [3, n] (modulo 2**32)."""
+    q = np.empty((3, lengths.sum()), dtype=np.int64)
+    starts = np.zeros(lengths.size, dtype=np.int64)
+    first = np.zeros(3, dtype=np.int64)
+    k = 0
+    s = 0
+    for p in range(lengths.size):
+        starts[p] = s
+        e = s + lengths[p]
+        for i in range(s, e):
+            side = 0 if i == s else 1 if i == e - 1 else -1
+            if side >= 0 and refs[2 * p + side]:
+                m = 2 * p + side - refs[2 * p + side]
+                j = starts[m // 2] + (lengths[m // 2] - 1 if m % 2 else 0)
+                q[:, i] = q[:, j]
+                continue
+            for a in range(3):
+                pred = _edge_prediction(q, a, i, s, orders[a], first[a])
+                q[a, i] = (pred + _unzigzag(z[a, k])) & _MASK
+            k += 1
+        if e > s:
+            first[:] = q[:, s]
+        s = e
+    return q
+
+
+@nb.njit(cache=True)
+def _encode_group(points, counts, centreline):
+    """The endpoint references and residuals of a polyline group (lanes with
+    ``centreline``, or crosswalks): edge axes x, y, z then centreline axes; and per axis
+    (scale index, predicted) [6, 2]."""
+    edges, centre = _split_polylines(points, counts, centreline)
+    methods = np.zeros((6, 2), dtype=np.int64)
+    q = np.empty((3, edges.shape[1]), dtype=np.int64)
+    edges64 = np.empty(edges.shape)
+    for a in range(3):
+        methods[a, 0], q[a] = _quantise(edges[a], _SCALES)
+        edges64[a] = _as_float64(methods[a, 0], q[a])
+    lengths = _edge_lengths(counts, centreline)
+    refs = _endpoint_refs(q, lengths)
+    orders = np.where(methods[:3, 0] >= 0, 1, 2)  # bit patterns: second differences
+    coded = _encode_edges(q, lengths, refs, orders)
+    z = np.empty(coded.size + 3 * centre.shape[1], dtype=np.int64)
+    z[:coded.size] = coded.ravel()
+    if centreline:
+        pred = _midlines(edges64, counts)
+        n = coded.size
+        for a in range(3):
+            scale, predicted, r, _ = _encode_axis(centre[a], pred[a])
+            methods[3 + a, 0] = scale
+            methods[3 + a, 1] = predicted
+            z[n:n + r.size] = r
+            n += r.size
+    return refs, z, methods
+
+
+@nb.njit(cache=True)
+def _decode_group(refs, z, counts, methods, centreline):
+    """Inverse of ``_encode_group`` (``refs`` checked by ``_coded_points``): the points."""
+    lengths = _edge_lengths(counts, centreline)
+    num_edges = lengths.sum()
+    num_centre = counts.sum() - num_edges
+    coded = z.size - 3 * num_centre
+    orders = np.where(methods[:3, 0] >= 0, 1, 2)
+    q = _decode_edges(z[:coded].reshape(3, coded // 3), lengths, refs, orders)
+    edges = np.empty((3, num_edges), dtype=np.float32)
+    edges64 = np.empty((3, num_edges))
+    for a in range(3):
+        scale = methods[a, 0]
+        if scale >= 0:  # integers modulo 2**32 back to signed ones
+            for i in range(num_edges):
+                if q[a, i] >= 1 << 31:
+                    q[a, i] -= 1 << 32
+        edges[a] = _as_float32(scale, q[a])
+        edges64[a] = _as_float64(scale, q[a])
+    centre = np.empty((3, num_centre), dtype=np.float32)
+    if centreline:
+        pred = _midlines(edges64, counts)
+        for a in range(3):
+            r = z[coded + a * num_centre:coded + (a + 1) * num_centre]
+            q = _decode_axis(methods[3 + a, 0], methods[3 + a, 1] != 0, r, pred[a])
+            centre[a] = _as_float32(methods[3 + a, 0], q)
+    return _merge_polylines(edges, centre, counts, centreline)
+
+
+# --------------------------------------------------------------------------------------------
+# Parts
+# --------------------------------------------------------------------------------------------
+
+class _Writer:
+    """Collects one part: header (a JSON list), byte arrays (sizes known from the header) and
+    integer streams."""
+
+    def __init__(self, header: list) -> None:
+        self.header = header
+        self.blocks: list[bytes] = []
+        self.tokens: list[bytes] = []
+        self.raw: list[bytes] = []
+
+    def bytes(self, values: np.ndarray) -> None:
+        self.blocks.append(np.ascontiguousarray(values, dtype=np.uint8).tobytes())
+
+    def uints(self, values: np.ndarray) -> None:
+        tokens, raw = _tokenize(np.ascontiguousarray(values, dtype=np.int64))
+        self.tokens.append(tokens.tobytes())
+        self.raw.append(raw.tobytes())
+
+    def finish(self, magic: bytes) -> bytes:
+        head = json.dumps(self.header, separators=(",", ":")).encode()
+        frame = b"".join([_U32.pack(len(head)), head, *self.blocks, *self.tokens])
+        raw = b"".join(self.raw)
+        packed = _ZSTD.compress(frame, asbytes=True)
+        return _PART.pack(magic, VERSION, len(packed), len(frame), zlib.crc32(raw)) + packed + raw
+
+
+class _Reader:
+    """Reads a part back in the order it was written."""
+
+    def __init__(self, blob: memoryview, magic: bytes, what: str) -> None:
+        if len(blob) < _PART.size:
+            raise CodecError(f"{what} part too short")
+        got, version, packed_size, frame_size, crc = _PART.unpack_from(blob)
+        if got != magic or version != VERSION:
+            raise CodecError(f"not a version-{VERSION} {what} part (magic {got!r}, "
+                             f"version {version})")
+        end = _PART.size + packed_size
+        if len(blob) < end or zlib.crc32(blob[end:]) != crc:
+            raise CodecError(f"corrupt {what} part (truncated or bad checksum)")
+        self.raw = np.frombuffer(blob[end:], dtype=np.uint8)
+        try:
+            frame = _ZSTD.decompress(blob[_PART.size:end], decompressed_size=frame_size,
+                                     asbytes=True)
+            (head_size,) = _U32.unpack_from(frame)
+            self.header = json.loads(frame[_U32.size:_U32.size + head_size])
+        except (OSError, ValueError, struct.error, pa.ArrowException) as err:
+            raise CodecError(f"corrupt {what} part ({err})") from err
+        self.frame = np.frombuffer(frame, dtype=np.uint8)
+        self.offset = _U32.size + head_size
+        self.raw_pos = 0
+        self.what = what
+
+    def fields(self, count: int) -> list:
+        """The header's ``count`` fields."""
+        if not isinstance(self.header, list) or len(self.header) != count:
+            raise CodecError(f"corrupt {self.what} part (header)")
+        return self.header
+
+    def _take(self, count: int) -> np.ndarray:
+        """The next ``count`` bytes of the frame (a view)."""
+        out = self.frame[self.offset:self.offset + count]
+        self.offset += count
+        if out.size != count or count < 0:
+            raise CodecError(f"corrupt {self.what} part (stream sizes do not add up)")
+        return out
+
+    def bytes(self, count: int) -> np.ndarray:
+        return self._take(count).copy()  # writable, and not pinning the whole frame
+
+    def uints(self, count: int, out: np.ndarray | None = None) -> np.ndarray:
+        """The next ``count`` integers (int64), into ``out`` if given."""
+        out = np.empty(count, dtype=np.int64) if out is None else out
+        self.raw_pos, ok = _untokenize(self._take(count), self.raw, self.raw_pos, out)
+        if not ok:
+            raise CodecError(f"corrupt {self.what} part (bad integer stream)")
+        return out
+
+    def done(self) -> None:
+        if self.offset != self.frame.size or self.raw_pos != self.raw.size:
+            raise CodecError(f"corrupt {self.what} part (stream sizes do not add up)")
+
+
+def _id_kind(track_id: np.ndarray, av_index: int) -> str:
+    """How the ids other than the AV's are stored: 16-byte UUIDs (AV2's usual ids), integers
+    (its older ones) or as JSON strings."""
+    others = [t for i, t in enumerate(track_id.tolist()) if i != av_index]
+    if track_id[av_index] != _AV:
+        return "json"
+    if _UUIDS.fullmatch(",".join(others)):
+        return "uuid"
+    if all(t.isascii() and t.isdigit() and str(int(t)) == t and int(t) < 2**32 for t in others):
+        return "int"
+    return "json"
+
+
+def encode_scene(record: ScenarioRecord) -> bytes:
+    """The scene part of ``record``: scalars, tracks and the per-step agent arrays."""
+    kind = _id_kind(record.track_id, record.av_index)
+    others = np.delete(record.track_id, record.av_index).tolist()
+    out = _Writer([*(getattr(record, name) for name in _SCALAR_FIELDS), len(record.track_id),
+                   kind, record.track_id.tolist() if kind == "json" else None])
+    observed = np.ascontiguousarray(record.observed)
+    out.bytes(record.track_type)
+    out.bytes(record.track_category)
+    out.bytes(np.packbits(observed))
+    if kind == "uuid":
+        out.bytes(np.frombuffer(bytes.fromhex("".join(others).replace("-", "")), np.uint8))
+    z, methods = _encode_agents(
+        observed, *(np.ascontiguousarray(a, dtype=np.float32).view(np.uint32) for a in (
+            record.position, record.velocity, record.heading[..., None])))
+    out.bytes(methods)
+    if kind == "int":
+        out.uints(_differences(np.array([int(t) for t in others], dtype=np.int64), 1))
+    for stream in z:
+        out.uints(stream)
+    return out.finish(SCENE_MAGIC)
+
+
+def decode_scene(blob: bytes | bytearray | memoryview | pa.Buffer) -> dict:
+    """The ScenarioRecord fields of a scene part, by name."""
+    part = _Reader(memoryview(blob), SCENE_MAGIC, "scene")
+    *scalars, num_tracks, kind, listed = part.fields(len(_SCALAR_FIELDS) + 3)
+    av = scalars[_SCALAR_FIELDS.index("av_index")]
+    track_type = part.bytes(num_tracks)
+    track_category = part.bytes(num_tracks)
+    observed = np.unpackbits(part.bytes((num_tracks * TOTAL_STEPS + 7) // 8),
+                             count=num_tracks * TOTAL_STEPS)
+    observed = observed.reshape(num_tracks, TOTAL_STEPS).view(bool)
+    if kind == "uuid":
+        nibbles = part.bytes(16 * (num_tracks - 1))[:, None] >> np.array([4, 0], np.uint8)
+        text = np.full((num_tracks - 1, 36), ord("-"), dtype=np.uint8)
+        text[:, _UUID_HEX] = _HEX_DIGITS[nibbles & 15].reshape(-1, 32)
+        ids = text.view("S36").ravel().astype(str).tolist()
+    methods = part.bytes(5 * num_tracks).reshape(5, num_tracks)
+    if kind == "int":
+        ids = [str(v) for v in _sums(part.uints(num_tracks - 1), 1).tolist()]
+    if kind == "json":
+        track_id = listed
+    else:
+        track_id = ids[:av] + [_AV] + ids[av:]
+    z = np.empty((5, int(observed.sum())), dtype=np.int64)
+    for stream in z:
+        part.uints(stream.size, stream)
+    part.done()
+    if (methods[:3] > _D3).any() or (methods > _GRAD).any():
+        raise CodecError("corrupt scene part (unknown predictor)")
+    position, velocity, heading = _decode_agents(observed, z, methods)
+    return {
+        **dict(zip(_SCALAR_FIELDS, scalars, strict=True)),
+        "track_id": np.asarray(track_id, dtype=str),
+        "track_type": track_type,
+        "track_category": track_category,
+        "observed": observed,
+        "position": position,
+        "heading": heading,
+        "velocity": velocity,
+    }
+
+
+def encode_map(record: ScenarioRecord) -> bytes:
+    """The map part of ``record``: polylines, lane attributes, topology."""
+    out = _Writer([record.lane_counts.shape[0], record.crosswalk_counts.shape[0],
+                   record.topology_type.size])  # then the axes of each polyline group
+    out.bytes(record.lane_type)
+    out.bytes(record.lane_is_intersection)
+    out.bytes(record.lane_mark_type.ravel())
+    out.bytes(record.topology_type)
+    out.uints(record.lane_counts.ravel())
+    out.uints(record.crosswalk_counts.ravel())
+    src, dst = record.topology_edge_index
+    out.uints(_differences(dst, 1))  # lane-major: small steps
+    out.uints(_differences((src - dst) & _MASK, 1))
+    for group, centreline in _GROUPS:
+        refs, z, methods = _encode_group(
+            np.ascontiguousarray(getattr(record, f"{group}_points"), dtype=np.float32),
+            getattr(record, f"{group}_counts").astype(np.int64), centreline)
+        out.header.append(methods[:6 if centreline else 3].tolist())
+        out.uints(refs)
+        out.uints(z)
+    return out.finish(MAP_MAGIC)
+
+
+def decode_map(blob: bytes | bytearray | memoryview | pa.Buffer) -> dict:
+    """The ScenarioRecord fields of a map part, by name."""
+    part = _Reader(memoryview(blob), MAP_MAGIC, "map")
+    lanes, crosswalks, edges, *group_axes = part.fields(3 + len(_GROUPS))
+    lane_type = part.bytes(lanes)
+    lane_is_intersection = part.bytes(lanes)
+    lane_mark_type = part.bytes(2 * lanes).reshape(lanes, 2)
+    topology_type = part.bytes(edges)
+    lane_counts = part.uints(3 * lanes).astype(np.int32).reshape(lanes, 3)
+    crosswalk_counts = part.uints(2 * crosswalks).astype(np.int32).reshape(crosswalks, 2)
+    dst = _sums(part.uints(edges), 1)
+    src = (dst + _sums(part.uints(edges), 1)) & _MASK
+    if 3 * (int(lane_counts.sum()) + int(crosswalk_counts.sum())) > part.frame.size:
+        raise CodecError("corrupt map part (point counts)")  # before allocating the points
+    points = {}
+    for (group, centreline), axes in zip(_GROUPS, group_axes, strict=True):
+        counts = (lane_counts if centreline else crosswalk_counts).astype(np.int64)
+        if len(axes) != (6 if centreline else 3) or any(
+                scale not in (-1, 0, 1) or predicted not in (0, 1) for scale, predicted in axes):
+            raise CodecError("corrupt map part (unknown coordinate method)")
+        methods = np.zeros((6, 2), dtype=np.int64)
+        methods[:len(axes)] = axes
+        lengths = _edge_lengths(counts, centreline)
+        refs = part.uints(2 * lengths.size)
+        coded = _coded_points(refs, lengths)
+        if coded < 0:
+            raise CodecError("corrupt map part (bad endpoint reference)")
+        num_centre = int(counts.sum() - lengths.sum())
+        points[group] = _decode_group(refs, part.uints(3 * (coded + num_centre)), counts,
+                                      methods, centreline)
+    part.done()
+    return {
+        "lane_points": points["lane"],
+        "lane_counts": lane_counts,
+        "lane_type": lane_type,
+        "lane_is_intersection": lane_is_intersection,
+        "lane_mark_type": lane_mark_type,
+        "crosswalk_points": points["crosswalk"],
+        "crosswalk_counts": crosswalk_counts,
+        "topology_edge_index": np.stack([src, dst]),
+        "topology_type": topology_type,
+    }
 
 
 # --------------------------------------------------------------------------------------------
 # Record <-> blob
 # --------------------------------------------------------------------------------------------
 
+def decode_parts(scene: bytes | bytearray | memoryview | pa.Buffer,
+                 map_part: bytes | bytearray | memoryview | pa.Buffer) -> ScenarioRecord:
+    """The record of a scene part and its map part; raises CodecError on bad input."""
+    return ScenarioRecord(**decode_scene(scene), **decode_map(map_part))
+
+
 def encode_record(record: ScenarioRecord) -> bytes:
-    """Serialise ``record`` losslessly (float32 values bit-exact)."""
-    streams: list[tuple[str, str, np.ndarray]] = []  # name, transform, unsigned ints
-
-    observed = np.ascontiguousarray(record.observed)
-    agents, methods = _encode_agents(
-        observed, *(np.ascontiguousarray(a, dtype=np.float32).view(np.uint32) for a in (
-            record.position, record.velocity, record.heading[..., None])))
-    streams += [("track_type", "raw", record.track_type),
-                ("track_category", "raw", record.track_category),
-                ("observed", "raw", np.packbits(observed))]
-    streams += [(name, _METHODS[m], agents[i])
-                for i, (name, m) in enumerate(zip(("x", "y", "heading", "vx", "vy"), methods,
-                                                  strict=True))]
-    methods_of = {}
-    for group, _, center in _POLYLINES:
-        counts = getattr(record, f"{group}_counts")
-        z, methods, sizes = _encode_polylines(
-            np.ascontiguousarray(getattr(record, f"{group}_points")), _roles(counts, center),
-            _SCALES)
-        methods_of[group] = [methods.tolist(), sizes.tolist()]
-        streams += [(f"{group}_points", "coordinates", z),
-                    (f"{group}_counts", "raw", _narrow(counts.ravel()))]
-    src, dst = record.topology_edge_index.astype(np.uint32)
-    streams += [("lane_type", "raw", record.lane_type),
-                ("lane_is_intersection", "raw", record.lane_is_intersection),
-                ("lane_mark_type", "raw", record.lane_mark_type.ravel()),
-                ("topology_dst", "d1", _narrow(_differences(dst, 1))),  # lane-major: small
-                ("topology_src", "raw", _narrow(_differences(src - dst, 1))),
-                ("topology_type", "raw", record.topology_type)]
-
-    header = {name: getattr(record, name) for name in _SCALAR_FIELDS}
-    header["track_id"] = record.track_id.tolist()
-    header["lanes"] = int(record.lane_counts.shape[0])
-    header["crosswalks"] = int(record.crosswalk_counts.shape[0])
-    header["polylines"] = methods_of
-    header["streams"] = [[name, method, values.dtype.str, int(values.size)]
-                         for name, method, values in streams]
-    head = json.dumps(header, separators=(",", ":")).encode()
-    raw = b"".join([_U32.pack(len(head)), head] + [_planes(v) for _, _, v in streams])
-    return _PREFIX.pack(MAGIC, VERSION, len(raw)) + _ZSTD.compress(raw, asbytes=True)
+    """Serialise ``record`` losslessly (float32 values bit-exact), as one blob."""
+    scene = encode_scene(record)
+    return _RECORD.pack(MAGIC, VERSION, len(scene)) + scene + encode_map(record)
 
 
 def decode_record(blob: bytes | bytearray | memoryview | pa.Buffer) -> ScenarioRecord:
     """Inverse of ``encode_record``; raises CodecError on a blob it did not write."""
     view = memoryview(blob)
-    if len(view) < _PREFIX.size:
+    if len(view) < _RECORD.size:
         raise CodecError("blob too short")
-    magic, version, raw_size = _PREFIX.unpack_from(view)
+    magic, version, scene_size = _RECORD.unpack_from(view)
     if magic != MAGIC or version != VERSION:
         raise CodecError(f"not a version-{VERSION} scenario record (magic {magic!r}, "
                          f"version {version})")
-    try:
-        raw = memoryview(_ZSTD.decompress(view[_PREFIX.size:], decompressed_size=raw_size,
-                                          asbytes=True))
-        (head_size,) = _U32.unpack_from(raw)
-        offset = _U32.size + head_size
-        header = json.loads(bytes(raw[_U32.size:offset]))
-    except (OSError, ValueError, struct.error) as err:
-        raise CodecError(f"corrupt scenario record ({err})") from err
-    streams: dict[str, tuple[str, np.ndarray]] = {}
-    for name, method, dtype, count in header["streams"]:
-        dtype = np.dtype(dtype)
-        size = dtype.itemsize * count
-        streams[name] = (method, _unplanes(raw[offset:offset + size], dtype, count))
-        offset += size
-    if offset != len(raw):
-        raise CodecError("corrupt scenario record (stream sizes do not add up)")
-
-    def stream(name: str) -> np.ndarray:
-        return streams[name][1]
-
-    num_tracks = len(header["track_id"])
-    observed = np.unpackbits(stream("observed"), count=num_tracks * TOTAL_STEPS)
-    observed = observed.reshape(num_tracks, TOTAL_STEPS).view(bool)
-    names = ("x", "y", "heading", "vx", "vy")
-    agents = np.stack([stream(n) for n in names]) if num_tracks else np.zeros((5, 0), np.uint32)
-    methods = np.array([_METHODS.index(streams[n][0]) for n in names])
-    position, velocity, heading = _decode_agents(observed, agents, methods)
-
-    polylines = {}
-    for group, columns, center in _POLYLINES:
-        rows = header["lanes" if group == "lane" else "crosswalks"]
-        counts = stream(f"{group}_counts").astype(np.int32).reshape(rows, columns)
-        methods, sizes = (np.array(v, dtype=np.int64) for v in header["polylines"][group])
-        points = _decode_polylines(stream(f"{group}_points"), methods, sizes,
-                                   _roles(counts, center), _SCALES)
-        polylines[group] = (points, counts)
-
-    dst = _sums(stream("topology_dst").astype(np.uint32), 1)
-    src = dst + _sums(stream("topology_src").astype(np.uint32), 1)
-    return ScenarioRecord(
-        **{name: header[name] for name in _SCALAR_FIELDS},
-        track_id=np.asarray(header["track_id"], dtype=str),
-        track_type=stream("track_type"),
-        track_category=stream("track_category"),
-        observed=observed,
-        position=position,
-        heading=heading,
-        velocity=velocity,
-        lane_points=polylines["lane"][0],
-        lane_counts=polylines["lane"][1],
-        lane_type=stream("lane_type"),
-        lane_is_intersection=stream("lane_is_intersection"),
-        lane_mark_type=stream("lane_mark_type").reshape(-1, 2),
-        crosswalk_points=polylines["crosswalk"][0],
-        crosswalk_counts=polylines["crosswalk"][1],
-        topology_edge_index=np.stack([src, dst]).view(np.int32).astype(np.int64),
-        topology_type=stream("topology_type"),
-    )
+    end = _RECORD.size + scene_size
+    return decode_parts(view[_RECORD.size:end], view[end:])

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: codec v2, map parts shared within a shard
 
 
 def scenario_files(scenario_dir: Path) -> tuple[Path, Path]:

@@ -12,7 +12,7 @@ import pyarrow as pa
 import torch.utils.data
 
 from pipeline.config import Variant
-from pipeline.shards.codec import decode_record
+from pipeline.shards.codec import decode_map, decode_scene
 from pipeline.shards.layout import SCHEMA_VERSION
 from pipeline.shards.scenario import ScenarioRecord
 from pipeline.shards.windows import cut_window
@@ -40,7 +40,8 @@ class ShardStore:
     """The scenarios of one split, in manifest order (shard by shard, row by row).
 
     Shard files are memory-mapped on first use in each process, so a store can be handed to
-    DataLoader workers before they fork.
+    DataLoader workers before they fork. The last decoded scenario and map are kept: windows
+    come scenario by scenario, and scenarios sharing a map are neighbours in a shard.
     """
 
     def __init__(self, root: Path | str, split: str):
@@ -58,25 +59,31 @@ class ShardStore:
         self._tables: dict[int, pa.Table] = {}
         self._pid = os.getpid()
         self._last: tuple[int, ScenarioRecord] | None = None
+        self._last_map: tuple[tuple[int, int], dict[str, np.ndarray]] | None = None
 
     def __len__(self) -> int:
         return len(self._rows)
 
     def _table(self, shard: int) -> pa.Table:
         if self._pid != os.getpid():  # forked: mappings and cache belong to the parent
-            self._tables, self._last, self._pid = {}, None, os.getpid()
+            self._tables, self._last, self._last_map = {}, None, None
+            self._pid = os.getpid()
         if shard not in self._tables:
             path = self.split_dir / self.manifest["shards"][shard]["file"]
             self._tables[shard] = pa.ipc.open_file(pa.memory_map(str(path))).read_all()
         return self._tables[shard]
 
     def record(self, index: int) -> ScenarioRecord:
-        """Decode scenario ``index``; the last one is kept, as windows come scenario by scenario."""
+        """Decode scenario ``index`` (its map arrays may be shared with other scenarios')."""
         if self._last is not None and self._last[0] == index and self._pid == os.getpid():
             return self._last[1]
         shard, row = self._rows[index]
-        blob = self._table(shard).column("record")[row].as_buffer()
-        record = decode_record(blob)
+        table = self._table(shard)
+        key = (shard, table.column("map_row")[row].as_py())
+        if self._last_map is None or self._last_map[0] != key:
+            self._last_map = (key, decode_map(table.column("map")[key[1]].as_buffer()))
+        record = ScenarioRecord(**decode_scene(table.column("record")[row].as_buffer()),
+                                **self._last_map[1])
         self._last = (index, record)
         return record
 

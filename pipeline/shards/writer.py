@@ -1,8 +1,9 @@
 """One shard task: read a batch of scenarios, encode them, write one shard file atomically.
 
-A shard is an Arrow IPC file (one row per scenario: id, city, encoded record) plus a JSON
-sidecar holding its part of the manifest. The sidecar is renamed into place last, so its
-presence marks a complete shard and a rerun skips exactly the finished ones.
+A shard is an Arrow IPC file (one row per scenario: id, city, encoded scene, the row holding
+its encoded map, and the map itself on the first row with that map: scenarios of one log
+share it) plus a JSON sidecar holding its part of the manifest. The sidecar is renamed into
+place last, so its presence marks a complete shard and a rerun skips exactly the finished ones.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from pipeline.config import get_variant
-from pipeline.shards.codec import encode_record
+from pipeline.shards.codec import encode_map, encode_scene
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.layout import SCHEMA_VERSION, scenario_files, shard_name
 from pipeline.shards.scenario import load_scenario
@@ -26,7 +27,9 @@ from pipeline.shards.windows import check_variant
 SHARD_SCHEMA = pa.schema([
     ("scenario_id", pa.string()),
     ("city", pa.string()),
-    ("record", pa.large_binary()),
+    ("record", pa.large_binary()),  # the scene part
+    ("map_row", pa.int32()),  # the row whose ``map`` holds this scenario's map part
+    ("map", pa.large_binary()),  # null where an earlier row holds the same map
 ])
 
 
@@ -88,9 +91,9 @@ def _atomic_write(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _write_arrow(path: Path, ids: list[str], cities: list[str], blobs: list[bytes]) -> None:
-    table = pa.table([pa.array(ids, pa.string()), pa.array(cities, pa.string()),
-                      pa.array(blobs, pa.large_binary())], schema=SHARD_SCHEMA)
+def _write_arrow(path: Path, columns: dict[str, list]) -> None:
+    table = pa.table([pa.array(columns[f.name], f.type) for f in SHARD_SCHEMA],
+                     schema=SHARD_SCHEMA)
     with pa.OSFile(str(path), "wb") as sink, pa.ipc.new_file(sink, SHARD_SCHEMA) as writer:
         writer.write_table(table)
 
@@ -100,9 +103,9 @@ def process_shard(task: ShardTask) -> dict:
     done = read_sidecar(task)
     if done is not None:
         return {**done, "skipped": True}
-    ids: list[str] = []
-    cities: list[str] = []
-    blobs: list[bytes] = []
+    columns: dict[str, list] = {f.name: [] for f in SHARD_SCHEMA}
+    ids = columns["scenario_id"]
+    map_rows: dict[bytes, int] = {}  # encoded map -> its row
     sources: dict[str, dict[str, str]] = {}
     eligible: dict[str, list[int]] = {v: [] for v in task.variants}
     failures: list[dict] = []
@@ -124,12 +127,16 @@ def process_shard(task: ShardTask) -> dict:
                                  "reason": err.reason, "variant": name})
             else:
                 eligible[name].append(row)
-        ids.append(scenario_dir.name)
-        cities.append(record.city)
-        blobs.append(encode_record(record))
+        encoded_map = encode_map(record)
+        first = encoded_map not in map_rows
+        columns["scenario_id"].append(scenario_dir.name)
+        columns["city"].append(record.city)
+        columns["record"].append(encode_scene(record))
+        columns["map_row"].append(map_rows.setdefault(encoded_map, row))
+        columns["map"].append(encoded_map if first else None)
         sources[scenario_dir.name] = {"parquet": file_fingerprint(parquet),
                                       "map": file_fingerprint(map_json)}
-    _atomic_write(task.shard_path, lambda tmp: _write_arrow(tmp, ids, cities, blobs))
+    _atomic_write(task.shard_path, lambda tmp: _write_arrow(tmp, columns))
     entry = {
         "schema_version": SCHEMA_VERSION,
         "split": task.split,

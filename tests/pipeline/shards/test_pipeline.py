@@ -8,9 +8,11 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from av2_testing import FIXTURES, REPO, copy_scenario, replicate_fixtures
 
@@ -34,6 +36,14 @@ def build_root(root: Path, copies: int, broken: bool = True) -> list[str]:
 
 def tree_bytes(out: Path) -> dict[str, bytes]:
     return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def stored_parts(store: ShardStore, index: int) -> tuple[bytes, bytes]:
+    """The encoded scene and map of scenario ``index`` as its shard stores them."""
+    shard, row = store._rows[index]
+    table = store._table(shard)
+    map_row = table.column("map_row")[row].as_py()
+    return table.column("record")[row].as_py(), table.column("map")[map_row].as_py()
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +86,39 @@ def test_reader_windows_equal_direct_cut(built):
         for key, value in direct.items():
             np.testing.assert_array_equal(scene[key], value, err_msg=key)
     assert {int(c) for _, c in WindowDataset(out, "val", V40_70).index} == set(V40_70.frame_steps)
+
+
+def test_shards_reproduce_the_reference(built, parity_features):
+    """The acceptance arrays, exactly, from every replica as the shards store it."""
+    _, out = built
+    store = ShardStore(out, "val")
+    fixture_of = {str(uuid.uuid5(uuid.NAMESPACE_URL, f"{f.name}/{i}")): f.name
+                  for f in FIXTURES.iterdir() for i in range(2)}
+    for index, scenario_id in enumerate(store.scenario_ids):
+        expected = parity_features(fixture_of[scenario_id])
+        for key, value in cut_window(store.record(index), 50, 60, 49).items():
+            assert value.dtype == expected[key].dtype, key
+            np.testing.assert_array_equal(value, expected[key], err_msg=key)
+
+
+def test_shards_store_each_map_once(built):
+    """Replicas share their fixture's map: a shard holds each distinct map once, and the
+    store hands the scenarios of one map the same decoded arrays."""
+    _, out = built
+    store = ShardStore(out, "val")
+    shared = 0
+    for s, shard in enumerate(store.manifest["shards"]):
+        table = pa.ipc.open_file(str(out / "val" / shard["file"])).read_all()
+        maps = [shard["sources"][sid]["map"] for sid in shard["scenarios"]]
+        assert table.column("map").drop_null().length() == len(set(maps))
+        for row, map_row in enumerate(table.column("map_row").to_pylist()):
+            assert maps[map_row] == maps[row] and table.column("map")[map_row].is_valid
+            if map_row != row:
+                first, again = store._first[s] + map_row, store._first[s] + row
+                assert store.record(again).lane_points is store.record(first).lane_points
+                assert stored_parts(store, again)[1] == stored_parts(store, first)[1]
+                shared += 1
+    assert shared  # three of the four fixtures share a map
 
 
 def test_store_random_access_and_errors(built, tmp_path):
@@ -121,9 +164,7 @@ def test_sigkill_halfway_then_rerun_gives_identical_shards(built, tmp_path):
     assert killed.scenario_ids == whole.scenario_ids
     assert killed.fingerprint != "" and killed.manifest["failures"][0]["reason"]
     for i in range(len(whole)):
-        a = killed._table(killed._rows[i][0]).column("record")[killed._rows[i][1]]
-        b = whole._table(whole._rows[i][0]).column("record")[whole._rows[i][1]]
-        assert a.as_py() == b.as_py()
+        assert stored_parts(killed, i) == stored_parts(whole, i)
     # And an uninterrupted run with the same batch size gives exactly the same files.
     fresh = tmp_path / "fresh"
     subprocess.run(command(fresh), cwd=REPO, check=True, capture_output=True)
