@@ -92,7 +92,7 @@ submit: $(STAMP)
 DEMO := AV2_ROOT=data/demo/av2-synth SHARDS=data/demo/shards CACHE=data/demo/cache \
 	CKPTS=data/demo/checkpoints REPORTS=reports \
 	SYNTH_ARGS="--train 1000 --val 300 --test 100" \
-	TRAIN_BASE_ARGS="--epochs 4 --max-train-windows 600 --max-val-windows 200" \
+	TRAIN_BASE_ARGS="--max-val-windows 200" \
 	CACHE_ARGS="--limit 100 --scenarios-per-part 50"
 # One intra-op thread per process: torch's default of one per core oversubscribes a 2-core
 # machine as soon as anything else runs, which made training an order of magnitude slower.

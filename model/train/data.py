@@ -8,7 +8,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Subset
+from torch.utils.data import DataLoader, Sampler, Subset
 
 from model.batch import collate
 from pipeline.config import Variant
@@ -35,8 +35,43 @@ def training_frames(variant: Variant) -> tuple[int, ...]:
     return (variant.num_historical_steps - 1, *variant.frame_steps)
 
 
+class EpochSubsetSampler(Sampler[int]):
+    """``limit`` windows per epoch, shuffled, and other windows every epoch.
+
+    One seeded permutation of all ``size`` windows is cut into consecutive slices of
+    ``limit``; epoch ``e`` takes slice ``e`` (wrapping around), so a budget of a few thousand
+    windows per epoch sees new scenarios each epoch instead of the same ones again. Lightning
+    calls ``set_epoch`` before every epoch (also after ``--resume``); without it the sampler
+    counts its own passes.
+    """
+
+    def __init__(self, size: int, limit: int, seed: int = 0) -> None:
+        if not 0 < limit <= size:
+            raise ValueError(f"limit must be in 1..{size}, got {limit}")
+        self.size, self.limit, self.seed = size, limit, seed
+        self.order = np.random.default_rng(seed).permutation(size)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.limit
+
+    def __iter__(self):
+        start = (self.epoch * self.limit) % self.size
+        picked = np.take(self.order, np.arange(start, start + self.limit), mode="wrap")
+        shuffled = np.random.default_rng((self.seed, self.epoch)).permutation(picked)
+        self.epoch += 1
+        return iter(shuffled.tolist())
+
+
 class WindowDataModule(L.LightningDataModule):
-    """Train on every training frame of each train scenario; validate at the latest frame."""
+    """Train on every training frame of each train scenario; validate at the latest frame.
+
+    ``max_train_windows`` caps the windows per epoch (other ones each epoch);
+    ``max_val_windows`` validates on a fixed random subset.
+    """
 
     def __init__(self, shards: Path, variant: Variant, batch_size: int, num_workers: int = 0,
                  max_train_windows: int | None = None, max_val_windows: int | None = None,
@@ -48,9 +83,8 @@ class WindowDataModule(L.LightningDataModule):
         self.seed = seed
 
     def setup(self, stage: str | None = None) -> None:
-        self.train_set = self._limited(
-            WindowDataset(self.shards, "train", self.variant, training_frames(self.variant)),
-            self.max_train_windows)
+        self.train_set = WindowDataset(self.shards, "train", self.variant,
+                                       training_frames(self.variant))
         self.val_set = self._limited(
             WindowDataset(self.shards, "val", self.variant, (self.variant.latest_step,)),
             self.max_val_windows)
@@ -62,14 +96,18 @@ class WindowDataModule(L.LightningDataModule):
         keep = np.random.default_rng(self.seed).choice(len(dataset), limit, replace=False)
         return Subset(dataset, np.sort(keep).tolist())
 
-    def _loader(self, dataset, shuffle: bool) -> DataLoader:
+    def _loader(self, dataset, shuffle: bool, sampler: Sampler | None = None) -> DataLoader:
         return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle,
-                          num_workers=self.num_workers, collate_fn=collate_windows,
-                          persistent_workers=self.num_workers > 0,
+                          sampler=sampler, num_workers=self.num_workers,
+                          collate_fn=collate_windows, persistent_workers=self.num_workers > 0,
                           generator=torch.Generator().manual_seed(self.seed))
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, shuffle=True)
+        limit = self.max_train_windows
+        if limit is None or limit >= len(self.train_set):
+            return self._loader(self.train_set, shuffle=True)
+        return self._loader(self.train_set, shuffle=False,
+                            sampler=EpochSubsetSampler(len(self.train_set), limit, self.seed))
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, shuffle=False)
