@@ -29,7 +29,7 @@ TRAIN_AGG_ARGS ?=
 
 .PHONY: setup test lint synth synth-report shards train-base cache-queries train-agg \
 	train-aggs eval-val submit demo bench bench-shards bench-model bench-cache bench-agg \
-	bench-online clean
+	bench-online replay clean
 
 setup: $(STAMP)
 
@@ -137,6 +137,14 @@ eval-ensemble: $(STAMP)
 demo-ensemble: demo
 	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory train-bases cache-ensemble \
 		train-agg-ensemble eval-ensemble $(DEMO)
+
+# Online replay of one scenario folder as a GIF (single-frame and aggregated predictions).
+SCENARIO ?=
+replay: $(STAMP)
+	test -n "$(SCENARIO)" || { echo "make replay SCENARIO=path/to/scenario_folder"; exit 2; }
+	$(TEMPENS) replay --scenario $(SCENARIO) --base-ckpt $(BASE_CKPT) \
+		--agg-ckpt $(CKPTS)/agg-$(VARIANT)-$(AGG)/agg.ckpt \
+		--out $(REPORTS)/replay-$(notdir $(SCENARIO)).gif
 
 bench: bench-shards bench-model bench-cache bench-agg bench-online
 

@@ -170,14 +170,17 @@ def run(args: argparse.Namespace) -> int:
                                   "fixtures": str(fixtures), "scenarios": scenarios,
                                   "epochs": args.memory_epochs})
         rss = memory["rss_mib_per_epoch"]
-        # The first epoch allocates the optimiser state and the allocator's pools; growth is
-        # what comes after it.
+        # The first epoch allocates the optimiser state and fills the allocator's pools;
+        # growth is the trend after it (a least-squares slope, robust to one noisy epoch).
+        after = np.asarray(rss[1:])
+        slope = float(np.polyfit(np.arange(len(after)), after, 1)[0]) if len(after) > 1 else 0.0
         memory["growth_after_first_epoch_mib"] = rss[-1] - rss[0]
-        memory["growth_after_first_epoch_frac"] = (rss[-1] - rss[0]) / rss[0]
+        memory["slope_after_first_epoch_mib_per_epoch"] = slope
+        memory["slope_frac_per_epoch"] = slope / rss[0]
         summary["training_memory"] = memory
         print(f"memory: resident MiB after each of {len(rss)} training epochs: "
-              f"{' '.join(f'{r:.0f}' for r in rss)} (growth after the first "
-              f"{memory['growth_after_first_epoch_mib']:+.0f} MiB)", flush=True)
+              f"{' '.join(f'{r:.0f}' for r in rss)} (after the first: "
+              f"{slope:+.1f} MiB per epoch)", flush=True)
     ref = [r for r in results if r["scenario"] == REFERENCE_SCENARIO and r["mode"] == "eval"
            and r["threads"] == 2 and r["size"] == "full"]
     if ref:

@@ -29,4 +29,5 @@ def test_bench_writes_json(tmp_path, parity_dir, capsys):
     assert len(memory["rss_mib_per_epoch"]) == 2 and min(memory["rss_mib_per_epoch"]) > 0
     assert memory["growth_after_first_epoch_mib"] == (
         memory["rss_mib_per_epoch"][1] - memory["rss_mib_per_epoch"][0])
+    assert "slope_after_first_epoch_mib_per_epoch" in memory
     assert "bench-model" in capsys.readouterr().out
