@@ -1,14 +1,15 @@
 """``tempens bench-shards``: per-scenario cost of shard preprocessing on one core.
 
-Per scenario: ``load_scenario`` + ``encode_record`` + every window of both variants (10 frames
-each), and separately the training reader's path (``decode_record`` + the same windows);
-against av2's own loaders (``load_argoverse_scenario_parquet`` + ``ArgoverseStaticMap.
-from_json``) timed in the same run. Also bytes per scenario (encoded) against the raw files,
-and the wall time projected for the whole AV2 dataset. The scenarios are the four real
-fixtures, each processed ``--repeat`` times round-robin. Times are this thread's CPU time
-(wall time counts the waits when other processes share the core); per-fixture times are
-medians (``ours_min_ms``: sums of the per-stage minima, what an unshared core gives), the
-summary averages them over fixtures.
+Per scenario, what ``tempens shards`` does: ``load_scenario`` + ``check_variant`` for both
+variants (the window index) + ``encode_record``. Apart: cutting every window of both variants
+(10 frames each) from the record, which the readers do, and the training reader's path
+(``decode_record`` + the same windows). Against av2's own loaders
+(``load_argoverse_scenario_parquet`` + ``ArgoverseStaticMap.from_json``) timed in the same
+run. Also bytes per scenario (encoded) against the raw files, and the wall time projected for
+the whole AV2 dataset. The scenarios are the four real fixtures, each processed ``--repeat``
+times round-robin. Times are this thread's CPU time (wall time counts the waits when other
+processes share the core); per-fixture times are medians (``ours_min_ms``: sums of the
+per-stage minima, what an unshared core gives), the summary averages them over fixtures.
 
 Then, on one shard of the fixtures written by ``process_shard``: its bytes on disk per
 scenario (shard file, sidecar and manifest; the three ``pit`` fixtures share one map, which
@@ -44,7 +45,7 @@ from av2.map.map_api import ArgoverseStaticMap
 from pipeline.config import V40_70, V50_60
 from pipeline.shards.codec import decode_record, encode_record
 from pipeline.shards.scenario import ScenarioRecord, load_scenario, scenario_paths
-from pipeline.shards.windows import cut_window
+from pipeline.shards.windows import check_variant, cut_window
 
 DEFAULT_FIXTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "av2-fixtures" / "val"
 AV2_SCENARIOS = 250_000  # train + val + test of the AV2 motion-forecasting dataset
@@ -204,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
 
     warm, _ = _timed(lambda: [_windows(load_scenario(f)) for f in folders])  # JIT or cache
     wall = time.perf_counter()
-    stages = ("load", "encode", "windows", "decode", "decoded_windows")
+    stages = ("load", "check", "encode", "windows", "decode", "decoded_windows")
     times: dict[str, dict[str, list[float]]] = {f.name: {s: [] for s in stages} for f in folders}
     sizes: dict[str, int] = {}
     for _ in range(args.repeat):
@@ -212,6 +213,8 @@ def run(args: argparse.Namespace) -> int:
             t = times[folder.name]
             elapsed, record = _timed(lambda folder=folder: load_scenario(folder))
             t["load"].append(elapsed)
+            t["check"].append(_timed(lambda record=record: [
+                check_variant(record, v) for v in _VARIANTS])[0])
             elapsed, blob = _timed(lambda record=record: encode_record(record))
             t["encode"].append(elapsed)
             t["windows"].append(_timed(lambda record=record: _windows(record))[0])
@@ -239,8 +242,10 @@ def run(args: argparse.Namespace) -> int:
         raw = sum(p.stat().st_size for p in scenario_paths(folder))
         per_fixture[folder.name] = {
             **{f"{s}_ms": round(v, 3) for s, v in median.items()},
-            "ours_ms": round(median["load"] + median["encode"] + median["windows"], 3),
-            "ours_min_ms": round(best["load"] + best["encode"] + best["windows"], 3),
+            "ours_ms": round(median["load"] + median["check"] + median["encode"], 3),
+            "ours_min_ms": round(best["load"] + best["check"] + best["encode"], 3),
+            "ours_with_windows_ms": round(
+                median["load"] + median["check"] + median["encode"] + median["windows"], 3),
             "reader_ms": round(median["decode"] + median["decoded_windows"], 3),
             "av2_loaders_ms": round(1e3 * statistics.median(av2_times[folder.name]), 3),
             "encoded_bytes": sizes[folder.name],
@@ -256,8 +261,11 @@ def run(args: argparse.Namespace) -> int:
         "method": {"repeat": args.repeat, "av2_repeat": args.av2_repeat,
                    "clock": "thread CPU time", "wall_s": round(wall, 3),
                    "statistic": "median per fixture, mean over fixtures",
-                   "ours": "load_scenario + encode_record + cut_window for all frames of "
-                           + ", ".join(v.name for v in _VARIANTS),
+                   "ours": "what tempens shards does per scenario: load_scenario + "
+                           "check_variant for " + ", ".join(v.name for v in _VARIANTS)
+                           + " + encode_record",
+                   "windows": "cut_window for all frames of both variants (reader-side work; "
+                              "ours_with_windows_ms adds it)",
                    "reader": "decode_record + the same windows",
                    "encoded_bytes": "encode_record: scene + map part, no map shared",
                    "disk": "one shard of the fixtures: shard file + sidecar + manifest bytes "
@@ -285,12 +293,13 @@ def run(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
 
-    header = (f"{'scenario':10} {'load':>6} {'encode':>6} {'windows':>7} {'ours':>6} "
-              f"{'best':>6} {'av2':>7} {'reader':>6} {'bytes':>7} {'raw':>8}")
+    header = (f"{'scenario':10} {'load':>6} {'check':>6} {'encode':>6} {'ours':>6} "
+              f"{'best':>6} {'windows':>7} {'av2':>7} {'reader':>6} {'bytes':>7} {'raw':>8}")
     print(header)
     for name, f in [*per_fixture.items(), ("average", mean)]:
-        print(f"{name[:10]:10} {f['load_ms']:6.2f} {f['encode_ms']:6.2f} {f['windows_ms']:7.2f} "
-              f"{f['ours_ms']:6.2f} {f['ours_min_ms']:6.2f} {f['av2_loaders_ms']:7.2f} "
+        print(f"{name[:10]:10} {f['load_ms']:6.2f} {f['check_ms']:6.2f} {f['encode_ms']:6.2f} "
+              f"{f['ours_ms']:6.2f} {f['ours_min_ms']:6.2f} {f['windows_ms']:7.2f} "
+              f"{f['av2_loaders_ms']:7.2f} "
               f"{f['reader_ms']:6.2f} "
               f"{f['encoded_bytes']:7.0f} {f['raw_bytes']:8.0f}")
     print(f"on disk: {disk['bytes_per_scenario'] / 1e3:.1f} KB/scenario ({disk['scenarios']} "
@@ -302,7 +311,8 @@ def run(args: argparse.Namespace) -> int:
               f"(idle {m['worker_rss_before_mb']:.0f}, after {m['worker_rss_after_mb']:.0f}), "
               f"client {m['client_rss_mb']:.0f} MB")
     print(f"bench-shards: {mean['ours_ms']:.2f} ms/scenario on one core, median "
-          f"({mean['ours_min_ms']:.2f} best; target {TARGET_MS}), "
+          f"({mean['ours_min_ms']:.2f} best; target {TARGET_MS}; "
+          f"{mean['ours_with_windows_ms']:.2f} with all 20 windows cut), "
           f"{mean['av2_loaders_ms'] / mean['ours_ms']:.0f}x faster than av2's loaders alone; "
           f"{disk['bytes_per_scenario'] / 1e3:.1f} KB/scenario on disk, "
           f"{mean['encoded_bytes'] / 1e3:.1f} without shared maps (target "
