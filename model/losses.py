@@ -6,6 +6,7 @@ import torch
 from torch import Tensor
 
 from model.config import QCNetConfig
+from pipeline.config import TOTAL_STEPS
 
 # Scales are >= 0.1 by construction; the clamp only guards the log in value.
 _MIN_SCALE = 1e-6
@@ -34,24 +35,35 @@ def qcnet_loss(
 ) -> dict[str, Tensor]:
     """Reference loss: ``total = reg_propose + reg_refine + cls``, all scalars.
 
+    The mixture term scores the endpoint, the last future step. A streaming window whose
+    current step is past T-1 predicts steps the scenario does not have, so its last step is
+    never observed and the reference's term would be zero on it: given ``agent__current_step``
+    (each agent's window's current step), the endpoint is the last step the scenario has
+    (the same as the reference's on the standard window).
+
     Args:
         outputs: the model's loc_/scale_ propose and refine [A, K, F, 2] and pi [A, K].
-        batch: a collated batch (positions, headings and predict_mask of T + F steps).
+        batch: a collated batch (positions, headings and predict_mask of T + F steps;
+            optionally ``agent__current_step`` [A]).
         config: gives T, the number of history steps.
     """
     steps = config.num_historical_steps
     target = agent_frame_targets(batch, steps)  # [A, F, 2]
     reg_mask = batch["agent__predict_mask"][:, steps:]  # [A, F]
-    cls_mask = batch["agent__predict_mask"][:, -1]  # [A]
     loc_p, scale_p = outputs["loc_propose"], outputs["scale_propose"]
     loc_r, scale_r = outputs["loc_refine"], outputs["scale_refine"]
-    num_agents = loc_p.shape[0]
+    num_agents, num_future = reg_mask.shape
+    rows = torch.arange(num_agents, device=loc_p.device)
+    endpoint = torch.full((num_agents,), num_future - 1, device=loc_p.device)
+    if "agent__current_step" in batch:
+        last_step = TOTAL_STEPS - 1 - batch["agent__current_step"].to(loc_p.device)
+        endpoint = (last_step - 1).clamp(0, num_future - 1)  # future index of that step
+    cls_mask = reg_mask[rows, endpoint]  # [A]
     maskf = reg_mask.to(loc_p.dtype)
 
     # Winner on the proposal, summed (not averaged) over valid steps; argmin takes the first.
     dist = torch.linalg.vector_norm(loc_p.detach() - target.unsqueeze(1), dim=-1)  # [A, K, F]
     best_mode = (dist * maskf.unsqueeze(1)).sum(dim=-1).argmin(dim=-1)
-    rows = torch.arange(num_agents, device=loc_p.device)
 
     def regression(loc: Tensor, scale: Tensor) -> Tensor:
         nll = laplace_nll(loc[rows, best_mode], scale[rows, best_mode], target).sum(-1)
@@ -61,11 +73,12 @@ def qcnet_loss(
     reg_propose = regression(loc_p, scale_p)
     reg_refine = regression(loc_r, scale_r)
 
-    # Mixture NLL at the last step on detached refined parameters: gradients reach pi only.
+    # Mixture NLL at the endpoint on detached refined parameters: gradients reach pi only.
     last_nll = laplace_nll(
-        loc_r[:, :, -1].detach(), scale_r[:, :, -1].detach(), target[:, -1].unsqueeze(1)
+        loc_r[rows, :, endpoint].detach(), scale_r[rows, :, endpoint].detach(),
+        target[rows, endpoint].unsqueeze(1)
     ).sum(-1)  # [A, K]
-    last_nll = last_nll * maskf[:, -1:]
+    last_nll = last_nll * cls_mask.to(last_nll.dtype).unsqueeze(1)
     log_pi = torch.log_softmax(outputs["pi"], dim=-1)
     mixture = -torch.logsumexp(log_pi - last_nll, dim=-1)  # [A]
     clsf = cls_mask.to(mixture.dtype)

@@ -80,9 +80,10 @@ def run(args: argparse.Namespace) -> int:
     last = out / "checkpoints" / "last.ckpt"
     trainer.fit(module, datamodule=data, ckpt_path=str(last) if args.resume and last.exists()
                 else None)
-    best = checkpoints.best_model_path or str(last)
-    best_module = BaseModule.load_from_checkpoint(best, map_location="cpu", weights_only=False)
-    if trainer.is_global_zero:
+    if trainer.is_global_zero:  # the other DDP processes only trained
+        best = checkpoints.best_model_path or str(last)
+        best_module = BaseModule.load_from_checkpoint(best, map_location="cpu",
+                                                      weights_only=False)
         save_base(best_module.net, final)
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items()
                    if k.startswith("val_")}

@@ -19,10 +19,14 @@ META_KEYS = ("scenario_id", "current_step")
 
 
 def collate_windows(scenes: Sequence[dict[str, np.ndarray]]) -> dict:
-    """``model.batch.collate`` plus the windows' scenario ids and current steps."""
+    """``model.batch.collate`` plus the windows' scenario ids and current steps (lists), and
+    ``agent__current_step`` [A], each agent's window's current step (the loss's endpoint)."""
     meta = {k: [s[k].item() for s in scenes] for k in META_KEYS}
     batch = collate([{k: v for k, v in s.items() if k not in META_KEYS} for s in scenes])
     batch.update(meta)
+    counts = [int(s["agent__num_nodes"]) for s in scenes]
+    batch["agent__current_step"] = torch.repeat_interleave(
+        torch.tensor(meta["current_step"]), torch.tensor(counts))
     return batch
 
 

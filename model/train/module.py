@@ -67,9 +67,12 @@ class BaseModule(L.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         out = self.net(batch)
         n = len(batch["scenario_id"])
-        self.log("val_loss", qcnet_loss(out, batch, self.config)["total"], batch_size=n)
+        # Synced over DDP processes: every rank must see the same monitored val_minFDE, or
+        # their checkpoint callbacks name and rank the checkpoints differently.
+        self.log("val_loss", qcnet_loss(out, batch, self.config)["total"], batch_size=n,
+                 sync_dist=True)
         for name, value in self.focal_metrics(out, batch).items():
-            self.log(f"val_{name}", value.mean(), batch_size=value.numel(),
+            self.log(f"val_{name}", value.mean(), batch_size=value.numel(), sync_dist=True,
                      prog_bar=name in ("minFDE", "cv_minFDE"))
 
     def focal_metrics(self, out: dict, batch: dict) -> dict[str, torch.Tensor]:

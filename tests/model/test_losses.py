@@ -10,6 +10,7 @@ import torch
 
 from model.config import QCNetConfig
 from model.losses import agent_frame_targets, qcnet_loss
+from pipeline.config import TOTAL_STEPS
 
 T, F, K = 5, 6, 3
 CONFIG = QCNetConfig(num_historical_steps=T, num_future_steps=F, num_modes=K,
@@ -35,8 +36,9 @@ def random_case(seed: int, num_agents: int = 7):
     return batch, {k: v.requires_grad_() for k, v in outputs.items()}
 
 
-def loop_loss(outputs, batch):
-    """The spec's formulas written per agent, step and mode in float64."""
+def loop_loss(outputs, batch, endpoint: int = F - 1):
+    """The spec's formulas written per agent, step and mode in float64; the mixture term at
+    future step ``endpoint`` (the reference's: the last)."""
     pos = batch["agent__position"].double()
     head = batch["agent__heading"].double()
     mask = batch["agent__predict_mask"]
@@ -73,14 +75,14 @@ def loop_loss(outputs, batch):
         parts[f"reg_{stage}"] = sum(per_step) / F
     cls_terms = []
     for a in range(num_agents):
-        if not mask[a, -1]:
+        if not mask[a, T + endpoint]:
             continue
         logits = out["pi"][a].tolist()
         log_norm = math.log(sum(math.exp(x) for x in logits))
         mix = sum(
             math.exp(logits[k] - log_norm)
-            * math.exp(-nll(out["loc_refine"][a, k, -1].tolist(),
-                            out["scale_refine"][a, k, -1].tolist(), target[a, -1]))
+            * math.exp(-nll(out["loc_refine"][a, k, endpoint].tolist(),
+                            out["scale_refine"][a, k, endpoint].tolist(), target[a, endpoint]))
             for k in range(K)
         )
         cls_terms.append(-math.log(mix))
@@ -98,6 +100,27 @@ def test_loss_matches_loop(seed):
     for key, value in expected.items():
         assert loss[key].dim() == 0
         assert loss[key].item() == pytest.approx(value, rel=1e-4, abs=1e-4), key
+
+
+def test_streaming_windows_score_the_last_step_the_scenario_has():
+    batch, outputs = random_case(5)
+    # A window at the standard current step ends with the scenario: the reference's loss.
+    standard = TOTAL_STEPS - 1 - F
+    batch["agent__current_step"] = torch.full((len(batch["agent__heading"]),), standard)
+    loss = qcnet_loss(outputs, batch, CONFIG)
+    for key, value in loop_loss(outputs, batch).items():
+        assert loss[key].item() == pytest.approx(value, rel=1e-4, abs=1e-4), key
+    # Two steps later the window's last two future steps lie past the scenario.
+    batch["agent__current_step"] += 2
+    batch["agent__predict_mask"][:, -2:] = False  # as the window cutter leaves them
+    loss = qcnet_loss(outputs, batch, CONFIG)
+    expected = loop_loss(outputs, batch, endpoint=F - 3)
+    assert expected["cls"] != 0.0
+    for key, value in expected.items():
+        assert loss[key].item() == pytest.approx(value, rel=1e-4, abs=1e-4), key
+    # Without the current steps: the reference's last step, never observed here.
+    del batch["agent__current_step"]
+    assert qcnet_loss(outputs, batch, CONFIG)["cls"].item() == 0.0
 
 
 def test_classification_gradient_reaches_pi_only():

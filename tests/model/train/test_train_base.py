@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -82,3 +87,35 @@ def test_nan_loss_names_the_scenarios(shards, monkeypatch):
                         lambda *a: {"total": torch.tensor(float("nan"))})
     with pytest.raises(FloatingPointError, match=batch["scenario_id"][0]):
         module.training_step(batch, 0)
+
+
+def test_two_process_ddp_on_cpu(shards, tmp_path):
+    """``--devices 2``: Lightning's DDP launcher re-runs the command for rank 1 (so this runs
+    the console script, not pytest); the ranks split each epoch's windows and agree on the
+    monitored metric, so one set of checkpoints and one base come out."""
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [str(Path(sys.executable).with_name("tempens")), "train-base", "--shards", str(shards),
+         "--out", str(out), "--epochs", "1", "--max-train-windows", "8", "--batch-size", "2",
+         "--accelerator", "cpu", "--devices", "2"],
+        env=env, capture_output=True, text=True, timeout=600)
+    log = done.stdout + done.stderr
+    assert done.returncode == 0, log[-3000:]
+    assert "MEMBER: 2/2" in log and "Traceback" not in log
+    load_base(out / "base.ckpt", expected=QCNetConfig.for_variant(V50_60, "small"))
+    ranked = sorted(p.name for p in (out / "checkpoints").glob("epoch=*.ckpt"))
+    assert len(ranked) == 1, ranked
+    with (out / "logs" / "version_0" / "metrics.csv").open() as f:
+        steps = [int(row["step"]) for row in csv.DictReader(f)]
+    assert max(steps) == 1  # 8 windows / 2 ranks / batches of 2: 2 steps (0 and 1)
+
+
+def test_batches_carry_each_agents_current_step(shards):
+    data = WindowDataModule(shards, V50_60, batch_size=3)
+    data.setup()
+    batch = next(iter(data.train_dataloader()))
+    per_agent = batch["agent__current_step"]
+    assert per_agent.shape == batch["agent__batch"].shape
+    expected = torch.tensor(batch["current_step"])[batch["agent__batch"]]
+    assert torch.equal(per_agent, expected)
