@@ -171,7 +171,8 @@ def run(args: argparse.Namespace) -> int:
                                   "epochs": args.memory_epochs})
         rss = memory["rss_mib_per_epoch"]
         # The first epoch allocates the optimiser state and fills the allocator's pools;
-        # growth is the trend after it (a least-squares slope, robust to one noisy epoch).
+        # growth is the trend after it (a least-squares slope: less swayed by one noisy epoch
+        # than the last-minus-first difference).
         after = np.asarray(rss[1:])
         slope = float(np.polyfit(np.arange(len(after)), after, 1)[0]) if len(after) > 1 else 0.0
         memory["growth_after_first_epoch_mib"] = rss[-1] - rss[0]

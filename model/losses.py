@@ -56,8 +56,8 @@ def qcnet_loss(
     rows = torch.arange(num_agents, device=loc_p.device)
     endpoint = torch.full((num_agents,), num_future - 1, device=loc_p.device)
     if "agent__current_step" in batch:
-        last_step = TOTAL_STEPS - 1 - batch["agent__current_step"].to(loc_p.device)
-        endpoint = (last_step - 1).clamp(0, num_future - 1)  # future index of that step
+        steps_left = TOTAL_STEPS - 1 - batch["agent__current_step"].to(loc_p.device)
+        endpoint = (steps_left - 1).clamp(0, num_future - 1)  # future index of the last one
     cls_mask = reg_mask[rows, endpoint]  # [A]
     maskf = reg_mask.to(loc_p.dtype)
 

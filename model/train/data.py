@@ -24,9 +24,7 @@ def collate_windows(scenes: Sequence[dict[str, np.ndarray]]) -> dict:
     meta = {k: [s[k].item() for s in scenes] for k in META_KEYS}
     batch = collate([{k: v for k, v in s.items() if k not in META_KEYS} for s in scenes])
     batch.update(meta)
-    counts = [int(s["agent__num_nodes"]) for s in scenes]
-    batch["agent__current_step"] = torch.repeat_interleave(
-        torch.tensor(meta["current_step"]), torch.tensor(counts))
+    batch["agent__current_step"] = torch.tensor(meta["current_step"])[batch["agent__batch"]]
     return batch
 
 

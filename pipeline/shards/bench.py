@@ -52,6 +52,7 @@ AV2_SCENARIOS = 250_000  # train + val + test of the AV2 motion-forecasting data
 TARGET_MS = 4.0
 TARGET_BYTES = 60_000
 _VARIANTS = (V50_60, V40_70)
+_SHARDS_STAGES = ("load", "check", "encode")  # what `tempens shards` does per scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -242,10 +243,10 @@ def run(args: argparse.Namespace) -> int:
         raw = sum(p.stat().st_size for p in scenario_paths(folder))
         per_fixture[folder.name] = {
             **{f"{s}_ms": round(v, 3) for s, v in median.items()},
-            "ours_ms": round(median["load"] + median["check"] + median["encode"], 3),
-            "ours_min_ms": round(best["load"] + best["check"] + best["encode"], 3),
+            "ours_ms": round(sum(median[s] for s in _SHARDS_STAGES), 3),
+            "ours_min_ms": round(sum(best[s] for s in _SHARDS_STAGES), 3),
             "ours_with_windows_ms": round(
-                median["load"] + median["check"] + median["encode"] + median["windows"], 3),
+                sum(median[s] for s in (*_SHARDS_STAGES, "windows")), 3),
             "reader_ms": round(median["decode"] + median["decoded_windows"], 3),
             "av2_loaders_ms": round(1e3 * statistics.median(av2_times[folder.name]), 3),
             "encoded_bytes": sizes[folder.name],
