@@ -14,7 +14,7 @@ from model.checkpoint import save_base
 from model.config import QCNetConfig
 from model.train.data import WindowDataModule
 from model.train.memory import MemoryMonitor
-from model.train.module import BaseModule, run_outputs
+from model.train.module import TRAIN_AGENTS, BaseModule, run_outputs
 from pipeline.config import get_variant
 
 # Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-train-windows", type=int, default=None,
                         help="train on a fixed random subset of this many windows per epoch")
     parser.add_argument("--max-val-windows", type=int, default=None)
+    parser.add_argument("--train-agents", choices=sorted(TRAIN_AGENTS), default="all",
+                        help="agents the loss covers: all (the reference) or scored (AV2's "
+                             "scored and focal tracks: 1.7x faster steps on the synthetic world)")
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
     parser.add_argument("--accelerator", default="auto")
     parser.add_argument("--devices", default="auto",
@@ -76,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
                         callbacks=[checkpoints, memory],
                         logger=loggers, deterministic=True, gradient_clip_val=None,
                         log_every_n_steps=10)
-    module = BaseModule(hparams)
+    module = BaseModule(hparams, train_agents=args.train_agents)
     last = out / "checkpoints" / "last.ckpt"
     trainer.fit(module, datamodule=data, ckpt_path=str(last) if args.resume and last.exists()
                 else None)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import lightning as L
 import torch
+from av2.datasets.motion_forecasting.data_schema import TrackCategory
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, Logger
 from torch import nn
@@ -15,7 +16,9 @@ from model.losses import qcnet_loss
 from model.metrics import constant_velocity, displacement_metrics, to_agent_frame
 from model.qcnet import QCNet
 
-FOCAL = 3  # AV2 TrackCategory.FOCAL_TRACK, the agents validation scores
+FOCAL = TrackCategory.FOCAL_TRACK.value  # the agents validation scores
+#: Which agents training predicts: all (the reference) or AV2's scored and focal tracks.
+TRAIN_AGENTS = {"all": 0, "scored": TrackCategory.SCORED_TRACK.value}
 STEP_SECONDS = 0.1
 
 
@@ -44,16 +47,32 @@ class BaseModule(L.LightningModule):
     checkpoint of ours is loadable wherever a reference QCNet checkpoint is, and vice versa.
     """
 
-    def __init__(self, hparams: dict):
+    def __init__(self, hparams: dict, train_agents: str = "all"):
         super().__init__()
         self.save_hyperparameters(hparams)
         self.config = QCNetConfig.from_hparams(dict(hparams))
         self.net = QCNet(self.config)
+        if train_agents not in TRAIN_AGENTS:
+            raise ValueError(f"train_agents must be one of {sorted(TRAIN_AGENTS)}")
+        self.min_category = TRAIN_AGENTS[train_agents]
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         return self.net(batch)
 
+    def trained_agents(self, batch: dict) -> dict:
+        """``batch`` with only the agents training predicts and scores left in its predict mask.
+
+        The decoder skips agents with nothing to predict, so leaving out AV2's unscored
+        agents and track fragments (80 % of the synthetic world's) makes a step 1.7 times
+        faster; the encoder still sees every agent.
+        """
+        if self.min_category == 0:
+            return batch
+        keep = batch["agent__category"] >= self.min_category
+        return {**batch, "agent__predict_mask": batch["agent__predict_mask"] & keep[:, None]}
+
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        batch = self.trained_agents(batch)
         losses = qcnet_loss(self.net(batch), batch, self.config)
         if not torch.isfinite(losses["total"]):
             raise FloatingPointError(
@@ -65,6 +84,7 @@ class BaseModule(L.LightningModule):
         return losses["total"]
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
+        batch = self.trained_agents(batch)  # the focal agents validation scores stay in
         out = self.net(batch)
         n = len(batch["scenario_id"])
         # Synced over DDP processes: every rank must see the same monitored val_minFDE, or

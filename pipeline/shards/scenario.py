@@ -758,7 +758,7 @@ def _lane(buf, i, row, points, fallback, ids, counters, stack):
     start = i
     i, empty = _opens(buf, i, 123, 125)
     more = not empty
-    row[_L_SEEN] = 0
+    row[:] = 0
     while more:
         s, e, i = _key(buf, i)
         key = _lookup(buf, s, e, _LANE_KEYS[0], _LANE_KEYS[1])
@@ -805,7 +805,7 @@ def _crosswalk(buf, i, row, points, fallback, counters, stack):
     start = i
     i, empty = _opens(buf, i, 123, 125)
     more = not empty
-    row[_C_SEEN] = 0
+    row[:] = 0
     while more:
         s, e, i = _key(buf, i)
         key = _lookup(buf, s, e, _CROSSWALK_KEYS[0], _CROSSWALK_KEYS[1])
@@ -836,8 +836,9 @@ def _scan_map(buf):
     points = np.empty((n // 16 + 1, 3), dtype=np.float64)  # a point takes >= 19 bytes
     fallback = np.empty((3 * points.shape[0], 3), dtype=np.int64)
     ids = np.empty(n // 2 + 1, dtype=np.int64)
-    lanes = np.zeros((n // 128 + 1, _LANE_COLUMNS), dtype=np.int64)  # its keys take 191
-    crosswalks = np.zeros((n // 32 + 1, 6), dtype=np.int64)  # >= 35 bytes per crossing
+    # Not zeroed: sized for the worst case, zeroing them cost ~0.1 ms (each row is, when used).
+    lanes = np.empty((n // 128 + 1, _LANE_COLUMNS), dtype=np.int64)  # its keys take 191
+    crosswalks = np.empty((n // 32 + 1, 6), dtype=np.int64)  # >= 35 bytes per crossing
     counters = np.zeros(5, dtype=np.int64)
     stack = np.empty(_MAX_DEPTH, dtype=np.uint8)
     top_seen = 0

@@ -119,3 +119,31 @@ def test_batches_carry_each_agents_current_step(shards):
     assert per_agent.shape == batch["agent__batch"].shape
     expected = torch.tensor(batch["current_step"])[batch["agent__batch"]]
     assert torch.equal(per_agent, expected)
+
+
+def test_scored_training_predicts_only_scored_and_focal_agents(shards):
+    data = WindowDataModule(shards, V50_60, batch_size=2)
+    data.setup()
+    batch = next(iter(data.train_dataloader()))
+    hparams = QCNetConfig.for_variant(V50_60, "small").to_hparams()
+    scored = BaseModule(hparams, train_agents="scored").trained_agents(batch)
+    assert BaseModule(hparams).trained_agents(batch) is batch  # the reference: every agent
+    category = batch["agent__category"]
+    predicted = scored["agent__predict_mask"].any(-1)
+    assert predicted.any() and not predicted[category < 2].any()
+    keep = category >= 2
+    assert torch.equal(scored["agent__predict_mask"][keep], batch["agent__predict_mask"][keep])
+    assert batch["agent__predict_mask"][~keep].any()  # the fixtures have others to drop
+    # The loss then covers only those agents: changing another agent's future changes nothing.
+    module = BaseModule(hparams, train_agents="scored")
+    torch.manual_seed(0)
+    module.eval()
+    other = (~keep & batch["agent__predict_mask"].any(-1)).nonzero()[0, 0]
+    moved = {**batch, "agent__position": batch["agent__position"].clone()}
+    moved["agent__position"][other, V50_60.num_historical_steps:] += 5.0
+    with torch.no_grad():
+        first = module.training_step(batch, 0)
+        second = module.training_step(moved, 0)
+    assert torch.equal(first, second)
+    with pytest.raises(ValueError, match="train_agents"):
+        BaseModule(hparams, train_agents="focal")
