@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import struct
 import zlib
 
@@ -66,10 +65,11 @@ _D1, _D2, _D3, _GRAD = 0, 1, 2, 3  # per-track agent predictors
 _SCALAR_FIELDS = ("scenario_id", "city", "num_steps", "focal_index", "av_index")
 _AV = "AV"
 _GROUPS = (("lane", True), ("crosswalk", False))  # polyline groups: with a centreline?
-_UUID = "[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}"
-_UUIDS = re.compile(f"(?:{_UUID},)*{_UUID}")  # comma-joined canonical UUIDs
 _HEX_DIGITS = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
-_UUID_HEX = np.array([i for i in range(36) if i not in (8, 13, 18, 23)])  # digit positions
+_HEX_VALUE = np.full(256, 255, dtype=np.uint8)  # a byte's hex digit value, 255 if none
+_HEX_VALUE[_HEX_DIGITS] = np.arange(16)
+_UUID_DASHES = np.array([8, 13, 18, 23])
+_UUID_HEX = np.array([i for i in range(36) if i not in _UUID_DASHES])  # digit positions
 
 
 class CodecError(ValueError):
@@ -940,23 +940,37 @@ class _Reader:
             raise CodecError(f"corrupt {self.what} part (stream sizes do not add up)")
 
 
-def _id_kind(track_id: np.ndarray, av_index: int) -> str:
-    """How the ids other than the AV's are stored: 16-byte UUIDs (AV2's usual ids), integers
-    (its older ones) or as JSON strings."""
-    others = [t for i, t in enumerate(track_id.tolist()) if i != av_index]
+def _uuid_bytes(ids: list[str]) -> np.ndarray | None:
+    """The 16 bytes [N, 16] of each id if every one is a canonical lowercase UUID, else None."""
+    if not ids or any(len(t) != 36 for t in ids):
+        return None
+    text = "".join(ids)
+    if not text.isascii():
+        return None
+    chars = np.frombuffer(text.encode("ascii"), dtype=np.uint8).reshape(-1, 36)
+    digits = _HEX_VALUE[chars[:, _UUID_HEX]]
+    if (chars[:, _UUID_DASHES] != ord("-")).any() or (digits > 15).any():
+        return None
+    return (digits[:, 0::2] << 4) | digits[:, 1::2]
+
+
+def _id_kind(track_id: np.ndarray, av_index: int) -> tuple[str, np.ndarray | None]:
+    """How the ids other than the AV's are stored: 16-byte UUIDs (AV2's usual ids, returned
+    as bytes), integers (its older ones) or as JSON strings."""
+    others = np.delete(track_id, av_index).tolist()
     if track_id[av_index] != _AV:
-        return "json"
-    if _UUIDS.fullmatch(",".join(others)):
-        return "uuid"
+        return "json", None
+    uuids = _uuid_bytes(others)
+    if uuids is not None:
+        return "uuid", uuids
     if all(t.isascii() and t.isdigit() and str(int(t)) == t and int(t) < 2**32 for t in others):
-        return "int"
-    return "json"
+        return "int", None
+    return "json", None
 
 
 def encode_scene(record: ScenarioRecord) -> bytes:
     """The scene part of ``record``: scalars, tracks and the per-step agent arrays."""
-    kind = _id_kind(record.track_id, record.av_index)
-    others = np.delete(record.track_id, record.av_index).tolist()
+    kind, uuids = _id_kind(record.track_id, record.av_index)
     out = _Writer([*(getattr(record, name) for name in _SCALAR_FIELDS), len(record.track_id),
                    kind, record.track_id.tolist() if kind == "json" else None])
     observed = np.ascontiguousarray(record.observed)
@@ -964,13 +978,14 @@ def encode_scene(record: ScenarioRecord) -> bytes:
     out.bytes(record.track_category)
     out.bytes(np.packbits(observed))
     if kind == "uuid":
-        out.bytes(np.frombuffer(bytes.fromhex("".join(others).replace("-", "")), np.uint8))
+        out.bytes(uuids)
     z, methods = _encode_agents(
         observed, *(np.ascontiguousarray(a, dtype=np.float32).view(np.uint32) for a in (
             record.position, record.velocity, record.heading[..., None])))
     out.bytes(methods)
     if kind == "int":
-        out.uints(_differences(np.array([int(t) for t in others], dtype=np.int64), 1))
+        others = np.delete(record.track_id, record.av_index)
+        out.uints(_differences(others.astype(np.int64), 1))
     for stream in z:
         out.uints(stream)
     return out.finish(SCENE_MAGIC)

@@ -186,19 +186,19 @@ def load_scenario(scenario_dir: Path) -> ScenarioRecord:
     return ScenarioRecord(**tracks, **lanes, source=parquet)
 
 
-def _constants_from_statistics(parquet: pq.ParquetFile) -> dict[str, object]:
+def _constants_from_statistics(meta: pq.FileMetaData, index: dict[str, int]) -> dict[str, object]:
     """Per-scenario constant columns whose row-group statistics say min == max everywhere.
 
     Reading those columns decodes a string per row for one value; AV2's own files carry
     statistics (the pandas/pyarrow writer's default), files without them are read.
+    ``index`` maps column names to their positions in ``meta``.
     """
-    meta = parquet.metadata
-    index = {meta.schema.column(i).name: i for i in range(meta.num_columns)}
     out = {}
+    groups = [meta.row_group(g) for g in range(meta.num_row_groups)]
     for name in _CONSTANT_COLUMNS:
         seen = set()
-        for group in range(meta.num_row_groups):
-            stats = meta.row_group(group).column(index[name]).statistics
+        for group in groups:
+            stats = group.column(index[name]).statistics
             if stats is None or not stats.has_min_max or stats.null_count or \
                     stats.min != stats.max:
                 break
@@ -222,11 +222,13 @@ def _read_tracks(path: Path) -> dict:
         raise ScenarioError(path, "missing scenario parquet")
     try:
         parquet = pq.ParquetFile(path, read_dictionary=list(_DICTIONARY_COLUMNS))
-        names = set(parquet.schema_arrow.names)
-        missing = [c for c in _COLUMNS if c not in names]
+        meta = parquet.metadata
+        # The Parquet schema's leaves, not schema_arrow: building that costs 30 us a file.
+        index = {meta.schema.column(i).path: i for i in range(meta.num_columns)}
+        missing = [c for c in _COLUMNS if c not in index]
         if missing:
             raise ScenarioError(path, f"missing columns {missing}")
-        constants = _constants_from_statistics(parquet)
+        constants = _constants_from_statistics(meta, index)
         wanted = [c for c in _COLUMNS if c not in constants]
         table = parquet.read(columns=wanted, use_threads=False)
     except (OSError, pa.ArrowException) as err:

@@ -186,14 +186,33 @@ def test_round_trip_of_other_track_ids(records, austin, names):
     other = next(i for i in range(len(track_id)) if i != rec.av_index)
     track_id[rec.av_index], track_id[other] = names
     renamed = dataclasses.replace(rec, track_id=np.asarray(track_id, dtype=str))
-    assert codec._id_kind(renamed.track_id, renamed.av_index) == "json"
+    assert codec._id_kind(renamed.track_id, renamed.av_index)[0] == "json"
+    assert_same_record(renamed, decode_record(encode_record(renamed)))
+
+
+@pytest.mark.parametrize("change", ["split", "non-ascii", "upper"])
+def test_near_uuids_go_as_strings(records, fixture_id, change):
+    """Ids that only look like UUIDs once joined, or differ from one in a character."""
+    rec = records(fixture_id)
+    if rec.city == "austin":
+        pytest.skip("integer track ids")
+    track_id = rec.track_id.tolist()
+    a, b = [i for i in range(len(track_id)) if i != rec.av_index][:2]
+    if change == "split":  # 35 + 37 characters whose concatenation is two UUIDs
+        track_id[a], track_id[b] = track_id[a][:-1], track_id[a][-1] + track_id[b]
+    elif change == "non-ascii":
+        track_id[a] = track_id[a][:-1] + "\u00e9"
+    else:
+        track_id[a] = track_id[a].upper()
+    renamed = dataclasses.replace(rec, track_id=np.asarray(track_id, dtype=str))
+    assert codec._id_kind(renamed.track_id, renamed.av_index)[0] == "json"
     assert_same_record(renamed, decode_record(encode_record(renamed)))
 
 
 def test_track_id_kinds(records, fixture_id):
     rec = records(fixture_id)
-    assert codec._id_kind(rec.track_id, rec.av_index) == ("int" if rec.city == "austin"
-                                                           else "uuid")
+    assert codec._id_kind(rec.track_id, rec.av_index)[0] == ("int" if rec.city == "austin"
+                                                              else "uuid")
 
 
 def test_signed_zero_in_a_quantised_map(records, austin):
