@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import json
 import math
 from dataclasses import dataclass, field, fields
 from functools import cached_property
@@ -416,7 +417,7 @@ _C_ID, _C_EDGE1, _C_EDGE2, _C_EDGE1_N, _C_EDGE2_N, _C_SEEN = range(6)
 _N_POINTS, _N_IDS, _N_FALLBACK, _N_LANES, _N_CROSSWALKS = range(5)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _ws(buf, i):
     n = buf.size
     while i < n:
@@ -427,26 +428,26 @@ def _ws(buf, i):
     return i
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _peek(buf, i):
     if i >= buf.size:
-        raise ValueError("unexpected end of file", i)
+        raise ValueError("unexpected end of file")
     return buf[i]
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _expect(buf, i, char):
     i = _ws(buf, i)
     if _peek(buf, i) != char:
-        raise ValueError("unexpected character", i)
+        raise ValueError("unexpected character")
     return i + 1
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _string(buf, i):
     """(start, end) of the contents of the string opening at ``i``, and the index past it."""
     if _peek(buf, i) != 34:
-        raise ValueError("expected a string", i)
+        raise ValueError("expected a string")
     start = i + 1
     i = start
     while i < buf.size:
@@ -454,19 +455,19 @@ def _string(buf, i):
         if c == 34:
             return start, i, i + 1
         if c < 32:
-            raise ValueError("control character in string", i)
+            raise ValueError("control character in string")
         i += 2 if c == 92 else 1
-    raise ValueError("unterminated string", start - 1)
+    raise ValueError("unterminated string")
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _key(buf, i):
     """Parse ``"key":`` at ``i``; returns the key's span and the index past the colon."""
     s, e, i = _string(buf, _ws(buf, i))
     return s, e, _expect(buf, i, 58)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _lookup(buf, s, e, names, lengths):
     """Index of ``buf[s:e]`` in a name table, or -1."""
     m = e - s
@@ -480,22 +481,22 @@ def _lookup(buf, s, e, names, lengths):
     return -1
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _literal(buf, i, word):
     for j in range(word.size):
         if _peek(buf, i + j) != word[j]:
-            raise ValueError("invalid literal", i)
+            raise ValueError("invalid literal")
     return i + word.size
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def _split(a):
     c = 134217729.0 * a  # Dekker's split: 2**27 + 1
     hi = c - (c - a)
     return hi, a - hi
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def _divide_exact(m, p):
     """``m / p`` correctly rounded for 2**53 < m < 2**63 and an exact power of ten ``p``.
 
@@ -521,18 +522,17 @@ def _divide_exact(m, p):
     return s, (ulp * 0.5 - e > tol) and (below * 0.5 + e > tol)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _number(buf, i):
     """Parse the JSON number at ``i``: (value, end, exact); not exact asks for float()."""
     n = buf.size
-    start = i
     negative = False
     if i < n and buf[i] == 45:
         negative = True
         i += 1
     c = _peek(buf, i)
     if c == 78 or c == 73:  # NaN, Infinity: Python's json accepts them
-        raise ValueError("non-finite number", start)
+        raise ValueError("non-finite number")
     mantissa = 0
     digits = 0
     exp10 = 0
@@ -550,12 +550,12 @@ def _number(buf, i):
                 exp10 += 1
             i += 1
     else:
-        raise ValueError("invalid number", start)
+        raise ValueError("invalid number")
     if i < n and buf[i] == 46:
         integral = False
         i += 1
         if not (i < n and 48 <= buf[i] <= 57):
-            raise ValueError("invalid number", start)
+            raise ValueError("invalid number")
         while i < n and 48 <= buf[i] <= 57:
             d = buf[i] - 48
             if digits == 0 and d == 0:
@@ -575,7 +575,7 @@ def _number(buf, i):
             sign = -1 if buf[i] == 45 else 1
             i += 1
         if not (i < n and 48 <= buf[i] <= 57):
-            raise ValueError("invalid number", start)
+            raise ValueError("invalid number")
         e = 0
         while i < n and 48 <= buf[i] <= 57:
             if e < 100000:
@@ -598,16 +598,15 @@ def _number(buf, i):
     return (-value if negative else value), i, exact
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _integer(buf, i):
     """Parse a JSON integer (an id) at ``i``: (value, end)."""
-    start = i
     negative = False
     if i < buf.size and buf[i] == 45:
         negative = True
         i += 1
     if not 48 <= _peek(buf, i) <= 57:
-        raise ValueError("expected an integer", start)
+        raise ValueError("expected an integer")
     value = 0
     digits = 0
     while i < buf.size and 48 <= buf[i] <= 57:
@@ -615,13 +614,13 @@ def _integer(buf, i):
         digits += 1
         i += 1
     if digits > 18:
-        raise ValueError("integer too large", start)
+        raise ValueError("integer too large")
     if i < buf.size and (buf[i] == 46 or buf[i] == 101 or buf[i] == 69):
-        raise ValueError("expected an integer", start)
+        raise ValueError("expected an integer")
     return (-value if negative else value), i
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _next(buf, i, close):
     """After an element: index past ``,`` (more: True) or past ``close`` (more: False)."""
     i = _ws(buf, i)
@@ -630,10 +629,10 @@ def _next(buf, i, close):
         return i + 1, True
     if c == close:
         return i + 1, False
-    raise ValueError("expected ',' or a closing bracket", i)
+    raise ValueError("expected ',' or a closing bracket")
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _opens(buf, i, char, close):
     """Index past the opening ``char`` at ``i`` and whether the container is empty."""
     i = _ws(buf, _expect(buf, i, char))
@@ -642,7 +641,7 @@ def _opens(buf, i, char, close):
     return i, False
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def _skip(buf, i, stack):
     """Validate and skip the JSON value at ``i``; returns the index past it."""
     depth = 0
@@ -656,7 +655,7 @@ def _skip(buf, i, stack):
                 i = j + 1
             else:
                 if depth == stack.size:
-                    raise ValueError("nesting too deep", i)
+                    raise ValueError("nesting too deep")
                 stack[depth] = c
                 depth += 1
                 i = j
@@ -686,12 +685,12 @@ def _skip(buf, i, stack):
                 depth -= 1
                 i += 1
             else:
-                raise ValueError("expected ',' or a closing bracket", i)
+                raise ValueError("expected ',' or a closing bracket")
         if depth == 0:
             return i
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def _points(buf, i, points, fallback, counters, stack):
     """Parse a list of {"x", "y", "z"} objects into ``points``: (first, count, end)."""
     first = counters[_N_POINTS]
@@ -700,7 +699,7 @@ def _points(buf, i, points, fallback, counters, stack):
     while more:
         k = counters[_N_POINTS]
         if k == points.shape[0]:
-            raise ValueError("too many points", i)
+            raise ValueError("too many points")
         i, empty = _opens(buf, i, 123, 125)
         seen = 0
         more_keys = not empty
@@ -723,13 +722,13 @@ def _points(buf, i, points, fallback, counters, stack):
                 i = _skip(buf, i, stack)
             i, more_keys = _next(buf, i, 125)
         if seen != 7:
-            raise ValueError("point without x, y and z", i)
+            raise ValueError("point without x, y and z")
         counters[_N_POINTS] = k + 1
         i, more = _next(buf, i, 93)
     return first, counters[_N_POINTS] - first, i
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def _ids(buf, i, ids, counters):
     """Parse a list of integer ids into ``ids``: (first, count, end)."""
     first = counters[_N_IDS]
@@ -738,26 +737,27 @@ def _ids(buf, i, ids, counters):
     while more:
         k = counters[_N_IDS]
         if k == ids.size:
-            raise ValueError("too many ids", i)
+            raise ValueError("too many ids")
         ids[k], i = _integer(buf, _ws(buf, i))
         counters[_N_IDS] = k + 1
         i, more = _next(buf, i, 93)
     return first, counters[_N_IDS] - first, i
 
 
-@nb.njit(cache=True)
-def _enum(buf, i, names, lengths, what):
+@nb.njit(cache=True, _nrt=False)
+def _enum(buf, i, names, lengths, marks):
     s, e, i = _string(buf, _ws(buf, i))
     code = _lookup(buf, s, e, names, lengths)
     if code < 0:
-        raise ValueError(what, s)
+        if marks:
+            raise ValueError("unknown lane mark type")
+        raise ValueError("unknown lane type")
     return code, i
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def _lane(buf, i, row, points, fallback, ids, counters, stack):
     """Parse one lane segment object into ``row`` (a _LANE_COLUMNS table row)."""
-    start = i
     i, empty = _opens(buf, i, 123, 125)
     more = not empty
     row[:] = 0
@@ -768,9 +768,9 @@ def _lane(buf, i, row, points, fallback, ids, counters, stack):
         if key == _L_ID:
             row[_L_ID], i = _integer(buf, i)
         elif key == _L_TYPE:
-            row[_L_TYPE], i = _enum(buf, i, _LANE_TYPES[0], _LANE_TYPES[1], "unknown lane type")
+            row[_L_TYPE], i = _enum(buf, i, _LANE_TYPES[0], _LANE_TYPES[1], False)
         elif key == _L_LEFT_MARK or key == _L_RIGHT_MARK:
-            row[key], i = _enum(buf, i, _MARK_TYPES[0], _MARK_TYPES[1], "unknown lane mark type")
+            row[key], i = _enum(buf, i, _MARK_TYPES[0], _MARK_TYPES[1], True)
         elif key == _L_INTERSECTION:  # index into True, False, None
             c = _peek(buf, i)
             if c == 116:
@@ -797,14 +797,13 @@ def _lane(buf, i, row, points, fallback, ids, counters, stack):
             row[_L_SEEN] |= 1 << key
         i, more = _next(buf, i, 125)
     if row[_L_SEEN] != (1 << 12) - 1:
-        raise ValueError("lane segment without all of its keys", start)
+        raise ValueError("lane segment without all of its keys")
     return i
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def _crosswalk(buf, i, row, points, fallback, counters, stack):
     """Parse one pedestrian crossing object into ``row``."""
-    start = i
     i, empty = _opens(buf, i, 123, 125)
     more = not empty
     row[:] = 0
@@ -822,17 +821,17 @@ def _crosswalk(buf, i, row, points, fallback, counters, stack):
             row[_C_SEEN] |= 1 << key
         i, more = _next(buf, i, 125)
     if row[_C_SEEN] != 7:
-        raise ValueError("pedestrian crossing without id, edge1 and edge2", start)
+        raise ValueError("pedestrian crossing without id, edge1 and edge2")
     return i
 
 
-@nb.njit(cache=True)
-def _scan_map(buf):
+def _scan_map(buf: np.ndarray) -> tuple:
     """Scan a whole map JSON document.
 
     Returns (points [K, 3] float64, fallback [F, 3] (flat point index, start, end) of numbers
     float() must parse, ids [I] int64, lanes [L, _LANE_COLUMNS] int64, crosswalks [C, 6]
-    int64, which top-level keys were present (bit 0 lanes, bit 1 crossings)).
+    int64, which top-level keys were present (bit 0 lanes, bit 1 crossings)); raises
+    ValueError(message) on invalid input.
     """
     n = buf.size
     points = np.empty((n // 16 + 1, 3), dtype=np.float64)  # a point takes >= 19 bytes
@@ -843,6 +842,19 @@ def _scan_map(buf):
     crosswalks = np.empty((n // 32 + 1, 6), dtype=np.int64)  # >= 35 bytes per crossing
     counters = np.zeros(5, dtype=np.int64)
     stack = np.empty(_MAX_DEPTH, dtype=np.uint8)
+    top_seen = _scan_document(buf, points, fallback, ids, lanes, crosswalks, counters, stack)
+    return (points[:counters[_N_POINTS]], fallback[:counters[_N_FALLBACK]],
+            ids[:counters[_N_IDS]], lanes[:counters[_N_LANES]],
+            crosswalks[:counters[_N_CROSSWALKS]], top_seen)
+
+
+# Without the runtime (``_nrt=False``): every helper inlined into these loops took and dropped
+# an atomic reference to ``buf`` (12 % of the scan). Hence the caller's arrays, and exception
+# messages without the offending byte offset (``_read_map`` locates syntax errors instead).
+@nb.njit(cache=True, _nrt=False)
+def _scan_document(buf, points, fallback, ids, lanes, crosswalks, counters, stack):
+    """The body of ``_scan_map``: fills the arrays, returns which top-level keys it saw."""
+    n = buf.size
     top_seen = 0
     i, empty = _opens(buf, 0, 123, 125)
     more = not empty
@@ -860,22 +872,20 @@ def _scan_map(buf):
                 if key == 0:
                     k = counters[_N_LANES]
                     if k == lanes.shape[0]:
-                        raise ValueError("too many lane segments", i)
+                        raise ValueError("too many lane segments")
                     i = _lane(buf, i, lanes[k], points, fallback, ids, counters, stack)
                     counters[_N_LANES] = k + 1
                 else:
                     k = counters[_N_CROSSWALKS]
                     if k == crosswalks.shape[0]:
-                        raise ValueError("too many pedestrian crossings", i)
+                        raise ValueError("too many pedestrian crossings")
                     i = _crosswalk(buf, i, crosswalks[k], points, fallback, counters, stack)
                     counters[_N_CROSSWALKS] = k + 1
                 i, more_items = _next(buf, i, 125)
         i, more = _next(buf, i, 125)
     if _ws(buf, i) != n:
-        raise ValueError("trailing data after the map object", i)
-    return (points[:counters[_N_POINTS]], fallback[:counters[_N_FALLBACK]],
-            ids[:counters[_N_IDS]], lanes[:counters[_N_LANES]],
-            crosswalks[:counters[_N_CROSSWALKS]], top_seen)
+        raise ValueError("trailing data after the map object")
+    return top_seen
 
 
 class _Map(NamedTuple):
@@ -901,6 +911,15 @@ _MAP_ERRORS = {
 }
 
 
+def _syntax_error(raw: bytes) -> str:
+    """Where the stdlib parser fails on ``raw`` (line, column, byte), or "" if it does not."""
+    try:
+        json.loads(raw)
+    except (ValueError, RecursionError) as err:
+        return f" ({err})"
+    return ""
+
+
 def _read_map(path: Path) -> dict:
     """The map half of a record from ``log_map_archive_*.json``."""
     try:
@@ -912,8 +931,7 @@ def _read_map(path: Path) -> dict:
     try:
         points, fallback, ids, lanes, crosswalks, top_seen = _scan_map(buf)
     except ValueError as err:
-        message, offset = err.args if len(err.args) == 2 else (str(err), -1)
-        raise ScenarioError(path, f"invalid map JSON: {message} at byte {offset}") from err
+        raise ScenarioError(path, f"invalid map JSON: {err}{_syntax_error(raw)}") from err
     for index, start, end in fallback:
         points.flat[index] = float(raw[start:end])
     if not top_seen & 1 or lanes.shape[0] == 0:
