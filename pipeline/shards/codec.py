@@ -148,7 +148,8 @@ def _tokenize(z):
     """Hybrid-integer tokens (delta-coded, uint8) and packed low bits of values < 2**32."""
     n = z.size
     tokens = np.empty(n, dtype=np.uint8)
-    raw = np.zeros(4 * n + 4, dtype=np.uint8)  # at most 30 bits a value, plus a spill
+    # Not zeroed: every byte before the final position is written whole (4-byte stores).
+    raw = np.empty(4 * n + 4, dtype=np.uint8)  # at most 30 bits a value, plus a spill
     acc = 0  # bits not yet written whole: fewer than 8
     held = 0
     pos = 0
