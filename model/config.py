@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -118,6 +118,37 @@ class QCNetConfig:
             and (include_optim or not f.metadata.get("optim", False))
             and getattr(self, f.name) != getattr(other, f.name)
         ]
+
+    def with_overrides(self, items: Sequence[str]) -> QCNetConfig:
+        """A copy with ``NAME=VALUE`` settings applied (``None`` for an optional field).
+
+        Only architecture fields the variant does not fix can be set: the steps and modes come
+        from the variant, the optimiser fields from their own options.
+        """
+        fixed = {"num_historical_steps", "num_future_steps", "num_modes", "extra"}
+        settable = {f.name: f for f in dataclasses.fields(self)
+                    if f.name not in fixed and not f.metadata.get("optim", False)}
+        changes: dict[str, Any] = {}
+        for item in items:
+            name, sep, text = item.partition("=")
+            if not sep or name not in settable:
+                raise ValueError(f"cannot set {item!r}: expected NAME=VALUE with NAME one of "
+                                 f"{', '.join(sorted(settable))}")
+            kind = str(settable[name].type)
+            try:
+                if text == "None" and "None" in kind:
+                    changes[name] = None
+                elif kind.startswith("bool"):
+                    changes[name] = {"true": True, "false": False}[text.lower()]
+                elif kind.startswith("int"):
+                    changes[name] = int(text)
+                elif kind.startswith("float"):
+                    changes[name] = float(text)
+                else:
+                    changes[name] = text
+            except (KeyError, ValueError):
+                raise ValueError(f"cannot set {item!r}: {name} must be {kind}") from None
+        return dataclasses.replace(self, **changes)
 
     @classmethod
     def for_variant(cls, variant: Variant, size: Literal["full", "small"] = "full") -> QCNetConfig:

@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-agents", choices=sorted(TRAIN_AGENTS), default="all",
                         help="agents the loss covers: all (the reference) or scored (AV2's "
                              "scored and focal tracks: 1.7x faster steps on the synthetic world)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="change an architecture hyperparameter of the configuration, e.g. "
+                             "--set pl2a_radius=30 (repeatable; saved in the checkpoint)")
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
     parser.add_argument("--accelerator", default="auto")
     parser.add_argument("--devices", default="auto",
@@ -54,7 +57,7 @@ def hparams_for(args: argparse.Namespace) -> dict:
     variant = get_variant(args.variant)
     recipe = RECIPES[args.config]
     epochs = args.epochs or recipe["epochs"]
-    config = QCNetConfig.for_variant(variant, size=args.config)
+    config = QCNetConfig.for_variant(variant, size=args.config).with_overrides(args.set)
     config = dataclasses.replace(config, lr=args.lr or recipe["lr"], T_max=epochs)
     return dataclasses.asdict(config)
 

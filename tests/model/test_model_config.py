@@ -58,3 +58,27 @@ def test_differences_ignore_optimiser_unless_asked():
 def test_none_spans_mean_all_history_steps():
     config = QCNetConfig(time_span=None, num_t2m_steps=None, num_historical_steps=40)
     assert (config.span, config.t2m_steps) == (40, 40)
+
+
+def test_overrides_change_only_settable_fields():
+    small = QCNetConfig.for_variant(V50_60, "small")
+    changed = small.with_overrides(["pl2a_radius=30", "num_freq_bands=16", "time_span=None",
+                                    "dropout=0.2"])
+    assert (changed.pl2a_radius, changed.num_freq_bands, changed.time_span, changed.dropout) == (
+        30.0, 16, None, 0.2)
+    assert changed.differences(small) == ["num_freq_bands", "dropout", "time_span",
+                                          "pl2a_radius"]
+    assert small.with_overrides([]) == small
+
+
+@pytest.mark.parametrize("item, message", [
+    ("num_future_steps=70", "NAME one of"),  # the variant's
+    ("lr=1", "NAME one of"),  # its own option
+    ("hidden=64", "NAME one of"),
+    ("hidden_dim", "NAME=VALUE"),
+    ("hidden_dim=wide", "must be int"),
+    ("num_recurrent_steps=7", "must divide"),
+])
+def test_bad_overrides_are_refused(item, message):
+    with pytest.raises(ValueError, match=message):
+        QCNetConfig.for_variant(V50_60, "small").with_overrides([item])
