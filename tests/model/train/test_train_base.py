@@ -147,3 +147,14 @@ def test_scored_training_predicts_only_scored_and_focal_agents(shards):
     assert torch.equal(first, second)
     with pytest.raises(ValueError, match="train_agents"):
         BaseModule(hparams, train_agents="focal")
+
+
+def test_set_changes_the_trained_configuration():
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    args = parser.parse_args(["--set", "pl2a_radius=30", "--set", "num_freq_bands=16"])
+    config = QCNetConfig.from_hparams(command.hparams_for(args))
+    small = QCNetConfig.for_variant(V50_60, "small")
+    assert config.differences(small) == ["num_freq_bands", "pl2a_radius"]
+    with pytest.raises(ValueError, match="cannot set"):
+        command.hparams_for(parser.parse_args(["--set", "num_modes=3"]))
