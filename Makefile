@@ -56,9 +56,12 @@ synth-report: $(STAMP)
 shards: $(STAMP)
 	$(TEMPENS) shards --root $(AV2_ROOT) --out $(SHARDS)
 
+# The small recipe's budget assumes two CPU processes (Lightning DDP over gloo); on GPUs:
+#   make train-base CONFIG=full BASE_DEVICES="--accelerator gpu --devices 8"
+BASE_DEVICES ?= --accelerator cpu --devices 2
 train-base: $(STAMP)
 	$(TEMPENS) train-base --variant $(VARIANT) --config $(CONFIG) --shards $(SHARDS) \
-		--out $(dir $(BASE_CKPT)) $(TRAIN_BASE_ARGS)
+		--out $(dir $(BASE_CKPT)) $(BASE_DEVICES) $(TRAIN_BASE_ARGS)
 
 cache-queries: $(STAMP)
 	$(TEMPENS) cache-queries --variant $(VARIANT) --split train --base-ckpt $(BASE_CKPT) \

@@ -168,20 +168,23 @@ class QCNetConfig:
             return cls(**timing, num_t2m_steps=t2m)
         if size == "small":
             # Widths, depths and especially the edge counts (radii, spans) shrink: the
-            # per-edge Fourier embeddings and attention dominate the cost.
+            # per-edge Fourier embeddings and attention dominate the cost. The map radii and
+            # frequencies are what the base needs to follow lanes through a junction: with
+            # pl2a 20 m, pl2m 50 m and 8 bands it reached val minFDE6 12.1 m on the demo
+            # world, with these 8.0 m, in the same time.
             return cls(
                 **timing,
                 hidden_dim=64,
-                num_freq_bands=8,
+                num_freq_bands=16,
                 num_map_layers=1,
                 num_agent_layers=1,
                 num_dec_layers=1,
                 num_heads=4,
                 head_dim=16,
                 pl2pl_radius=50,
-                pl2a_radius=20,
+                pl2a_radius=30,
                 a2a_radius=20,
-                pl2m_radius=50,
+                pl2m_radius=80,
                 a2m_radius=50,
                 time_span=5,
                 num_t2m_steps=min(10, variant.num_historical_steps),

@@ -18,12 +18,15 @@ from model.train.module import TRAIN_AGENTS, BaseModule, run_outputs
 from pipeline.config import get_variant
 
 # Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
-# `small` fits the embedded default on one CPU thread in about a quarter of an hour. Its
-# windows per epoch are the budget; small batches won: with the same 1,600 windows, batches
-# of 4 at lr 1e-3 reached val minFDE 13.3 m against 15.7 m for batches of 16 at 2e-3.
+# `small` fits the embedded default on two CPU processes (`--accelerator cpu --devices 2`)
+# in about 17 minutes. Its windows per epoch (the total over the processes) are the budget;
+# small batches won: with the same 1,600 windows, batches of 4 at lr 1e-3 reached val minFDE
+# 13.3 m against 15.7 m for batches of 16 at 2e-3. It trains on the scored agents only.
 RECIPES = {
-    "full": {"epochs": 64, "batch_size": 32, "lr": 5e-4, "max_train_windows": None},
-    "small": {"epochs": 4, "batch_size": 4, "lr": 1e-3, "max_train_windows": 1000},
+    "full": {"epochs": 64, "batch_size": 32, "lr": 5e-4, "max_train_windows": None,
+             "train_agents": "all"},
+    "small": {"epochs": 4, "batch_size": 4, "lr": 1e-3, "max_train_windows": 2600,
+              "train_agents": "scored"},
 }
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,9 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-train-windows", type=int, default=None,
                         help="train on a fixed random subset of this many windows per epoch")
     parser.add_argument("--max-val-windows", type=int, default=None)
-    parser.add_argument("--train-agents", choices=sorted(TRAIN_AGENTS), default="all",
-                        help="agents the loss covers: all (the reference) or scored (AV2's "
-                             "scored and focal tracks: 1.7x faster steps on the synthetic world)")
+    parser.add_argument("--train-agents", choices=sorted(TRAIN_AGENTS), default=None,
+                        help="agents the loss covers: all (the reference; full's default) or "
+                             "scored (AV2's scored and focal tracks; small's default)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="change an architecture hyperparameter of the configuration, e.g. "
                              "--set pl2a_radius=30 (repeatable; saved in the checkpoint)")
@@ -82,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                         callbacks=[checkpoints, memory],
                         logger=loggers, deterministic=True, gradient_clip_val=None,
                         log_every_n_steps=10)
-    module = BaseModule(hparams, train_agents=args.train_agents)
+    module = BaseModule(hparams, train_agents=args.train_agents or recipe["train_agents"])
     last = out / "checkpoints" / "last.ckpt"
     trainer.fit(module, datamodule=data, ckpt_path=str(last) if args.resume and last.exists()
                 else None)

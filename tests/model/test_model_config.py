@@ -62,10 +62,10 @@ def test_none_spans_mean_all_history_steps():
 
 def test_overrides_change_only_settable_fields():
     small = QCNetConfig.for_variant(V50_60, "small")
-    changed = small.with_overrides(["pl2a_radius=30", "num_freq_bands=16", "time_span=None",
+    changed = small.with_overrides(["pl2a_radius=35", "num_freq_bands=12", "time_span=None",
                                     "dropout=0.2"])
     assert (changed.pl2a_radius, changed.num_freq_bands, changed.time_span, changed.dropout) == (
-        30.0, 16, None, 0.2)
+        35.0, 12, None, 0.2)
     assert changed.differences(small) == ["num_freq_bands", "dropout", "time_span",
                                           "pl2a_radius"]
     assert small.with_overrides([]) == small

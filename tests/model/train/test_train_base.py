@@ -152,7 +152,7 @@ def test_scored_training_predicts_only_scored_and_focal_agents(shards):
 def test_set_changes_the_trained_configuration():
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)
-    args = parser.parse_args(["--set", "pl2a_radius=30", "--set", "num_freq_bands=16"])
+    args = parser.parse_args(["--set", "pl2a_radius=35", "--set", "num_freq_bands=12"])
     config = QCNetConfig.from_hparams(command.hparams_for(args))
     small = QCNetConfig.for_variant(V50_60, "small")
     assert config.differences(small) == ["num_freq_bands", "pl2a_radius"]
