@@ -18,7 +18,8 @@ from model.qcnet import QCNet
 
 FOCAL = TrackCategory.FOCAL_TRACK.value  # the agents validation scores
 #: Which agents training predicts: all (the reference) or AV2's scored and focal tracks.
-TRAIN_AGENTS = {"all": 0, "scored": TrackCategory.SCORED_TRACK.value}
+TRAIN_AGENTS = {"all": TrackCategory.TRACK_FRAGMENT.value,  # the lowest category: every agent
+                "scored": TrackCategory.SCORED_TRACK.value}
 STEP_SECONDS = 0.1
 
 
@@ -66,7 +67,7 @@ class BaseModule(L.LightningModule):
         agents and track fragments (80 % of the synthetic world's) makes a step 1.7 times
         faster; the encoder still sees every agent.
         """
-        if self.min_category == 0:
+        if self.min_category == TRAIN_AGENTS["all"]:
             return batch
         keep = batch["agent__category"] >= self.min_category
         return {**batch, "agent__predict_mask": batch["agent__predict_mask"] & keep[:, None]}

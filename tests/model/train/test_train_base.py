@@ -126,7 +126,8 @@ def test_scored_training_predicts_only_scored_and_focal_agents(shards):
     data.setup()
     batch = next(iter(data.train_dataloader()))
     hparams = QCNetConfig.for_variant(V50_60, "small").to_hparams()
-    scored = BaseModule(hparams, train_agents="scored").trained_agents(batch)
+    module = BaseModule(hparams, train_agents="scored").eval()
+    scored = module.trained_agents(batch)
     assert BaseModule(hparams).trained_agents(batch) is batch  # the reference: every agent
     category = batch["agent__category"]
     predicted = scored["agent__predict_mask"].any(-1)
@@ -135,9 +136,6 @@ def test_scored_training_predicts_only_scored_and_focal_agents(shards):
     assert torch.equal(scored["agent__predict_mask"][keep], batch["agent__predict_mask"][keep])
     assert batch["agent__predict_mask"][~keep].any()  # the fixtures have others to drop
     # The loss then covers only those agents: changing another agent's future changes nothing.
-    module = BaseModule(hparams, train_agents="scored")
-    torch.manual_seed(0)
-    module.eval()
     other = (~keep & batch["agent__predict_mask"].any(-1)).nonzero()[0, 0]
     moved = {**batch, "agent__position": batch["agent__position"].clone()}
     moved["agent__position"][other, V50_60.num_historical_steps:] += 5.0

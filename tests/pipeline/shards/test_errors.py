@@ -154,9 +154,8 @@ def test_bad_map_files(copy_fixture, austin, case):
 def test_a_map_syntax_error_says_where(copy_fixture, austin):
     folder = copy_fixture(austin)
     raw = map_of(folder).read_bytes()
-    at = raw.index(b'"y": ')
-    map_of(folder).write_bytes(raw.replace(b'"y": ', b'"y" ', 1))
-    line = raw[:at].count(b"\n") + 1
+    MAP_CASES["garbled"][0](map_of(folder))  # drops the colon after the first "y"
+    line = raw[:raw.index(b'"y": ')].count(b"\n") + 1
     check(folder, map_of(folder), f"Expecting ':' delimiter: line {line} column")
 
 
