@@ -1,8 +1,10 @@
 """Read one AV2 scenario (parquet + map JSON) into a window-independent ``ScenarioRecord``.
 
-Everything is vectorised: the parquet is read column-wise with pyarrow and the map JSON is
-parsed by a small numba scanner that writes polyline points straight into arrays (the
-stdlib parser alone costs ~5 ms on a whole-city map, av2's object-per-point loaders ~20 ms).
+Everything is vectorised: the parquet columns are decoded by a numba reader
+(``parquet.read_flat``, ~0.3-0.5 ms a file against ~1 ms for pyarrow, which reads the
+layouts it declines) and the map JSON is parsed by a small numba scanner that writes
+polyline points straight into arrays (the stdlib parser alone costs ~5 ms on a whole-city
+map, av2's object-per-point loaders ~20 ms).
 The map features follow the reference QCNet preprocessing bit for bit: float32 city
 coordinates, polygons ordered lanes, crosswalks, reversed crosswalks, and the same float
 operations in the same order (see ``build_map_features``).
@@ -31,6 +33,7 @@ from numba.extending import intrinsic
 
 from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.shards.errors import ScenarioError
+from pipeline.shards.parquet import read_flat
 
 #: Category vocabularies in the index order of the reference (and of its embedding tables).
 VOCABS: dict[str, tuple[str, ...]] = {
@@ -217,10 +220,23 @@ def _dictionary(column: pa.ChunkedArray) -> pa.DictionaryArray:
     return column.combine_chunks()
 
 
+# What ``read_flat`` reads of the scenario parquet (the pyarrow path reads the same).
+_FLAT_COLUMNS = {"track_id": "string", "object_type": "string", "object_category": "int",
+                 "timestep": "int", **dict.fromkeys(_FLOAT_COLUMNS, "float"),
+                 **dict.fromkeys(_CONSTANT_COLUMNS, "first")}
+
+
 def _read_tracks(path: Path) -> dict:
     """The agent half of a record from the scenario parquet."""
     if not path.is_file():
         raise ScenarioError(path, "missing scenario parquet")
+    columns = read_flat(path, _FLAT_COLUMNS)
+    return _tracks(path, columns if columns is not None else _read_columns(path))
+
+
+def _read_columns(path: Path) -> dict[str, object]:
+    """``read_flat``'s columns read by pyarrow: any valid Parquet file, and the reasons a
+    file is not one."""
     try:
         parquet = pq.ParquetFile(path, read_dictionary=list(_DICTIONARY_COLUMNS))
         meta = parquet.metadata
@@ -234,9 +250,7 @@ def _read_tracks(path: Path) -> dict:
         table = parquet.read(columns=wanted, use_threads=False)
     except (OSError, pa.ArrowException) as err:
         raise ScenarioError(path, f"not a readable parquet file ({err})") from err
-    if table.num_rows == 0:
-        raise ScenarioError(path, "no rows")
-    columns = {}
+    columns: dict[str, object] = dict(constants)
     for name in wanted:
         column = table.column(name)
         if column.null_count:
@@ -246,37 +260,40 @@ def _read_tracks(path: Path) -> dict:
                 name in ("timestep", "object_category", "num_timestamps")
                 and not pa.types.is_integer(column.type)):
             raise ScenarioError(path, f"column {name} has type {column.type}")
-        columns[name] = column
-    for name in wanted:
         if name in _CONSTANT_COLUMNS:
-            constants[name] = columns[name][0].as_py()
+            columns[name] = column[0].as_py() if len(column) else None
+        elif name in _DICTIONARY_COLUMNS:
+            strings = _dictionary(column)
+            names = strings.dictionary.to_pylist()
+            if len(set(names)) != len(names):  # a writer repeated values: encode them ourselves
+                strings = pc.dictionary_encode(strings.cast(pa.string()))
+                names = strings.dictionary.to_pylist()
+            columns[name] = (strings.indices.to_numpy().astype(np.int64), names)
+        else:
+            dtype = np.float64 if name in _FLOAT_COLUMNS else np.int64
+            columns[name] = np.ascontiguousarray(column.to_numpy(), dtype=dtype)
+    return columns
 
-    # Dictionary codes come in the file's dictionary order; _assemble_tracks renumbers tracks
-    # by first appearance in the rows, the reference's agent order.
-    tracks = _dictionary(columns["track_id"])
-    names = tracks.dictionary.to_pylist()
-    if len(set(names)) != len(names):  # a writer repeated values: encode them ourselves
-        tracks = pc.dictionary_encode(tracks.cast(pa.string()))
-        names = tracks.dictionary.to_pylist()
-    types = _dictionary(columns["object_type"])
-    type_names = types.dictionary.to_pylist()
+
+def _tracks(path: Path, columns: dict[str, object]) -> dict:
+    """Check and assemble the columns of ``path`` into the agent half of a record."""
+    track_codes, names = columns["track_id"]
+    if len(track_codes) == 0:
+        raise ScenarioError(path, "no rows")
+    type_codes, type_names = columns["object_type"]
     unknown = [t for t in type_names if t not in VOCABS["agent_type"]]
     if unknown:
         raise ScenarioError(path, f"unknown object type {unknown[0]!r}")
     type_lut = np.array([VOCABS["agent_type"].index(t) for t in type_names], dtype=np.uint8)
 
-    def values(name: str, dtype: type) -> np.ndarray:
-        return np.ascontiguousarray(columns[name].to_numpy(), dtype=dtype)
-
-    timestep = values("timestep", np.int64)
+    timestep = columns["timestep"]
     status, row, order, out = _assemble_tracks(
-        tracks.indices.to_numpy().astype(np.int64), len(tracks.dictionary), timestep,
-        *(values(name, np.float64) for name in _FLOAT_COLUMNS))
+        track_codes, len(names), timestep, *(columns[name] for name in _FLOAT_COLUMNS))
     track_id = np.asarray(names, dtype=str)[order]
     if status == _BAD_STEP:
         raise ScenarioError(path, f"timestep {timestep[row]} outside 0..{TOTAL_STEPS - 1}")
     if status != _OK:
-        what = (f"track {tracks[row].as_py()} at timestep {timestep[row]}")
+        what = (f"track {names[track_codes[row]]} at timestep {timestep[row]}")
         if status == _DUPLICATE:
             raise ScenarioError(path, f"duplicate rows for {what}")
         column = _FLOAT_COLUMNS[status - _NOT_FINITE]
@@ -284,22 +301,22 @@ def _read_tracks(path: Path) -> dict:
     observed, position, velocity, heading, first_rows, present = out
 
     num_steps = int(present.sum())
-    declared = int(constants["num_timestamps"])
+    declared = int(columns["num_timestamps"])
     if (num_steps not in (TOTAL_STEPS, BENCHMARK_OBSERVED) or not present[:num_steps].all()
             or declared not in (num_steps, TOTAL_STEPS)):
         raise ScenarioError(path, f"wrong number of timestamps: rows cover {num_steps} distinct "
                             f"steps (file declares {declared}), expected steps 0..{TOTAL_STEPS - 1}"
                             f" or 0..{BENCHMARK_OBSERVED - 1}")
     # Type and category of a track are those of its first row, as in the reference.
-    track_type = type_lut[types.indices.to_numpy()[first_rows]]
-    categories = values("object_category", np.int64)
+    track_type = type_lut[type_codes[first_rows]]
+    categories = columns["object_category"]
     known = [c.value for c in TrackCategory]  # 0..3
     if categories.min() < min(known) or categories.max() > max(known):
         bad = categories[(categories < min(known)) | (categories > max(known))][0]
         raise ScenarioError(path, f"unknown track category {bad}")
     category = categories[first_rows]
 
-    focal_id = str(constants["focal_track_id"])
+    focal_id = str(columns["focal_track_id"])
     focal = np.flatnonzero(track_id == focal_id)
     if focal.size == 0:
         raise ScenarioError(path, f"focal track {focal_id} has no rows")
@@ -307,8 +324,8 @@ def _read_tracks(path: Path) -> dict:
     if av.size == 0:
         raise ScenarioError(path, "no AV track")
     return {
-        "scenario_id": str(constants["scenario_id"]),
-        "city": str(constants["city"]),
+        "scenario_id": str(columns["scenario_id"]),
+        "city": str(columns["city"]),
         "num_steps": num_steps,
         "focal_index": int(focal[0]),
         "av_index": int(av[0]),
