@@ -20,9 +20,8 @@ from pathlib import Path
 
 import numba as nb
 import numpy as np
-from llvmlite import ir
-from numba.core import cgutils
-from numba.extending import intrinsic
+
+from pipeline.shards.words import copy, load64, store64
 
 # Thrift compact protocol types.
 _STOP, _TRUE, _FALSE, _BYTE, _I16, _I32, _I64, _DOUBLE, _BINARY, _LIST, _SET, _MAP, _STRUCT = \
@@ -50,62 +49,16 @@ class _Unsupported(ValueError):
     """Raised in Python for layouts outside this reader (numba raises plain ValueError)."""
 
 
-# --------------------------------------------------------------------------------------------
-# Memory primitives numba's array code does not reach: its slice copies go byte by byte
-# --------------------------------------------------------------------------------------------
-
-@intrinsic
-def _copy(typingctx, dst, dst_start, src, src_start, count):
-    """``dst[dst_start:dst_start + count] = src[src_start:...]`` by memmove (bounds: caller)."""
-    sig = nb.types.void(dst, nb.int64, src, nb.int64, nb.int64)
-
-    def codegen(context, builder, signature, args):
-        dst_array = context.make_array(signature.args[0])(context, builder, args[0])
-        src_array = context.make_array(signature.args[2])(context, builder, args[2])
-        cgutils.raw_memmove(builder, builder.gep(dst_array.data, [args[1]]),
-                            builder.gep(src_array.data, [args[3]]), args[4], 1)
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
-@intrinsic
-def _load64(typingctx, array, start):
-    """The little-endian uint64 at byte ``start`` of a uint8 array, unaligned (bounds: caller)."""
-    sig = nb.uint64(array, nb.int64)
-
-    def codegen(context, builder, signature, args):
-        data = context.make_array(signature.args[0])(context, builder, args[0]).data
-        pointer = builder.bitcast(builder.gep(data, [args[1]]), ir.IntType(64).as_pointer())
-        return builder.load(pointer, align=1)
-
-    return sig, codegen
-
-
-@intrinsic
-def _store64(typingctx, array, start, value):
-    """Store a uint64 at byte ``start`` of a uint8 array, unaligned (bounds: caller)."""
-    sig = nb.types.void(array, nb.int64, nb.uint64)
-
-    def codegen(context, builder, signature, args):
-        data = context.make_array(signature.args[0])(context, builder, args[0]).data
-        pointer = builder.bitcast(builder.gep(data, [args[1]]), ir.IntType(64).as_pointer())
-        builder.store(args[2], pointer, align=1)
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
 @nb.njit(cache=True, inline="always")
 def _copy_short(out, o, src, s, n):
     """``out[o:o + n] = src[s:s + n]`` for the short copies of snappy: 8-byte words where
     ``out`` has 8 bytes of slack (a source 8 or more bytes behind in ``out`` is fine: each
     word reads bytes already written), else bytes; long copies go to memmove."""
     if n > 64:
-        _copy(out, o, src, s, n)
+        copy(out, o, src, s, n)
     elif o + n + 8 <= out.size and s + n + 8 <= src.size:
         for k in range(0, n, 8):
-            _store64(out, o + k, _load64(src, s + k))
+            store64(out, o + k, load64(src, s + k))
     else:
         for k in range(n):
             out[o + k] = src[s + k]
@@ -428,7 +381,7 @@ def _repeat(out, o, offset, n):
     """A long overlapping copy: the pattern of ``offset`` bytes, one period at a time."""
     while n > 0:
         step = min(n, offset)
-        _copy(out, o, out, o - offset, step)
+        copy(out, o, out, o - offset, step)
         o += step
         n -= step
 
@@ -510,7 +463,7 @@ def _page_data(buf, i, header, codec, prefix):
     if codec != _SNAPPY:
         raise ValueError("unsupported codec")
     out = np.empty(size, dtype=np.uint8)
-    _copy(out, 0, buf, i, levels)
+    copy(out, 0, buf, i, levels)
     stop = min(prefix, size - levels)
     done = _snappy(buf, i + levels, i + compressed, out[levels:], stop)
     return out, levels + done
@@ -537,7 +490,7 @@ def _hybrid(page, p, end, width, lut, out, row, count):
             fast = take if q + (take * width + 7) // 8 + 8 <= end else 0  # 8-byte loads fit
             for j in range(fast):
                 bit = j * width
-                value = np.int64((_load64(page, q + (bit >> 3)) >> np.uint64(bit & 7)) & umask)
+                value = np.int64((load64(page, q + (bit >> 3)) >> np.uint64(bit & 7)) & umask)
                 if value >= lut.size:
                     raise ValueError("dictionary index out of range")
                 out[row + k + j] = lut[value]
@@ -602,7 +555,7 @@ def _plain_fixed(page, p, end, ptype, out, row, count):
     if p + count * width > end:
         raise ValueError("truncated values")
     if width == 8:
-        _copy(out.view(np.uint8), 8 * row, page, p, 8 * count)
+        copy(out.view(np.uint8), 8 * row, page, p, 8 * count)
     else:
         for k in range(count):
             q = p + 4 * k
@@ -632,9 +585,9 @@ def _equal(a, s, n, b, t):
                 return False
         return True
     for k in range(0, n - 8, 8):
-        if _load64(a, s + k) != _load64(b, t + k):
+        if load64(a, s + k) != load64(b, t + k):
             return False
-    return _load64(a, s + n - 8) == _load64(b, t + n - 8)
+    return load64(a, s + n - 8) == load64(b, t + n - 8)
 
 
 @nb.njit(cache=True, inline="always")
@@ -643,7 +596,7 @@ def _hash(a, s, n):
     h = np.uint64(n) * np.uint64(0x9E3779B97F4A7C15)
     k = 0
     while k + 8 <= n:
-        h = (h ^ _load64(a, s + k)) * np.uint64(0xBF58476D1CE4E5B9)
+        h = (h ^ load64(a, s + k)) * np.uint64(0xBF58476D1CE4E5B9)
         h ^= h >> np.uint64(31)
         k += 8
     tail = np.uint64(0)
@@ -682,7 +635,7 @@ def _intern(page, s, n, strings, offsets, hashes, count, table):
         slot = (slot + 1) & mask
     if offsets[count] + n > strings.size or count + 1 >= offsets.size:
         raise ValueError("strings past the chunk sizes")
-    _copy(strings, offsets[count], page, s, n)
+    copy(strings, offsets[count], page, s, n)
     offsets[count + 1] = offsets[count] + n
     hashes[count] = h
     table[slot] = count

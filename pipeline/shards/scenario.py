@@ -15,7 +15,6 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import json
-import math
 from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
@@ -34,6 +33,7 @@ from numba.extending import intrinsic
 from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.parquet import read_flat
+from pipeline.shards.words import bits_float, float_bits
 
 #: Category vocabularies in the index order of the reference (and of its embedding tables).
 VOCABS: dict[str, tuple[str, ...]] = {
@@ -532,10 +532,15 @@ def _divide_exact(m, p):
     q2 = (((a_hi - prod) - err) + a_lo) / p
     s = q1 + q2
     e = q2 - (s - q1)  # s + e == q1 + q2 exactly
-    mant, ex = math.frexp(s)
-    ulp = math.ldexp(1.0, ex - 53)
-    below = ulp * 0.5 if mant == 0.5 else ulp  # spacing below a power of two is half
-    tol = math.ldexp(s, -90)
+    # The ulp of s from its bits (frexp and ldexp are libm calls: ~15 ns a number).
+    bits = float_bits(s)
+    biased = (bits >> np.uint64(52)) & np.uint64(2047)
+    if biased < 53 or biased == 2047:
+        return s, False
+    ulp = bits_float((biased - np.uint64(52)) << np.uint64(52))
+    power_of_two = bits & np.uint64((1 << 52) - 1) == 0
+    below = ulp * 0.5 if power_of_two else ulp  # spacing below a power of two is half
+    tol = s * 2.0**-90
     return s, (ulp * 0.5 - e > tol) and (below * 0.5 + e > tol)
 
 

@@ -145,7 +145,10 @@ def test_number_parser_is_correctly_rounded():
     texts += [f"{x:.6e}" for x in doubles[:2000]]
     texts += ["0", "-0", "0.0", "-0.0", "1e22", "1e23", "1E-5", "123456789012345678",
               "9007199254740993", "0.1", "-1505.4449999999999", "2.2250738585072014e-308",
-              "1234567890123456789012", "0.000000000000000000000001", "4.35", "1505.445"]
+              "1234567890123456789012", "0.000000000000000000000001", "4.35", "1505.445",
+              # 17-18 digits next to a power of two, where the spacing below is half
+              "2047.99999999999999", "1024.00000000000001", "0.500000000000000001",
+              "4095.9999999999995", "4096.0000000000005"]
     _check_numbers(texts)
     # Map-like values (metres, up to 17 significant digits) never need the float() fallback.
     coordinates = rng.uniform(-5000, 5000, 20000)
