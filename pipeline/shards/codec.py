@@ -48,6 +48,7 @@ from numba.extending import intrinsic
 
 from pipeline.config import TOTAL_STEPS
 from pipeline.shards.scenario import ScenarioRecord
+from pipeline.shards.words import store64
 
 MAGIC = b"TEsr"
 SCENE_MAGIC = b"TEsc"
@@ -66,8 +67,6 @@ _SCALAR_FIELDS = ("scenario_id", "city", "num_steps", "focal_index", "av_index")
 _AV = "AV"
 _GROUPS = (("lane", True), ("crosswalk", False))  # polyline groups: with a centreline?
 _HEX_DIGITS = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
-_HEX_VALUE = np.full(256, 255, dtype=np.uint8)  # a byte's hex digit value, 255 if none
-_HEX_VALUE[_HEX_DIGITS] = np.arange(16)
 _UUID_DASHES = np.array([8, 13, 18, 23])
 _UUID_HEX = np.array([i for i in range(36) if i not in _UUID_DASHES])  # digit positions
 
@@ -148,8 +147,8 @@ def _tokenize(z):
     """Hybrid-integer tokens (delta-coded, uint8) and packed low bits of values < 2**32."""
     n = z.size
     tokens = np.empty(n, dtype=np.uint8)
-    # Not zeroed: every byte before the final position is written whole (4-byte stores).
-    raw = np.empty(4 * n + 4, dtype=np.uint8)  # at most 30 bits a value, plus a spill
+    # Not zeroed: every byte before the final position is written whole (8-byte stores).
+    raw = np.empty(4 * n + 8, dtype=np.uint8)  # at most 30 bits a value, plus a word
     acc = 0  # bits not yet written whole: fewer than 8
     held = 0
     pos = 0
@@ -163,11 +162,8 @@ def _tokenize(z):
             token = 4 + 2 * (k - 3) + ((v >> e) & 1)
             acc |= (v & ((1 << e) - 1)) << held
             held += e
-            # Store 4 bytes whatever their count (no data-dependent branch): up to 37 bits.
-            raw[pos] = acc & 0xFF
-            raw[pos + 1] = (acc >> 8) & 0xFF
-            raw[pos + 2] = (acc >> 16) & 0xFF
-            raw[pos + 3] = (acc >> 24) & 0xFF
+            # Store a word whatever the count of whole bytes (no data-dependent branch).
+            store64(raw, pos, np.uint64(acc))
             whole = held >> 3
             pos += whole
             acc >>= 8 * whole
@@ -233,19 +229,21 @@ def _gradient(x, first, last):
 
 
 @nb.njit(cache=True)
-def _ragged(observed, bits):
-    """``bits[observed]`` for the [N, S, C] bit patterns of a per-step array: [C, R]."""
-    count = observed.sum()
-    flat = bits.reshape(observed.size, bits.shape[2])
-    mask = observed.ravel()
-    out = np.empty((flat.shape[1], count), dtype=np.int64)
+def _ragged(observed, position, velocity, heading):
+    """The bit patterns at the observed steps, track by track: x, y, heading, vx, vy [5, R]
+    (position, velocity [N, S, 2], heading [N, S, 1])."""
+    values = np.empty((5, observed.sum()), dtype=np.int64)
     n = 0
-    for i in range(mask.size):
-        if mask[i]:
-            for j in range(flat.shape[1]):
-                out[j, n] = flat[i, j]
-            n += 1
-    return out
+    for k in range(observed.shape[0]):
+        for t in range(observed.shape[1]):
+            if observed[k, t]:
+                values[0, n] = position[k, t, 0]
+                values[1, n] = position[k, t, 1]
+                values[2, n] = heading[k, t, 0]
+                values[3, n] = velocity[k, t, 0]
+                values[4, n] = velocity[k, t, 1]
+                n += 1
+    return values
 
 
 @nb.njit(cache=True)
@@ -364,17 +362,14 @@ def _encode_agents(observed, position, velocity, heading):
     """Residual streams [5, R] (x, y, heading, vx, vy) and per-track predictors [5, N] from
     the bit patterns of the record's arrays (position, velocity [N, S, 2], heading [N, S, 1])."""
     bounds, first, last = _track_layout(observed)
-    pos = _ragged(observed, position)
-    vel = _ragged(observed, velocity)
-    values = (pos[0], pos[1], _ragged(observed, heading)[0], vel[0], vel[1])
-    count = pos.shape[1]
-    z = np.empty((5, count), dtype=np.int64)
+    values = _ragged(observed, position, velocity, heading)
+    z = np.empty(values.shape, dtype=np.int64)
     methods = np.zeros((5, observed.shape[0]), dtype=np.uint8)
     none = np.zeros(0, dtype=np.int64)
     for s in range(5):
         grad = none
         if s >= 3:
-            grad = _gradient(pos[s - 3].astype(np.uint32).view(np.float32), first, last)
+            grad = _gradient(values[s - 3].astype(np.uint32).view(np.float32), first, last)
         _encode_tracks(values[s], bounds, grad, z[s], methods[s])
     return z, methods
 
@@ -941,37 +936,70 @@ class _Reader:
             raise CodecError(f"corrupt {self.what} part (stream sizes do not add up)")
 
 
-def _uuid_bytes(ids: list[str]) -> np.ndarray | None:
-    """The 16 bytes [N, 16] of each id if every one is a canonical lowercase UUID, else None."""
-    if not ids or any(len(t) != 36 for t in ids):
-        return None
-    text = "".join(ids)
-    if not text.isascii():
-        return None
-    chars = np.frombuffer(text.encode("ascii"), dtype=np.uint8).reshape(-1, 36)
-    digits = _HEX_VALUE[chars[:, _UUID_HEX]]
-    if (chars[:, _UUID_DASHES] != ord("-")).any() or (digits > 15).any():
-        return None
-    return (digits[:, 0::2] << 4) | digits[:, 1::2]
+_UUID, _INTEGERS, _OTHER = range(3)
+
+
+@nb.njit(cache=True)
+def _classify_ids(chars):
+    """Whether every id, as code points [M, W] (NUL-padded), is a canonical lowercase UUID
+    or a decimal below 2**32 written as Python writes it (no sign, no leading zero).
+
+    Returns (_UUID, _INTEGERS or _OTHER, UUID bytes [M, 16], integers [M]).
+    """
+    m, width = chars.shape
+    uuids = np.zeros((m, 16), dtype=np.uint8)
+    integers = np.zeros(m, dtype=np.int64)
+    uuid = m > 0 and width == 36
+    integer = width <= 10  # 11 digits are at least 10**10
+    for r in range(m):
+        nibble = 0
+        for j in range(36 if uuid else 0):  # a shorter id has NULs where characters should be
+            c = np.int64(chars[r, j])
+            if j == 8 or j == 13 or j == 18 or j == 23:
+                value = 0 if c == 45 else 16  # "-"
+            else:
+                value = c - 48 if 48 <= c <= 57 else c - 87 if 97 <= c <= 102 else 16
+            if value > 15:
+                uuid = False
+                break
+            if j != 8 and j != 13 and j != 18 and j != 23:
+                uuids[r, nibble >> 1] |= value << (4 * (1 - (nibble & 1)))
+                nibble += 1
+        if integer:
+            value = 0
+            length = 0
+            while length < width and 48 <= chars[r, length] <= 57:
+                value = value * 10 + np.int64(chars[r, length]) - 48
+                length += 1
+            for j in range(length, width):
+                if chars[r, j] != 0:
+                    integer = False
+            if length == 0 or (length > 1 and chars[r, 0] == 48) or value >= 2**32:
+                integer = False
+            integers[r] = value
+        if not uuid and not integer:
+            break
+    return (_UUID if uuid else _INTEGERS if integer else _OTHER), uuids, integers
 
 
 def _id_kind(track_id: np.ndarray, av_index: int) -> tuple[str, np.ndarray | None]:
     """How the ids other than the AV's are stored: 16-byte UUIDs (AV2's usual ids, returned
-    as bytes), integers (its older ones) or as JSON strings."""
-    others = np.delete(track_id, av_index).tolist()
+    as bytes [M, 16]), integers (its older ones, returned [M]) or as JSON strings."""
     if track_id[av_index] != _AV:
         return "json", None
-    uuids = _uuid_bytes(others)
-    if uuids is not None:
+    others = np.delete(track_id, av_index)
+    chars = others.view(np.uint32).reshape(others.size, -1)
+    kind, uuids, integers = _classify_ids(chars)
+    if kind == _UUID:
         return "uuid", uuids
-    if all(t.isascii() and t.isdigit() and str(int(t)) == t and int(t) < 2**32 for t in others):
-        return "int", None
+    if kind == _INTEGERS:
+        return "int", integers
     return "json", None
 
 
 def encode_scene(record: ScenarioRecord) -> bytes:
     """The scene part of ``record``: scalars, tracks and the per-step agent arrays."""
-    kind, uuids = _id_kind(record.track_id, record.av_index)
+    kind, ids = _id_kind(record.track_id, record.av_index)
     out = _Writer([*(getattr(record, name) for name in _SCALAR_FIELDS), len(record.track_id),
                    kind, record.track_id.tolist() if kind == "json" else None])
     observed = np.ascontiguousarray(record.observed)
@@ -979,14 +1007,13 @@ def encode_scene(record: ScenarioRecord) -> bytes:
     out.bytes(record.track_category)
     out.bytes(np.packbits(observed))
     if kind == "uuid":
-        out.bytes(uuids)
+        out.bytes(ids)
     z, methods = _encode_agents(
         observed, *(np.ascontiguousarray(a, dtype=np.float32).view(np.uint32) for a in (
             record.position, record.velocity, record.heading[..., None])))
     out.bytes(methods)
     if kind == "int":
-        others = np.delete(record.track_id, record.av_index)
-        out.uints(_differences(others.astype(np.int64), 1))
+        out.uints(_differences(ids, 1))
     for stream in z:
         out.uints(stream)
     return out.finish(SCENE_MAGIC)

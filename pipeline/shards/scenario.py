@@ -33,7 +33,13 @@ from numba.extending import intrinsic
 from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.parquet import read_flat
-from pipeline.shards.words import bits_float, float_bits
+from pipeline.shards.words import (
+    bits_float,
+    count_leading_zeros,
+    count_trailing_zeros,
+    load64,
+    mul_high,
+)
 
 #: Category vocabularies in the index order of the reference (and of its embedding tables).
 VOCABS: dict[str, tuple[str, ...]] = {
@@ -396,9 +402,9 @@ def _assemble_tracks(codes, num_codes, timestep, x, y, heading, vx, vy):
 # The scanner validates the whole document as JSON, reads lane segments and pedestrian
 # crossings into flat arrays and skips everything else (drivable areas). Numbers are parsed
 # exactly (correctly rounded, as Python's float()): one IEEE operation when the decimal
-# mantissa is at most 2**53 (Clinger's fast path), a double-double division for up to 18
-# digits, and otherwise the number's byte span is handed back for float(). Errors raise
-# ValueError(message, byte offset).
+# mantissa is at most 2**53 (Clinger's fast path), a 128-bit product (Eisel-Lemire) for up
+# to 18 digits, and otherwise the number's byte span is handed back for float(). Errors
+# raise ValueError(message).
 
 def _name_table(names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     width = max(len(n) for n in names)
@@ -506,42 +512,81 @@ def _literal(buf, i, word):
     return i + word.size
 
 
-@nb.njit(cache=True, _nrt=False)
-def _split(a):
-    c = 134217729.0 * a  # Dekker's split: 2**27 + 1
-    hi = c - (c - a)
-    return hi, a - hi
+def _truncated_power_of_ten(q: int) -> int:
+    """10**q as a 128-bit mantissa in [2**127, 2**128), rounded down."""
+    if q >= 0:
+        v = 10**q
+        return v << (128 - v.bit_length())  # exact: 10**22 < 2**128
+    d = 10**-q
+    shift = 127 + d.bit_length()
+    while (1 << shift) // d >= 1 << 128:
+        shift -= 1
+    return (1 << shift) // d
 
 
-@nb.njit(cache=True, _nrt=False)
-def _divide_exact(m, p):
-    """``m / p`` correctly rounded for 2**53 < m < 2**63 and an exact power of ten ``p``.
+_POW10_128 = np.array([[_truncated_power_of_ten(q) >> 64, _truncated_power_of_ten(q) & (2**64 - 1)]
+                       for q in range(-22, 23)], dtype=np.uint64)  # [q + 22]: high, low words
+_U = np.uint64
 
-    Double-double arithmetic (Dekker's two-product, exact remainder) gets within ~2**-100 of
-    the quotient; ``ok`` is False in the rare case that this is too close to a rounding
-    boundary to decide.
+
+@nb.njit(cache=True, inline="always", _nrt=False)
+def _eisel_lemire(mantissa, exp10):
+    """``mantissa * 10**exp10`` correctly rounded (0 < mantissa < 2**63, |exp10| <= 22), by
+    the Eisel-Lemire algorithm (as in Go's strconv): the product with a 128-bit truncated
+    power of ten. Returns (value, ok); not ok in the rare cases it cannot decide."""
+    man = _U(mantissa)
+    clz = count_leading_zeros(man)
+    man <<= clz
+    exp2 = _U((217706 * exp10 >> 16) + 64 + 1023) - clz
+    x_hi = mul_high(man, _POW10_128[exp10 + 22, 0])
+    x_lo = man * _POW10_128[exp10 + 22, 0]
+    if (x_hi & _U(0x1FF)) == _U(0x1FF) and x_lo + man < man:  # widen to 192 bits
+        y_hi = mul_high(man, _POW10_128[exp10 + 22, 1])
+        y_lo = man * _POW10_128[exp10 + 22, 1]
+        merged_hi, merged_lo = x_hi, x_lo + y_hi
+        if merged_lo < x_lo:
+            merged_hi += _U(1)
+        if (merged_hi & _U(0x1FF)) == _U(0x1FF) and merged_lo + _U(1) == _U(0) \
+                and y_lo + man < man:
+            return 0.0, False
+        x_hi, x_lo = merged_hi, merged_lo
+    msb = x_hi >> _U(63)
+    mant = x_hi >> (msb + _U(9))
+    exp2 -= _U(1) ^ msb
+    if x_lo == _U(0) and (x_hi & _U(0x1FF)) == _U(0) and (mant & _U(3)) == _U(1):
+        return 0.0, False  # halfway between two doubles
+    mant += mant & _U(1)
+    mant >>= _U(1)
+    if (mant >> _U(53)) > _U(0):
+        mant >>= _U(1)
+        exp2 += _U(1)
+    if exp2 - _U(1) >= _U(0x7FF - 1):  # subnormal or overflow
+        return 0.0, False
+    return bits_float((exp2 << _U(52)) | (mant & _U((1 << 52) - 1))), True
+
+
+_INT_POW10 = np.array([10**k for k in range(9)], dtype=np.int64)
+
+
+@nb.njit(cache=True, inline="always", _nrt=False)
+def _digit_run(buf, i):
+    """(count, value) of the up to 8 decimal digits starting at ``i`` (needs ``i + 8 <= n``).
+
+    SWAR: a byte is a digit iff neither ``b - '0'`` nor ``b + 0x46`` sets its top bit; borrows
+    and carries only move to later characters, so the first flagged byte is the first
+    non-digit. The digits, shifted to the word's top, parse as one 8-digit number.
     """
-    low = m & 2047
-    a_hi = float(m - low)  # at most 53 significant bits: exact
-    a_lo = float(low)
-    q1 = a_hi / p
-    prod = q1 * p
-    qh, ql = _split(q1)
-    ph, pl = _split(p)
-    err = ql * pl - (((prod - qh * ph) - ql * ph) - qh * pl)  # q1 * p == prod + err exactly
-    q2 = (((a_hi - prod) - err) + a_lo) / p
-    s = q1 + q2
-    e = q2 - (s - q1)  # s + e == q1 + q2 exactly
-    # The ulp of s from its bits (frexp and ldexp are libm calls: ~15 ns a number).
-    bits = float_bits(s)
-    biased = (bits >> np.uint64(52)) & np.uint64(2047)
-    if biased < 53 or biased == 2047:
-        return s, False
-    ulp = bits_float((biased - np.uint64(52)) << np.uint64(52))
-    power_of_two = bits & np.uint64((1 << 52) - 1) == 0
-    below = ulp * 0.5 if power_of_two else ulp  # spacing below a power of two is half
-    tol = s * 2.0**-90
-    return s, (ulp * 0.5 - e > tol) and (below * 0.5 + e > tol)
+    word = load64(buf, i)
+    flags = ((word + _U(0x4646464646464646)) | (word - _U(0x3030303030303030))) \
+        & _U(0x8080808080808080)
+    count = count_trailing_zeros(flags) >> _U(3)
+    if count == _U(0):
+        return np.int64(0), np.int64(0)
+    v = (word - _U(0x3030303030303030)) << (_U(64) - _U(8) * count)
+    v = v * _U(10) + (v >> _U(8))
+    v = ((v & _U(0x000000FF000000FF)) * _U(0x000F424000000064)
+         + ((v >> _U(16)) & _U(0x000000FF000000FF)) * _U(0x0000271000000001)) >> _U(32)
+    return np.int64(count), np.int64(v & _U(0xFFFFFFFF))
 
 
 @nb.njit(cache=True, inline="always", _nrt=False)
@@ -578,6 +623,19 @@ def _number(buf, i):
         i += 1
         if not (i < n and 48 <= buf[i] <= 57):
             raise ValueError("invalid number")
+        # Long fractions (17-digit coordinates) 8 digits a word; short ones (AV2's cropped
+        # maps write 2-4 decimals) cost less digit by digit.
+        if digits > 0 and i + 8 <= n and 48 <= buf[i + 4] <= 57:
+            while i + 8 <= n:
+                count, value = _digit_run(buf, i)
+                if digits + count > 18:
+                    break
+                mantissa = mantissa * _INT_POW10[count] + value
+                digits += count
+                exp10 -= count
+                i += count
+                if count < 8:
+                    break
         while i < n and 48 <= buf[i] <= 57:
             d = buf[i] - 48
             if digits == 0 and d == 0:
@@ -609,14 +667,12 @@ def _number(buf, i):
     if dropped or exp10 > 22 or exp10 < -22:
         return 0.0, i, False
     exact = True
-    if exp10 >= 0:
-        if mantissa > 2**53:
-            return 0.0, i, False
+    if mantissa > 2**53:  # 17-18 digits
+        value, exact = _eisel_lemire(mantissa, exp10)
+    elif exp10 >= 0:  # Clinger's fast path: both factors exact, one rounding
         value = float(mantissa) * _POW10[exp10]
-    elif mantissa <= 2**53:
-        value = float(mantissa) / _POW10[-exp10]
     else:
-        value, exact = _divide_exact(mantissa, _POW10[-exp10])
+        value = float(mantissa) / _POW10[-exp10]
     return (-value if negative else value), i, exact
 
 
@@ -712,6 +768,38 @@ def _skip(buf, i, stack):
             return i
 
 
+# ``{"x": ``, ``, "y": ``, ``, "z": `` as little-endian words: the point layout json.dumps writes.
+_POINT_KEYS = np.array([int.from_bytes(key, "little") for key in (b'{"x": ', b', "y": ',
+                                                                   b', "z": ')], dtype=np.uint64)
+_POINT_KEY_MASKS = np.array([2**48 - 1, 2**56 - 1, 2**56 - 1], dtype=np.uint64)
+
+
+@nb.njit(cache=True, inline="always", _nrt=False)
+def _canonical_point(buf, i, points, k, fallback, counters):
+    """Parse the point at ``i`` into ``points[k]`` if it is laid out exactly as json.dumps
+    writes it, comparing each key with one word; returns the index past it, or -1 having
+    kept nothing (the general parser then reads it)."""
+    fallbacks = counters[_N_FALLBACK]
+    for axis in range(3):
+        if i + 8 > buf.size or (load64(buf, i) & _POINT_KEY_MASKS[axis]) != _POINT_KEYS[axis]:
+            counters[_N_FALLBACK] = fallbacks
+            return -1
+        i += 6 if axis == 0 else 7
+        value, end, exact = _number(buf, i)
+        points[k, axis] = value
+        if not exact:
+            f = counters[_N_FALLBACK]
+            fallback[f, 0] = 3 * k + axis
+            fallback[f, 1] = i
+            fallback[f, 2] = end
+            counters[_N_FALLBACK] = f + 1
+        i = end
+    if i < buf.size and buf[i] == 125:
+        return i + 1
+    counters[_N_FALLBACK] = fallbacks
+    return -1
+
+
 @nb.njit(cache=True, _nrt=False)
 def _points(buf, i, points, fallback, counters, stack):
     """Parse a list of {"x", "y", "z"} objects into ``points``: (first, count, end)."""
@@ -722,6 +810,12 @@ def _points(buf, i, points, fallback, counters, stack):
         k = counters[_N_POINTS]
         if k == points.shape[0]:
             raise ValueError("too many points")
+        i = _ws(buf, i)
+        end = _canonical_point(buf, i, points, k, fallback, counters)
+        if end >= 0:
+            counters[_N_POINTS] = k + 1
+            i, more = _next(buf, end, 93)
+            continue
         i, empty = _opens(buf, i, 123, 125)
         seen = 0
         more_keys = not empty

@@ -1,4 +1,5 @@
-"""Unaligned 64-bit loads and stores, memmove and float bit casts, for numba kernels.
+"""Unaligned 64-bit loads and stores, memmove, wide multiplication and float bit casts,
+for numba kernels.
 
 numba's array code has no unaligned word access, and its slice copies go a byte at a time.
 Each function leaves bounds to its caller.
@@ -55,12 +56,36 @@ def store64(typingctx, array, start, value):
 
 
 @intrinsic
-def float_bits(typingctx, value):
-    """The IEEE bit pattern of a float64, as a uint64."""
-    sig = nb.uint64(nb.float64)
+def mul_high(typingctx, a, b):
+    """The high 64 bits of the 128-bit product of two uint64."""
+    sig = nb.uint64(nb.uint64, nb.uint64)
 
     def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], ir.IntType(64))
+        wide = ir.IntType(128)
+        product = builder.mul(builder.zext(args[0], wide), builder.zext(args[1], wide))
+        return builder.trunc(builder.lshr(product, ir.Constant(wide, 64)), ir.IntType(64))
+
+    return sig, codegen
+
+
+@intrinsic
+def count_leading_zeros(typingctx, value):
+    """The number of leading zero bits of a uint64 (64 for zero)."""
+    sig = nb.uint64(nb.uint64)
+
+    def codegen(context, builder, signature, args):
+        return builder.ctlz(args[0], ir.Constant(ir.IntType(1), 0))
+
+    return sig, codegen
+
+
+@intrinsic
+def count_trailing_zeros(typingctx, value):
+    """The number of trailing zero bits of a uint64 (64 for zero)."""
+    sig = nb.uint64(nb.uint64)
+
+    def codegen(context, builder, signature, args):
+        return builder.cttz(args[0], ir.Constant(ir.IntType(1), 0))
 
     return sig, codegen
 
