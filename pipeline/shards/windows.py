@@ -94,13 +94,13 @@ def check_variant(record: ScenarioRecord, variant: Variant) -> None:
     Each frame's current step must lie in the file with the focal track observed there.
     """
     path = record.source or f"scenario_{record.scenario_id}.parquet"
-    steps = np.asarray(variant.frame_steps)
-    past = steps[steps >= record.num_steps]
-    if past.size:
-        raise ScenarioError(path, f"variant {variant.name}: frame step {past[0]} is past the "
-                            f"file's {record.num_steps} steps")
-    seen = record.steps_observed(record.focal_index, steps)
-    if not seen.all():
-        raise ScenarioError(path, f"variant {variant.name}: focal track "
-                            f"{record.track_id[record.focal_index]} not observed at the "
-                            f"current step {steps[~seen][0]}")
+    observed = record.observed[record.focal_index].tolist()  # ten lookups: no numpy calls
+    for step in variant.frame_steps:
+        if step >= record.num_steps:
+            raise ScenarioError(path, f"variant {variant.name}: frame step {step} is past the "
+                                f"file's {record.num_steps} steps")
+    for step in variant.frame_steps:
+        if not observed[step]:
+            raise ScenarioError(path, f"variant {variant.name}: focal track "
+                                f"{record.track_id[record.focal_index]} not observed at the "
+                                f"current step {step}")
