@@ -16,6 +16,7 @@ Format references: the Thrift compact protocol and ``parquet.thrift`` (field ids
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numba as nb
@@ -781,13 +782,29 @@ def read_flat(path: Path, columns: dict[str, str]) -> dict[str, object] | None:
     or ``"first"`` (row 0 of a string or integer column: a Python str or int).
     """
     try:
-        buf = np.fromfile(path, dtype=np.uint8)
+        buf = _read_file(path)
     except OSError:
         return None
     try:
         return _read(buf, columns)
     except (ValueError, UnicodeDecodeError):
         return None
+
+
+def _read_file(path: Path) -> np.ndarray:
+    """The bytes of ``path`` in a writable array (a third faster than ``np.fromfile``)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        buf = np.empty(os.fstat(fd).st_size, dtype=np.uint8)
+        done = 0
+        while done < buf.size:
+            n = os.readv(fd, [buf[done:]])
+            if n == 0:
+                raise OSError(f"{path} shrank while being read")
+            done += n
+    finally:
+        os.close(fd)
+    return buf
 
 
 def _read(buf: np.ndarray, columns: dict[str, str]) -> dict[str, object]:
@@ -817,7 +834,8 @@ def _read(buf: np.ndarray, columns: dict[str, str]) -> dict[str, object]:
                 raise _Unsupported(f"column {name}")
             if string:
                 codes, offsets, strings = _column(buf, column, optional, row[_S_TYPE], num_rows, 1)
-                out[name] = _decode_strings(offsets, strings)[codes[0]]
+                code = codes[0]
+                out[name] = strings[offsets[code]:offsets[code + 1]].tobytes().decode()
             else:
                 out[name] = int(_column(buf, column, optional, row[_S_TYPE], num_rows, 1)[0][0])
         elif kind == "string":
