@@ -825,7 +825,7 @@ def _read(buf: np.ndarray, columns: dict[str, str]) -> dict[str, object]:
         if name not in leaves:
             raise _Unsupported(f"no column {name}")
         c, row = leaves[name]
-        column = chunks[c::num_columns]
+        column = np.ascontiguousarray(chunks[c::num_columns])  # one compiled layout
         optional = row[_S_REPETITION] == _OPTIONAL
         string = row[_S_TYPE] == _BYTE_ARRAY
         if kind == "first":
