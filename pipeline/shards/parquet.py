@@ -44,6 +44,7 @@ _S_TYPE, _S_REPETITION, _S_CHILDREN, _S_NAME, _S_NAME_END, _S_CONVERTED, _S_LOGI
  _C_EXTERNAL) = range(8)
 _MAX_DEPTH = 32
 _FIRST_PREFIX = 4096  # bytes of a page decompressed to find its first value
+_MAX_ROWS = 1 << 26  # more rows than any scenario has: a corrupt footer, or pyarrow's job
 
 
 class _Unsupported(ValueError):
@@ -787,7 +788,7 @@ def read_flat(path: Path, columns: dict[str, str]) -> dict[str, object] | None:
         return None
     try:
         return _read(buf, columns)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, MemoryError):  # MemoryError: sizes from a corrupt header
         return None
 
 
@@ -820,6 +821,8 @@ def _read(buf: np.ndarray, columns: dict[str, str]) -> dict[str, object]:
     leaves = {text[row[_S_NAME] - start:row[_S_NAME_END] - start].decode(): (c, row)
               for c, row in enumerate(schema[1:].tolist())}
     num_rows = int(group_rows.sum())
+    if num_rows > _MAX_ROWS:
+        raise _Unsupported(f"{num_rows} rows")
     out = {}
     for name, kind in columns.items():
         if name not in leaves:
