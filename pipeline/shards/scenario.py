@@ -775,6 +775,21 @@ _POINT_KEY_MASKS = np.array([2**48 - 1, 2**56 - 1, 2**56 - 1], dtype=np.uint64)
 
 
 @nb.njit(cache=True, inline="always", _nrt=False)
+def _coordinate(buf, i, points, k, axis, fallback, counters):
+    """Parse the number at ``i`` into ``points[k, axis]`` (its span into ``fallback`` if
+    float() must parse it); returns the index past it."""
+    value, end, exact = _number(buf, i)
+    points[k, axis] = value
+    if not exact:
+        f = counters[_N_FALLBACK]
+        fallback[f, 0] = 3 * k + axis
+        fallback[f, 1] = i
+        fallback[f, 2] = end
+        counters[_N_FALLBACK] = f + 1
+    return end
+
+
+@nb.njit(cache=True, inline="always", _nrt=False)
 def _canonical_point(buf, i, points, k, fallback, counters):
     """Parse the point at ``i`` into ``points[k]`` if it is laid out exactly as json.dumps
     writes it, comparing each key with one word; returns the index past it, or -1 having
@@ -784,16 +799,7 @@ def _canonical_point(buf, i, points, k, fallback, counters):
         if i + 8 > buf.size or (load64(buf, i) & _POINT_KEY_MASKS[axis]) != _POINT_KEYS[axis]:
             counters[_N_FALLBACK] = fallbacks
             return -1
-        i += 6 if axis == 0 else 7
-        value, end, exact = _number(buf, i)
-        points[k, axis] = value
-        if not exact:
-            f = counters[_N_FALLBACK]
-            fallback[f, 0] = 3 * k + axis
-            fallback[f, 1] = i
-            fallback[f, 2] = end
-            counters[_N_FALLBACK] = f + 1
-        i = end
+        i = _coordinate(buf, i + (6 if axis == 0 else 7), points, k, axis, fallback, counters)
     if i < buf.size and buf[i] == 125:
         return i + 1
     counters[_N_FALLBACK] = fallbacks
@@ -824,15 +830,7 @@ def _points(buf, i, points, fallback, counters, stack):
             axis = int(buf[s]) - 120 if e - s == 1 else -1  # x, y, z
             i = _ws(buf, i)
             if 0 <= axis <= 2:
-                value, end, exact = _number(buf, i)
-                points[k, axis] = value
-                if not exact:
-                    f = counters[_N_FALLBACK]
-                    fallback[f, 0] = 3 * k + axis
-                    fallback[f, 1] = i
-                    fallback[f, 2] = end
-                    counters[_N_FALLBACK] = f + 1
-                i = end
+                i = _coordinate(buf, i, points, k, axis, fallback, counters)
                 seen |= 1 << axis
             else:
                 i = _skip(buf, i, stack)

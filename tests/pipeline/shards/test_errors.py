@@ -187,6 +187,33 @@ def test_equivalent_json_gives_the_same_record(copy_fixture, austin, records):
         np.testing.assert_array_equal(got.to_arrays()[key], value, err_msg=key)
 
 
+def test_point_layouts_give_the_same_record(copy_fixture, austin, records):
+    """json.dumps's own layout (read by the scanner's one-word key match) with numbers that
+    need float(), and points whose keys come in another order or spacing (the match fails
+    part way and the general parser reads the point again)."""
+    folder = copy_fixture(austin)
+    data = json.loads(map_of(folder).read_text())
+    spellings = iter(["{:.30e}", "{:.20f}", "{!r}", "{:.25g}"] * 100000)
+    for n, lane in enumerate(data["lane_segments"].values()):
+        lane["left_lane_boundary"] = [{a: f"<{p[a]!r}>" for a in "xyz"}
+                                      for p in lane["left_lane_boundary"]]
+        if n % 2:
+            lane["right_lane_boundary"] = [{a: f"<{p[a]!r}>" for a in "zyx"}
+                                           for p in lane["right_lane_boundary"]]
+    text = json.dumps(data)
+    if '"y": "<' in text:  # one point in the layout the match expects, but spaced otherwise
+        text = text.replace(', "y": "<', ',"y": "<', 1)
+    while "<" in text:
+        start = text.index('"<')
+        end = text.index('>"', start)
+        value = float(text[start + 2:end])
+        text = text[:start] + next(spellings).format(value) + text[end + 2:]
+    map_of(folder).write_text(text)
+    got, want = load_scenario(folder), records(austin)
+    for key, value in want.to_arrays().items():
+        np.testing.assert_array_equal(got.to_arrays()[key], value, err_msg=key)
+
+
 def test_errors_survive_pickling(tmp_path):
     err = pickle.loads(pickle.dumps(ScenarioError(tmp_path / "x.parquet", "broken")))
     assert err.path == tmp_path / "x.parquet" and err.reason == "broken"
