@@ -293,6 +293,8 @@ def _tracks(path: Path, columns: dict[str, object]) -> dict:
     type_lut = np.array([VOCABS["agent_type"].index(t) for t in type_names], dtype=np.uint8)
 
     timestep = columns["timestep"]
+    # Codes number the ids in either reader's order (pyarrow's: the file's dictionary);
+    # _assemble_tracks renumbers tracks by first appearance in the rows, the reference's.
     status, row, order, out = _assemble_tracks(
         track_codes, len(names), timestep, *(columns[name] for name in _FLOAT_COLUMNS))
     track_id = np.asarray(names, dtype=str)[order]
