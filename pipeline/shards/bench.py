@@ -14,9 +14,12 @@ per-stage minima, what an unshared core gives), the summary averages them over f
 Then, on one shard of the fixtures written by ``process_shard``: its bytes on disk per
 scenario (shard file, sidecar and manifest; the three ``pit`` fixtures share one map, which
 the shard stores once) and ``WindowDataset.__getitem__`` per window, in order and shuffled.
-Last, the memory of a shard conversion as the dataset grows: ``tempens shards`` on a
-LocalCluster of one worker process, for ``--memory-sizes`` scenarios (fixtures replicated
-by symlinks under new ids), and the worker's peak RSS for each.
+Then a whole shard task end to end (``process_shard`` over ``--pipeline-copies`` fixture
+replicas: the stages above plus the source fingerprints and the shard write, without the
+reader-side work interleaved). Last, the memory of a shard conversion as the dataset
+grows: ``tempens shards`` on a LocalCluster of one worker process, for ``--memory-sizes``
+scenarios (fixtures replicated by symlinks under new ids), and the worker's peak RSS for
+each.
 """
 
 from __future__ import annotations
@@ -65,6 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cores", type=int, default=16, help="cores of the projected run")
     parser.add_argument("--reader-repeat", type=int, default=10,
                         help="passes over the shard's windows for the reader timing")
+    parser.add_argument("--pipeline-copies", type=int, default=200,
+                        help="scenarios (fixture replicas) of the timed shard task")
+    parser.add_argument("--pipeline-passes", type=int, default=3,
+                        help="timed shard tasks (the median is reported)")
     parser.add_argument("--memory-sizes", type=int, nargs="*", default=[256, 1024, 4096],
                         help="dataset sizes (scenarios) of the memory runs, by default 1, 4 and "
                              "16 full shards; none to skip them")
@@ -133,6 +140,27 @@ def _disk_and_reader(folders: list[Path], repeat: int) -> dict:
                                                             4)
     return {"scenarios": len(folders), "maps_stored": len(maps), **sizes,
             "bytes_per_scenario": round(sum(sizes.values()) / len(folders)), "reader": reader}
+
+
+def _pipeline(folders: list[Path], copies: int, passes: int) -> dict:
+    """Thread CPU ms per scenario of ``process_shard`` (what a ``tempens shards`` worker runs
+    per task: load, check, encode, fingerprint the sources, write the shard) over ``copies``
+    replicas of ``folders``, for each of ``passes`` fresh shards."""
+    from pipeline.shards import command
+    from pipeline.shards.writer import ShardTask, process_shard
+
+    per_scenario = []
+    with tempfile.TemporaryDirectory() as tmp:
+        source = Path(tmp) / "source" / "val"
+        _replicate(folders, source, copies)
+        dirs = tuple(str(d) for d in sorted(source.iterdir()))
+        out = Path(tmp) / "shards"
+        out.mkdir()
+        for index in range(passes):  # a new shard each pass: a complete one would be skipped
+            task = ShardTask("val", index, dirs, str(out), command.variants_for("val"))
+            per_scenario.append(1e3 * _timed(lambda task=task: process_shard(task))[0] / copies)
+    return {"scenarios": copies, "passes_ms": [round(v, 3) for v in per_scenario],
+            "ms_per_scenario": round(statistics.median(per_scenario), 3)}
 
 
 def _replicate(fixtures: list[Path], split_dir: Path, count: int) -> None:
@@ -233,6 +261,7 @@ def run(args: argparse.Namespace) -> int:
 
     wall = time.perf_counter() - wall
     disk = _disk_and_reader(folders, args.reader_repeat)
+    pipeline = _pipeline(folders, args.pipeline_copies, args.pipeline_passes)
     memory = _memory_scaling(folders, args.memory_sizes, args.batch_size)
     peaks = [m["worker_peak_rss_mb"] for m in memory if m["worker_peak_rss_mb"] is not None]
     growth = round(peaks[-1] - peaks[0], 1) if peaks else None
@@ -273,6 +302,9 @@ def run(args: argparse.Namespace) -> int:
                            "per scenario (maps shared within the shard); reader: "
                            "WindowDataset.__getitem__ thread CPU ms per window, median of "
                            f"{args.reader_repeat} passes, each from a fresh dataset",
+                   "pipeline": "process_shard (a tempens shards task: also the source "
+                               "fingerprints and the shard write) over replicas of the "
+                               "fixtures, thread CPU per scenario, median of passes",
                    "memory": "tempens shards on a LocalCluster of 1 worker process per size "
                              f"(batch size {args.batch_size}); the worker's peak RSS is its "
                              "VmHWM",
@@ -280,10 +312,12 @@ def run(args: argparse.Namespace) -> int:
         "per_fixture": per_fixture,
         "average": mean,
         "disk": disk,
+        "pipeline": pipeline,
         "memory": {"runs": memory, "peak_growth_mb": growth},
         "targets": {"ms_per_scenario": TARGET_MS, "bytes_per_scenario": TARGET_BYTES,
                     "ms_met": mean["ours_ms"] <= TARGET_MS,
                     "ms_met_best": mean["ours_min_ms"] <= TARGET_MS,
+                    "ms_met_pipeline": pipeline["ms_per_scenario"] <= TARGET_MS,
                     "bytes_met": disk["bytes_per_scenario"] <= TARGET_BYTES,
                     "bytes_met_without_shared_maps": mean["encoded_bytes"] <= TARGET_BYTES,
                     "memory_flat": growth is not None and growth <= 0.1 * peaks[0]},
@@ -313,7 +347,8 @@ def run(args: argparse.Namespace) -> int:
               f"client {m['client_rss_mb']:.0f} MB")
     print(f"bench-shards: {mean['ours_ms']:.2f} ms/scenario on one core, median "
           f"({mean['ours_min_ms']:.2f} best; target {TARGET_MS}; "
-          f"{mean['ours_with_windows_ms']:.2f} with all 20 windows cut), "
+          f"{mean['ours_with_windows_ms']:.2f} with all 20 windows cut; "
+          f"{pipeline['ms_per_scenario']:.2f} for a whole shard task), "
           f"{mean['av2_loaders_ms'] / mean['ours_ms']:.0f}x faster than av2's loaders alone; "
           f"{disk['bytes_per_scenario'] / 1e3:.1f} KB/scenario on disk, "
           f"{mean['encoded_bytes'] / 1e3:.1f} without shared maps (target "

@@ -8,12 +8,6 @@ SPLITS: tuple[str, ...] = ("train", "val", "test")
 SCHEMA_VERSION = 2  # 2: codec v2, map parts shared within a shard
 
 
-def scenario_files(scenario_dir: Path) -> tuple[Path, Path]:
-    """The parquet and map JSON of an AV2 scenario folder ``<split>/<id>/``."""
-    sid = scenario_dir.name
-    return scenario_dir / f"scenario_{sid}.parquet", scenario_dir / f"log_map_archive_{sid}.json"
-
-
 def list_scenarios(split_dir: Path) -> list[Path]:
     """Scenario folders of one split, sorted by id so that shard contents are deterministic."""
     return sorted(p for p in split_dir.iterdir() if p.is_dir() and not p.name.startswith("."))

@@ -775,24 +775,28 @@ def _readable(row: np.ndarray, kind: str) -> bool:
         logical in (-1, _LOGICAL_INTEGER)
 
 
-def read_flat(path: Path, columns: dict[str, str]) -> dict[str, object] | None:
-    """Read ``columns`` of a flat Parquet file, or ``None`` where this reader does not apply.
+def read_flat(source: Path | np.ndarray, columns: dict[str, str]) -> dict[str, object] | None:
+    """Read ``columns`` of a flat Parquet file (a path, or its bytes from ``read_file``), or
+    ``None`` where this reader does not apply.
 
     ``columns`` maps a name to what to read: ``"float"`` (float64 [R]), ``"int"`` (int64 [R]),
     ``"string"`` ((codes [R] int64, distinct values list[str]), codes by first appearance),
     or ``"first"`` (row 0 of a string or integer column: a Python str or int).
     """
-    try:
-        buf = _read_file(path)
-    except OSError:
-        return None
+    if isinstance(source, np.ndarray):
+        buf = source
+    else:
+        try:
+            buf = read_file(source)
+        except OSError:
+            return None
     try:
         return _read(buf, columns)
     except (ValueError, MemoryError):  # MemoryError: sizes from a corrupt header
         return None
 
 
-def _read_file(path: Path) -> np.ndarray:
+def read_file(path: Path) -> np.ndarray:
     """The bytes of ``path`` in a writable array (a third faster than ``np.fromfile``)."""
     fd = os.open(path, os.O_RDONLY)
     try:

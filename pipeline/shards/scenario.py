@@ -15,6 +15,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import json
+import zlib
 from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
@@ -32,7 +33,7 @@ from numba.extending import intrinsic
 
 from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.shards.errors import ScenarioError
-from pipeline.shards.parquet import read_flat
+from pipeline.shards.parquet import read_file, read_flat
 from pipeline.shards.words import (
     bits_float,
     count_leading_zeros,
@@ -112,6 +113,8 @@ class ScenarioRecord:
     topology_edge_index: np.ndarray  # [2, E] int64 neighbour polygon -> lane polygon
     topology_type: np.ndarray  # [E] uint8, index into VOCABS["polygon_to_polygon_type"]
     source: Path | None = field(default=None, compare=False)  # the parquet, when read from disk
+    # ``fingerprint`` of the parquet and the map JSON by name, when read from disk.
+    fingerprints: dict[str, str] | None = field(default=None, compare=False)
 
     @cached_property
     def map_features(self) -> dict[str, np.ndarray]:
@@ -128,7 +131,7 @@ class ScenarioRecord:
         """Every stored field as a flat dict of numpy arrays (scalars and strings 0-d)."""
         out = {}
         for f in fields(self):
-            if f.name == "source":
+            if f.name in _FILE_FIELDS:
                 continue
             value = getattr(self, f.name)
             out[f.name] = value if isinstance(value, np.ndarray) else np.asarray(value)
@@ -139,7 +142,7 @@ class ScenarioRecord:
         """Inverse of ``to_arrays``."""
         kwargs = {}
         for f in fields(cls):
-            if f.name == "source":
+            if f.name in _FILE_FIELDS:
                 continue
             value = arrays[f.name]
             if f.type in ("str", "int"):
@@ -152,6 +155,14 @@ class ScenarioRecord:
         steps = np.asarray(steps)
         inside = (steps >= 0) & (steps < TOTAL_STEPS)
         return inside & self.observed[track, np.clip(steps, 0, TOTAL_STEPS - 1)]
+
+
+_FILE_FIELDS = ("source", "fingerprints")  # about the files read, not stored in shards
+
+
+def fingerprint(data: bytes | np.ndarray) -> str:
+    """``<size>-<crc32>`` of a source file's bytes: cheap, and changes whenever they do."""
+    return f"{len(data)}-{zlib.crc32(data):08x}"
 
 
 @nb.njit(cache=True)
@@ -191,9 +202,10 @@ def load_scenario(scenario_dir: Path) -> ScenarioRecord:
     """Read ``<split>/<scenario_id>/`` into a record; raises ``ScenarioError`` on bad input."""
     scenario_dir = Path(scenario_dir)
     parquet, map_json = scenario_paths(scenario_dir)
-    tracks = _read_tracks(parquet)
-    lanes = _read_map(map_json)
-    return ScenarioRecord(**tracks, **lanes, source=parquet)
+    tracks, parquet_fingerprint = _read_tracks(parquet)
+    lanes, map_fingerprint = _read_map(map_json)
+    return ScenarioRecord(**tracks, **lanes, source=parquet,
+                          fingerprints={"parquet": parquet_fingerprint, "map": map_fingerprint})
 
 
 def _constants_from_statistics(meta: pq.FileMetaData, index: dict[str, int]) -> dict[str, object]:
@@ -232,19 +244,26 @@ _FLAT_COLUMNS = {"track_id": "string", "object_type": "string", "object_category
                  **dict.fromkeys(_CONSTANT_COLUMNS, "first")}
 
 
-def _read_tracks(path: Path) -> dict:
-    """The agent half of a record from the scenario parquet."""
+def _read_tracks(path: Path) -> tuple[dict, str]:
+    """The agent half of a record from the scenario parquet, and the file's fingerprint."""
     if not path.is_file():
         raise ScenarioError(path, "missing scenario parquet")
-    columns = read_flat(path, _FLAT_COLUMNS)
-    return _tracks(path, columns if columns is not None else _read_columns(path))
-
-
-def _read_columns(path: Path) -> dict[str, object]:
-    """``read_flat``'s columns read by pyarrow: any valid Parquet file, and the reasons a
-    file is not one."""
     try:
-        parquet = pq.ParquetFile(path, read_dictionary=list(_DICTIONARY_COLUMNS))
+        data = read_file(path)
+    except OSError as err:
+        raise ScenarioError(path, f"unreadable scenario parquet ({err})") from err
+    columns = read_flat(data, _FLAT_COLUMNS)
+    if columns is None:
+        columns = _read_columns(path, data)
+    return _tracks(path, columns), fingerprint(data)
+
+
+def _read_columns(path: Path, data: np.ndarray) -> dict[str, object]:
+    """``read_flat``'s columns read by pyarrow from the bytes ``data`` of ``path``: any valid
+    Parquet file, and the reasons a file is not one."""
+    try:
+        parquet = pq.ParquetFile(pa.BufferReader(pa.py_buffer(data)),
+                                 read_dictionary=list(_DICTIONARY_COLUMNS))
         meta = parquet.metadata
         # The Parquet schema's leaves, not schema_arrow: building that costs 30 us a file.
         index = {meta.schema.column(i).path: i for i in range(meta.num_columns)}
@@ -1036,8 +1055,8 @@ def _syntax_error(raw: bytes) -> str:
     return ""
 
 
-def _read_map(path: Path) -> dict:
-    """The map half of a record from ``log_map_archive_*.json``."""
+def _read_map(path: Path) -> tuple[dict, str]:
+    """The map half of a record from ``log_map_archive_*.json``, and the file's fingerprint."""
     try:
         raw = path.read_bytes()
     except OSError as err:
@@ -1055,7 +1074,7 @@ def _read_map(path: Path) -> dict:
     status, arrays = _arrange_map(points, ids, lanes, crosswalks)
     if status != _MAP_OK:
         raise ScenarioError(path, _MAP_ERRORS[status])
-    return _Map(*arrays)._asdict()
+    return _Map(*arrays)._asdict(), fingerprint(raw)
 
 
 @nb.njit(cache=True)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import uuid
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import pyarrow as pa
 from pipeline.config import get_variant
 from pipeline.shards.codec import encode_map, encode_scene
 from pipeline.shards.errors import ScenarioError
-from pipeline.shards.layout import SCHEMA_VERSION, scenario_files, shard_name
+from pipeline.shards.layout import SCHEMA_VERSION, shard_name
 from pipeline.shards.scenario import load_scenario
 from pipeline.shards.windows import check_variant
 
@@ -58,12 +57,6 @@ class ShardTask:
     @property
     def sidecar_path(self) -> Path:
         return Path(self.out_dir) / f"{self.name}.json"
-
-
-def file_fingerprint(path: Path) -> str:
-    """``<size>-<crc32>`` of a source file: cheap, and changes whenever the content does."""
-    data = path.read_bytes()
-    return f"{len(data)}-{zlib.crc32(data):08x}"
 
 
 def read_sidecar(task: ShardTask) -> dict | None:
@@ -110,7 +103,6 @@ def process_shard(task: ShardTask) -> dict:
     eligible: dict[str, list[int]] = {v: [] for v in task.variants}
     failures: list[dict] = []
     for scenario_dir in map(Path, task.scenario_dirs):
-        parquet, map_json = scenario_files(scenario_dir)
         try:
             record = load_scenario(scenario_dir)
         except ScenarioError as err:
@@ -134,8 +126,7 @@ def process_shard(task: ShardTask) -> dict:
         columns["record"].append(encode_scene(record))
         columns["map_row"].append(map_rows.setdefault(encoded_map, row))
         columns["map"].append(encoded_map if first else None)
-        sources[scenario_dir.name] = {"parquet": file_fingerprint(parquet),
-                                      "map": file_fingerprint(map_json)}
+        sources[scenario_dir.name] = record.fingerprints  # of the bytes the loaders read
     _atomic_write(task.shard_path, lambda tmp: _write_arrow(tmp, columns))
     entry = {
         "schema_version": SCHEMA_VERSION,

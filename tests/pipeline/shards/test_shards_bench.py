@@ -1,4 +1,5 @@
-"""``tempens bench-shards`` smoke test: one pass over the fixtures, no memory runs."""
+"""``tempens bench-shards`` smoke test: one pass over the fixtures, a small shard task, no
+memory runs."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ def test_bench_shards_writes_json(tmp_path, fixtures_dir, capsys):
     out = tmp_path / "shards.json"
     args = parser.parse_args(["--fixtures", str(fixtures_dir), "--out", str(out),
                               "--repeat", "1", "--av2-repeat", "1", "--reader-repeat", "1",
+                              "--pipeline-copies", "8", "--pipeline-passes", "2",
                               "--memory-sizes"])
     assert bench.run(args) == 0
     result = json.loads(out.read_text())
@@ -28,5 +30,8 @@ def test_bench_shards_writes_json(tmp_path, fixtures_dir, capsys):
                                                           abs=2e-3)
         assert 0 < f["encoded_bytes"] < f["raw_bytes"]
     assert result["disk"]["maps_stored"] == 2  # the three pit fixtures share one map
-    assert set(result["targets"]) >= {"ms_met", "bytes_met", "memory_flat"}
+    # The whole shard task, timed apart: 8 fixture replicas, two fresh shards.
+    assert result["pipeline"]["scenarios"] == 8 and len(result["pipeline"]["passes_ms"]) == 2
+    assert result["pipeline"]["ms_per_scenario"] > 0
+    assert set(result["targets"]) >= {"ms_met", "ms_met_pipeline", "bytes_met", "memory_flat"}
     assert "bench-shards:" in capsys.readouterr().out
