@@ -43,12 +43,10 @@ import numba as nb
 import numpy as np
 import pyarrow as pa
 from av2.datasets.motion_forecasting.constants import AV2_SCENARIO_STEP_HZ
-from llvmlite import ir
-from numba.extending import intrinsic
 
 from pipeline.config import TOTAL_STEPS
 from pipeline.shards.scenario import ScenarioRecord
-from pipeline.shards.words import store64
+from pipeline.shards.words import bit_length, store64
 
 MAGIC = b"TEsr"
 SCENE_MAGIC = b"TEsc"
@@ -79,18 +77,6 @@ class CodecError(ValueError):
 # Integer kernels (numba). Bit patterns and residuals are int64 holding 0 .. 2**32 - 1:
 # numba promotes mixed unsigned/signed arithmetic to float, int64 alone stays exact.
 # --------------------------------------------------------------------------------------------
-
-@intrinsic
-def _bit_length(typingctx, value):
-    """Number of significant bits of a non-negative int64 (0 for 0)."""
-    sig = nb.int64(nb.int64)
-
-    def codegen(context, builder, signature, args):
-        zeros = builder.ctlz(args[0], ir.Constant(ir.IntType(1), 0))
-        return builder.sub(ir.Constant(ir.IntType(64), 64), zeros)
-
-    return sig, codegen
-
 
 @nb.njit(cache=True, inline="always")
 def _zigzag(r):
@@ -138,7 +124,7 @@ def _bit_cost(z):
     """Approximate coded size of a residual stream: the sum of its bit lengths."""
     total = 0
     for v in z:
-        total += _bit_length(v)
+        total += bit_length(v)
     return total
 
 
@@ -157,7 +143,7 @@ def _tokenize(z):
         v = z[i]
         token = v
         if v >= 4:
-            k = _bit_length(v)
+            k = bit_length(v)
             e = k - 2
             token = 4 + 2 * (k - 3) + ((v >> e) & 1)
             acc |= (v & ((1 << e) - 1)) << held
@@ -290,15 +276,15 @@ def _encode_tracks(u, bounds, grad, z, methods):
         head = min(b, a + 3)
         c1 = c2 = c3 = 0
         for i in range(a, head):
-            c1 += _bit_length(_zigzag(u[i] - _prediction(u, i, a, 1, start_value)))
-            c2 += _bit_length(_zigzag(u[i] - _prediction(u, i, a, 2, start_value)))
-            c3 += _bit_length(_zigzag(u[i] - _prediction(u, i, a, 3, start_value)))
+            c1 += bit_length(_zigzag(u[i] - _prediction(u, i, a, 1, start_value)))
+            c2 += bit_length(_zigzag(u[i] - _prediction(u, i, a, 2, start_value)))
+            c3 += bit_length(_zigzag(u[i] - _prediction(u, i, a, 3, start_value)))
         for i in range(head, b):  # the bulk, branch-free
             d1 = u[i] - u[i - 1]
             e1 = u[i - 1] - u[i - 2]
-            c1 += _bit_length(_zigzag(d1))
-            c2 += _bit_length(_zigzag(d1 - e1))
-            c3 += _bit_length(_zigzag(d1 - 2 * e1 + u[i - 2] - u[i - 3]))
+            c1 += bit_length(_zigzag(d1))
+            c2 += bit_length(_zigzag(d1 - e1))
+            c3 += bit_length(_zigzag(d1 - 2 * e1 + u[i - 2] - u[i - 3]))
         best, cost = _D1, c1
         if c2 < cost:
             best, cost = _D2, c2
@@ -307,7 +293,7 @@ def _encode_tracks(u, bounds, grad, z, methods):
         if grad.size:
             cg = 0
             for i in range(a, b):
-                cg += _bit_length(_zigzag(u[i] - grad[i]))
+                cg += bit_length(_zigzag(u[i] - grad[i]))
             if cg < cost:
                 best = _GRAD
         methods[k] = best
@@ -955,14 +941,15 @@ def _classify_ids(chars):
         nibble = 0
         for j in range(36 if uuid else 0):  # a shorter id has NULs where characters should be
             c = np.int64(chars[r, j])
-            if j == 8 or j == 13 or j == 18 or j == 23:
+            dash = j == 8 or j == 13 or j == 18 or j == 23
+            if dash:
                 value = 0 if c == 45 else 16  # "-"
             else:
                 value = c - 48 if 48 <= c <= 57 else c - 87 if 97 <= c <= 102 else 16
             if value > 15:
                 uuid = False
                 break
-            if j != 8 and j != 13 and j != 18 and j != 23:
+            if not dash:
                 uuids[r, nibble >> 1] |= value << (4 * (1 - (nibble & 1)))
                 nibble += 1
         if integer:

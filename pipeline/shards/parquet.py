@@ -262,6 +262,15 @@ def _column_chunk(buf, i, end, row, stack):
 
 
 @nb.njit(cache=True)
+def _struct_list(buf, i, end):
+    """The header of a list of structs: (size, position); each struct takes a byte at least."""
+    size, element, i = _list_header(buf, i, end)
+    if element != _STRUCT or size > end - i:
+        raise ValueError("bad list of structs")
+    return size, i
+
+
+@nb.njit(cache=True)
 def _footer(buf, i, end):
     """Parse FileMetaData in ``buf[i:end]``.
 
@@ -278,16 +287,12 @@ def _footer(buf, i, end):
         if kind == _STOP:
             break
         if kind == _LIST and fid == 2:
-            size, element, i = _list_header(buf, i, end)
-            if element != _STRUCT or size > end - i:
-                raise ValueError("bad schema list")
+            size, i = _struct_list(buf, i, end)
             schema = np.empty((size, 7), dtype=np.int64)
             for k in range(size):
                 i = _schema_element(buf, i, end, schema[k], stack)
         elif kind == _LIST and fid == 4:
-            size, element, i = _list_header(buf, i, end)
-            if element != _STRUCT or size > end - i:
-                raise ValueError("bad row group list")
+            size, i = _struct_list(buf, i, end)
             group_rows = np.full(size, -1, dtype=np.int64)
             for g in range(size):
                 group_fid = 0
@@ -296,9 +301,7 @@ def _footer(buf, i, end):
                     if group_kind == _STOP:
                         break
                     if group_kind == _LIST and group_fid == 1:
-                        count, element, i = _list_header(buf, i, end)
-                        if element != _STRUCT or count > end - i:
-                            raise ValueError("bad column chunk list")
+                        count, i = _struct_list(buf, i, end)
                         if num_columns < 0:
                             num_columns = count
                             chunks = np.empty((size * count, 8), dtype=np.int64)

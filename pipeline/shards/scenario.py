@@ -35,8 +35,8 @@ from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.parquet import read_file, read_flat
 from pipeline.shards.words import (
+    bit_length,
     bits_float,
-    count_leading_zeros,
     count_trailing_zeros,
     load64,
     mul_high,
@@ -60,13 +60,15 @@ _LEFT, _RIGHT, _CENTER = range(3)  # point sides, in VOCABS["point_side"] order
 _PRED, _SUCC, _LEFT_NEIGHBOUR, _RIGHT_NEIGHBOUR = range(1, 5)  # polygon_to_polygon types
 _AV_ID = "AV"
 
-_COLUMNS = ("track_id", "object_type", "object_category", "timestep", "position_x",
-            "position_y", "heading", "velocity_x", "velocity_y", "focal_track_id", "city",
-            "scenario_id", "num_timestamps")
 _DICTIONARY_COLUMNS = ("track_id", "object_type", "focal_track_id", "city", "scenario_id")
 _FLOAT_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 # Per-scenario constants (the reference reads row 0); read as dictionaries when read at all.
 _CONSTANT_COLUMNS = ("focal_track_id", "city", "scenario_id", "num_timestamps")
+# The columns a record needs and how ``read_flat`` reads each (the pyarrow path reads the same).
+_FLAT_COLUMNS = {"track_id": "string", "object_type": "string", "object_category": "int",
+                 "timestep": "int", **dict.fromkeys(_FLOAT_COLUMNS, "float"),
+                 **dict.fromkeys(_CONSTANT_COLUMNS, "first")}
+_COLUMNS = tuple(_FLAT_COLUMNS)
 
 
 # --------------------------------------------------------------------------------------------
@@ -236,12 +238,6 @@ def _dictionary(column: pa.ChunkedArray) -> pa.DictionaryArray:
     if column.num_chunks != 1:
         column = column.unify_dictionaries()
     return column.combine_chunks()
-
-
-# What ``read_flat`` reads of the scenario parquet (the pyarrow path reads the same).
-_FLAT_COLUMNS = {"track_id": "string", "object_type": "string", "object_category": "int",
-                 "timestep": "int", **dict.fromkeys(_FLOAT_COLUMNS, "float"),
-                 **dict.fromkeys(_CONSTANT_COLUMNS, "first")}
 
 
 def _read_tracks(path: Path) -> tuple[dict, str]:
@@ -556,7 +552,7 @@ def _eisel_lemire(mantissa, exp10):
     the Eisel-Lemire algorithm (as in Go's strconv): the product with a 128-bit truncated
     power of ten. Returns (value, ok); not ok in the rare cases it cannot decide."""
     man = _U(mantissa)
-    clz = count_leading_zeros(man)
+    clz = _U(64 - bit_length(mantissa))
     man <<= clz
     exp2 = _U((217706 * exp10 >> 16) + 64 + 1023) - clz
     x_hi = mul_high(man, _POW10_128[exp10 + 22, 0])

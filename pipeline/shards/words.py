@@ -1,5 +1,5 @@
-"""Unaligned 64-bit loads and stores, memmove, wide multiplication and float bit casts,
-for numba kernels.
+"""Unaligned 64-bit loads and stores, memmove, bit counts, wide multiplication and float bit
+casts, for numba kernels.
 
 numba's array code has no unaligned word access, and its slice copies go a byte at a time.
 Each function leaves bounds to its caller.
@@ -69,12 +69,13 @@ def mul_high(typingctx, a, b):
 
 
 @intrinsic
-def count_leading_zeros(typingctx, value):
-    """The number of leading zero bits of a uint64 (64 for zero)."""
-    sig = nb.uint64(nb.uint64)
+def bit_length(typingctx, value):
+    """Number of significant bits of a non-negative int64 (0 for 0)."""
+    sig = nb.int64(nb.int64)
 
     def codegen(context, builder, signature, args):
-        return builder.ctlz(args[0], ir.Constant(ir.IntType(1), 0))
+        zeros = builder.ctlz(args[0], ir.Constant(ir.IntType(1), 0))
+        return builder.sub(ir.Constant(ir.IntType(64), 64), zeros)
 
     return sig, codegen
 
