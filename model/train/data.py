@@ -45,14 +45,33 @@ class EpochSubsetSampler(Sampler[int]):
     windows per epoch sees new scenarios each epoch instead of the same ones again. Lightning
     calls ``set_epoch`` before every epoch (also after ``--resume``); without it the sampler
     counts its own passes.
+
+    With ``groups`` (the shard of each window), the permutation keeps each shard's windows
+    together (the shards in a random order, each one's windows shuffled) and so does each
+    epoch's reshuffle: the reader then decodes each shard once per pass instead of once per
+    window, and a batch draws its windows from one or two shards' scenarios.
     """
 
-    def __init__(self, size: int, limit: int, seed: int = 0) -> None:
+    def __init__(self, size: int, limit: int, seed: int = 0,
+                 groups: np.ndarray | None = None) -> None:
         if not 0 < limit <= size:
             raise ValueError(f"limit must be in 1..{size}, got {limit}")
+        if groups is not None and len(groups) != size:
+            raise ValueError(f"groups has {len(groups)} entries for {size} windows")
         self.size, self.limit, self.seed = size, limit, seed
-        self.order = np.random.default_rng(seed).permutation(size)
+        self.groups = None if groups is None else np.asarray(groups)
+        self.order = self._shuffled(np.arange(size), np.random.default_rng(seed))
         self.epoch = 0
+
+    def _shuffled(self, indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``indices`` in a random order, shard by shard when there are groups."""
+        mixed = rng.permutation(indices)
+        if self.groups is None:
+            return mixed
+        groups = self.groups[mixed]
+        shards = np.unique(groups)
+        rank = dict(zip(shards.tolist(), rng.permutation(shards.size).tolist(), strict=True))
+        return mixed[np.argsort([rank[g] for g in groups.tolist()], kind="stable")]
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -63,7 +82,7 @@ class EpochSubsetSampler(Sampler[int]):
     def __iter__(self):
         start = (self.epoch * self.limit) % self.size
         picked = np.take(self.order, np.arange(start, start + self.limit), mode="wrap")
-        shuffled = np.random.default_rng((self.seed, self.epoch)).permutation(picked)
+        shuffled = self._shuffled(picked, np.random.default_rng((self.seed, self.epoch)))
         self.epoch += 1
         return iter(shuffled.tolist())
 
@@ -105,11 +124,10 @@ class WindowDataModule(L.LightningDataModule):
                           generator=torch.Generator().manual_seed(self.seed))
 
     def train_dataloader(self) -> DataLoader:
-        limit = self.max_train_windows
-        if limit is None or limit >= len(self.train_set):
-            return self._loader(self.train_set, shuffle=True)
-        return self._loader(self.train_set, shuffle=False,
-                            sampler=EpochSubsetSampler(len(self.train_set), limit, self.seed))
+        size = len(self.train_set)
+        limit = size if self.max_train_windows is None else min(self.max_train_windows, size)
+        sampler = EpochSubsetSampler(size, limit, self.seed, groups=self.train_set.shard_of())
+        return self._loader(self.train_set, shuffle=False, sampler=sampler)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, shuffle=False)

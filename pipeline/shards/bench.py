@@ -1,9 +1,11 @@
 """``tempens bench-shards``: per-scenario cost of shard preprocessing on one core.
 
 Per scenario, what ``tempens shards`` does: ``load_scenario`` + ``check_variant`` for both
-variants (the window index) + ``encode_record``. Apart: cutting every window of both variants
-(10 frames each) from the record, which the readers do, and the training reader's path
-(``decode_record`` + the same windows). Against av2's own loaders
+variants (the window index) + ``encode`` (the map hash and the scene and map rows, written
+as a one-scenario shard: the Parquet write of a real shard is shared by 256 scenarios and
+timed in the shard task below). Apart: cutting every window of both variants (10 frames
+each) from the record, which the readers do, and the reader's path (decoding that shard,
+the record, its map features and the same windows). Against av2's own loaders
 (``load_argoverse_scenario_parquet`` + ``ArgoverseStaticMap.from_json``) timed in the same
 run. Also bytes per scenario (encoded) against the raw files, and the wall time projected for
 the whole AV2 dataset. The scenarios are the four real fixtures, each processed ``--repeat``
@@ -12,8 +14,11 @@ processes share the core); per-fixture times are medians (``ours_min_ms``: sums 
 per-stage minima, what an unshared core gives), the summary averages them over fixtures.
 
 Then, on one shard of the fixtures written by ``process_shard``: its bytes on disk per
-scenario (shard file, sidecar and manifest; the three ``pit`` fixtures share one map, which
-the shard stores once) and ``WindowDataset.__getitem__`` per window, in order and shuffled.
+scenario (scene and map tables, sidecar and manifest; the three ``pit`` fixtures share one
+map, which the shard stores once) and ``WindowDataset.__getitem__`` per window, in order
+and shuffled (within the shard: the reader decodes a shard at a time), each pass from a
+fresh dataset. And the first scenario of a fresh process (imports included): what a new Dask
+worker pays before its first result.
 Then a whole shard task end to end (``process_shard`` over ``--pipeline-copies`` fixture
 replicas: the stages above plus the source fingerprints and the shard write, without the
 reader-side work interleaved). Last, the memory of a shard conversion as the dataset
@@ -32,6 +37,8 @@ import os
 import platform
 import random
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 import uuid
@@ -39,21 +46,22 @@ from collections.abc import Callable
 from pathlib import Path
 
 import psutil
-import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
 from av2.datasets.motion_forecasting.scenario_serialization import (
     load_argoverse_scenario_parquet,
 )
 from av2.map.map_api import ArgoverseStaticMap
 
 from pipeline.config import V40_70, V50_60
-from pipeline.shards.codec import decode_record, encode_record
+from pipeline.shards import schema
 from pipeline.shards.scenario import ScenarioRecord, load_scenario, scenario_paths
 from pipeline.shards.windows import check_variant, cut_window
 
 DEFAULT_FIXTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "av2-fixtures" / "val"
 AV2_SCENARIOS = 250_000  # train + val + test of the AV2 motion-forecasting dataset
-TARGET_MS = 4.0
-TARGET_BYTES = 60_000
+TARGET_MS = 10.0
+TARGET_BYTES = 150_000
 _VARIANTS = (V50_60, V40_70)
 _SHARDS_STAGES = ("load", "check", "encode")  # what `tempens shards` does per scenario
 
@@ -84,6 +92,39 @@ def _windows(record: ScenarioRecord) -> None:
     for variant in _VARIANTS:
         for step in variant.frame_steps:
             cut_window(record, variant.num_historical_steps, variant.num_future_steps, step)
+
+
+def _rows(record: ScenarioRecord) -> tuple[dict, dict]:
+    key = schema.map_id(record)
+    return schema.scene_row(record, key), schema.map_row(record, key)
+
+
+def _write(folder: Path, rows: tuple[dict, dict]) -> int:
+    """The rows as a one-scenario shard under ``folder``; returns its bytes."""
+    schema.write_table(folder / "s.parquet", [rows[0]], schema.SCENE_SCHEMA, schema.SCENE_LISTS)
+    schema.write_table(folder / "m.parquet", [rows[1]], schema.MAP_SCHEMA, schema.MAP_LISTS)
+    return sum((folder / name).stat().st_size for name in ("s.parquet", "m.parquet"))
+
+
+def _read(folder: Path) -> ScenarioRecord:
+    """The record of a one-scenario shard, with its map features built (as the reader does)."""
+    scenes = schema.read_table(folder / "s.parquet", schema.SCENE_SCHEMA, schema.SCENE_LISTS)
+    maps = schema.read_table(folder / "m.parquet", schema.MAP_SCHEMA, schema.MAP_LISTS)
+    record = schema.record_from_rows(scenes.row(0), schema.map_arrays_from_row(maps.row(0)))
+    record.map_features  # noqa: B018 (the cached property: built once per map)
+    return record
+
+
+def _fresh_process(folder: Path) -> float:
+    """Wall seconds of a new Python process that imports the shard code and converts one
+    scenario (what a new Dask worker pays before its first result)."""
+    code = ("import sys, tempfile; from pipeline.shards.writer import ShardTask, process_shard; "
+            "d = tempfile.mkdtemp(); "
+            "process_shard(ShardTask('val', 0, (sys.argv[1],), d, ('50_60', '40_70')))")
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code, str(folder)], check=True,
+                   cwd=Path(__file__).resolve().parents[2])
+    return time.perf_counter() - start
 
 
 def _timed(fn: Callable[[], object]) -> tuple[float, object]:
@@ -118,10 +159,10 @@ def _disk_and_reader(folders: list[Path], repeat: int) -> dict:
                          command.variants_for("val"))
         entry = process_shard(task)
         command.write_manifest(split_dir, "val", [entry])
-        files = {"shard": task.shard_path, "sidecar": task.sidecar_path,
+        files = {"scenes": task.shard_path, "maps": task.maps_path, "sidecar": task.sidecar_path,
                  "manifest": split_dir / "manifest.json"}
         sizes = {name: path.stat().st_size for name, path in files.items()}
-        maps = pa.ipc.open_file(str(task.shard_path)).read_all().column("map").drop_null()
+        maps = pq.read_metadata(task.maps_path).num_rows
         reader = {}
         for variant in _VARIANTS:
             dataset = WindowDataset(Path(tmp), "val", variant)
@@ -138,7 +179,7 @@ def _disk_and_reader(folders: list[Path], repeat: int) -> dict:
                                       / len(indices))
                 reader[f"{variant.name}_{name}_ms"] = round(1e3 * statistics.median(per_window),
                                                             4)
-    return {"scenarios": len(folders), "maps_stored": len(maps), **sizes,
+    return {"scenarios": len(folders), "maps_stored": maps, **sizes,
             "bytes_per_scenario": round(sum(sizes.values()) / len(folders)), "reader": reader}
 
 
@@ -216,7 +257,7 @@ def _memory_scaling(folders: list[Path], sizes: list[int], batch_size: int) -> l
                 command.run(args)
             wall = time.perf_counter() - start
             after = _memory_mb(pid)
-            shards = sorted((root.parent / "shards" / "val").glob("shard-*.arrow"))
+            shards = sorted((root.parent / "shards" / "val").glob("shard-*.parquet"))
             out.append({"scenarios": n, "shards": len(shards), "wall_s": round(wall, 1),
                         "worker_rss_before_mb": before["rss_mb"],
                         "worker_peak_rss_mb": after["peak_rss_mb"],
@@ -231,12 +272,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"bench-shards: no scenario folders in {args.fixtures}")
         return 1
     core = _pin_one_core()
-
-    warm, _ = _timed(lambda: [_windows(load_scenario(f)) for f in folders])  # JIT or cache
+    torch.set_num_threads(1)  # one core: torch's thread pool would only spin
+    fresh_s = _fresh_process(folders[0])
+    warm, _ = _timed(lambda: [_windows(load_scenario(f)) for f in folders])  # imports
     wall = time.perf_counter()
     stages = ("load", "check", "encode", "windows", "decode", "decoded_windows")
     times: dict[str, dict[str, list[float]]] = {f.name: {s: [] for s in stages} for f in folders}
     sizes: dict[str, int] = {}
+    scratch = tempfile.TemporaryDirectory()
+    work = Path(scratch.name)
     for _ in range(args.repeat):
         for folder in folders:
             t = times[folder.name]
@@ -244,13 +288,14 @@ def run(args: argparse.Namespace) -> int:
             t["load"].append(elapsed)
             t["check"].append(_timed(lambda record=record: [
                 check_variant(record, v) for v in _VARIANTS])[0])
-            elapsed, blob = _timed(lambda record=record: encode_record(record))
+            elapsed, size = _timed(lambda record=record: _write(work, _rows(record)))
             t["encode"].append(elapsed)
             t["windows"].append(_timed(lambda record=record: _windows(record))[0])
-            elapsed, decoded = _timed(lambda blob=blob: decode_record(blob))
+            elapsed, decoded = _timed(lambda: _read(work))
             t["decode"].append(elapsed)
             t["decoded_windows"].append(_timed(lambda decoded=decoded: _windows(decoded))[0])
-            sizes[folder.name] = len(blob)
+            sizes[folder.name] = size
+    scratch.cleanup()
     av2_times: dict[str, list[float]] = {f.name: [] for f in folders}
     for _ in range(args.av2_repeat):
         for folder in folders:
@@ -293,11 +338,14 @@ def run(args: argparse.Namespace) -> int:
                    "statistic": "median per fixture, mean over fixtures",
                    "ours": "what tempens shards does per scenario: load_scenario + "
                            "check_variant for " + ", ".join(v.name for v in _VARIANTS)
-                           + " + encode_record",
+                           + " + the scene and map rows written as a one-scenario shard",
                    "windows": "cut_window for all frames of both variants (reader-side work; "
                               "ours_with_windows_ms adds it)",
-                   "reader": "decode_record + the same windows",
-                   "encoded_bytes": "encode_record: scene + map part, no map shared",
+                   "reader": "that shard decoded, the record and its map features + the same "
+                             "windows",
+                   "encoded_bytes": "the one-scenario shard: scene + map table, no map shared",
+                   "fresh_process": "wall s of a new process importing the shard code and "
+                                    "converting one scenario",
                    "disk": "one shard of the fixtures: shard file + sidecar + manifest bytes "
                            "per scenario (maps shared within the shard); reader: "
                            "WindowDataset.__getitem__ thread CPU ms per window, median of "
@@ -309,6 +357,7 @@ def run(args: argparse.Namespace) -> int:
                              f"(batch size {args.batch_size}); the worker's peak RSS is its "
                              "VmHWM",
                    "warmup_s": round(warm, 3)},
+        "fresh_process_s": round(fresh_s, 2),
         "per_fixture": per_fixture,
         "average": mean,
         "disk": disk,
@@ -345,6 +394,7 @@ def run(args: argparse.Namespace) -> int:
               f"{m['wall_s']:6.1f} s: worker peak RSS {m['worker_peak_rss_mb']} MB "
               f"(idle {m['worker_rss_before_mb']:.0f}, after {m['worker_rss_after_mb']:.0f}), "
               f"client {m['client_rss_mb']:.0f} MB")
+    print(f"fresh process, first scenario: {fresh_s:.1f} s")
     print(f"bench-shards: {mean['ours_ms']:.2f} ms/scenario on one core, median "
           f"({mean['ours_min_ms']:.2f} best; target {TARGET_MS}; "
           f"{mean['ours_with_windows_ms']:.2f} with all 20 windows cut; "

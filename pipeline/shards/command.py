@@ -8,13 +8,16 @@ import json
 import time
 from pathlib import Path
 
+import polars as pl
 from distributed import as_completed
 from tqdm import tqdm
 
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.config import VARIANTS
 from pipeline.shards.layout import SCHEMA_VERSION, SPLITS, list_scenarios, present_splits
-from pipeline.shards.writer import ShardTask, process_shard
+from pipeline.shards.writer import ShardTask, atomic_write, process_shard
+
+_LISTED = 10  # failures printed one by one
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,14 +73,22 @@ def write_manifest(split_dir: Path, split: str, entries: list[dict]) -> dict:
         "num_scenarios": sum(len(e["scenarios"]) for e in entries),
         "windows": {v: sum(len(e["windows"].get(v, [])) for e in entries)
                     for v in variants_for(split)},
-        "shards": [{k: e[k] for k in ("name", "file", "bytes", "scenarios", "sources", "windows")}
-                   for e in entries],
+        "shards": [{k: e[k] for k in ("name", "file", "maps_file", "bytes", "scenarios",
+                                      "sources", "windows")} for e in entries],
         "failures": [dict(f, shard=e["name"]) for e in entries for f in e["failures"]],
     }
-    tmp = split_dir / ".manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
-    tmp.replace(split_dir / "manifest.json")
+    atomic_write(split_dir / "failures.parquet",
+                 lambda tmp: failure_table(manifest["failures"]).write_parquet(tmp))
+    atomic_write(split_dir / "manifest.json",
+                 lambda tmp: tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True)))
     return manifest
+
+
+def failure_table(failures: list[dict]) -> pl.DataFrame:
+    """The skipped scenarios and variant exclusions, one row each (``failures.parquet``)."""
+    return pl.DataFrame(failures, schema={"shard": pl.String, "scenario_id": pl.String,
+                                          "variant": pl.String, "file": pl.String,
+                                          "reason": pl.String})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -104,9 +115,17 @@ def run(args: argparse.Namespace) -> int:
     n_ok = sum(m["num_scenarios"] for m in manifests)
     failures = [f for m in manifests for f in m["failures"]]
     n_skipped = sum(1 for f in failures if f["variant"] is None)
-    for f in failures:
+    for f in failures[:_LISTED]:
         scope = f"variant {f['variant']}" if f["variant"] else "scenario"
         print(f"  skipped {scope} {f['scenario_id']}: {f['file']}: {f['reason']}")
+    if len(failures) > _LISTED:  # a real dataset's list would scroll away: count the reasons
+        print(f"  ... {len(failures) - _LISTED} more in each split's failures.parquet; by reason "
+              "(ids and numbers as #):")
+        counts = (failure_table(failures)
+                  .with_columns(pl.col("reason").str.replace_all(r"[0-9a-f-]{8,}|\d+", "#"))
+                  .group_by("variant", "reason").len().sort("len"))
+        for variant, reason, count in counts.iter_rows():
+            print(f"  {count:6d} x {f'variant {variant}' if variant else 'scenario'}: {reason}")
     print(f"shards: {n_ok + n_skipped} scenarios -> {len(tasks)} shards, {n_skipped} skipped, "
           f"{len(failures) - n_skipped} variant exclusions "
           f"({time.perf_counter() - started:.1f} s) -> {args.out}")

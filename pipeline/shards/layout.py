@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
-SCHEMA_VERSION = 2  # 2: codec v2, map parts shared within a shard
+SCHEMA_VERSION = 3  # 3: Parquet scene and map tables (pipeline.shards.schema)
 
 
 def list_scenarios(split_dir: Path) -> list[Path]:

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import json
 import os
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import torch.utils.data
 
 from pipeline.config import Variant
-from pipeline.shards.codec import decode_map, decode_scene
+from pipeline.shards import schema
 from pipeline.shards.layout import SCHEMA_VERSION
 from pipeline.shards.scenario import ScenarioRecord
 from pipeline.shards.windows import cut_window
@@ -36,54 +36,88 @@ def load_manifest(split_dir: Path) -> dict:
     return manifest
 
 
+class _Shard:
+    """One shard decoded: its scene and map columns, and each map's arrays and features built
+    once (every scenario of the map shares them)."""
+
+    def __init__(self, split_dir: Path, entry: dict):
+        try:
+            self.scenes = schema.read_table(split_dir / entry["file"], schema.SCENE_SCHEMA,
+                                            schema.SCENE_LISTS)
+            maps = schema.read_table(split_dir / entry["maps_file"], schema.MAP_SCHEMA,
+                                     schema.MAP_LISTS)
+        except (OSError, ValueError) as err:
+            raise ShardFormatError(f"{split_dir / entry['file']}: unreadable shard "
+                                   f"({err})") from None
+        self._map_rows = {key: i for i, key in enumerate(maps.scalars["map_id"])}
+        self._maps = maps
+        self._built: dict[str, tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]] = {}
+
+    def record(self, row: int) -> ScenarioRecord:
+        scene = self.scenes.row(row)
+        key = scene["map_id"]
+        if key not in self._built:
+            self._built[key] = (schema.map_arrays_from_row(
+                self._maps.row(self._map_rows[key])), None)
+        arrays, features = self._built[key]
+        record = schema.record_from_rows(scene, arrays)
+        if features is None:
+            self._built[key] = (arrays, record.map_features)
+        else:
+            record.__dict__["map_features"] = features  # the cached_property, already built
+        return record
+
+
 class ShardStore:
     """The scenarios of one split, in manifest order (shard by shard, row by row).
 
-    Shard files are memory-mapped on first use in each process, so a store can be handed to
-    DataLoader workers before they fork. The last decoded scenario and map are kept: windows
-    come scenario by scenario, and scenarios sharing a map are neighbours in a shard.
+    A shard is decoded whole on first use in each process (so a store can be handed to
+    DataLoader workers before they fork) and the ``cache_shards`` most recent ones are kept:
+    read scenarios shard by shard (``WindowDataset.shard_of`` tells a sampler which), not
+    in a random order over the whole split. The last record is kept too, since windows come
+    scenario by scenario.
     """
 
-    def __init__(self, root: Path | str, split: str):
+    def __init__(self, root: Path | str, split: str, cache_shards: int = 2):
         self.split_dir = Path(root) / split
         self.split = split
         self.manifest = load_manifest(self.split_dir)
         self.fingerprint: str = self.manifest["fingerprint"]
+        shards = self.manifest["shards"]
         self._rows: list[tuple[int, int]] = [
-            (s, r) for s, shard in enumerate(self.manifest["shards"])
-            for r in range(len(shard["scenarios"]))]
-        self._first: list[int] = np.cumsum(
-            [0] + [len(s["scenarios"]) for s in self.manifest["shards"]]).tolist()
-        self.scenario_ids: list[str] = [
-            sid for shard in self.manifest["shards"] for sid in shard["scenarios"]]
-        self._tables: dict[int, pa.Table] = {}
+            (s, r) for s, shard in enumerate(shards) for r in range(len(shard["scenarios"]))]
+        self._first: list[int] = np.cumsum([0] + [len(s["scenarios"]) for s in shards]).tolist()
+        self.scenario_ids: list[str] = [sid for shard in shards for sid in shard["scenarios"]]
+        self.cache_shards = cache_shards
         self._pid = os.getpid()
+        self._shards: OrderedDict[int, _Shard] = OrderedDict()
         self._last: tuple[int, ScenarioRecord] | None = None
-        self._last_map: tuple[tuple[int, int], dict[str, np.ndarray]] | None = None
 
     def __len__(self) -> int:
         return len(self._rows)
 
-    def _table(self, shard: int) -> pa.Table:
-        if self._pid != os.getpid():  # forked: mappings and cache belong to the parent
-            self._tables, self._last, self._last_map = {}, None, None
-            self._pid = os.getpid()
-        if shard not in self._tables:
-            path = self.split_dir / self.manifest["shards"][shard]["file"]
-            self._tables[shard] = pa.ipc.open_file(pa.memory_map(str(path))).read_all()
-        return self._tables[shard]
+    def shard_of(self, index: int) -> int:
+        """The shard holding scenario ``index``."""
+        return self._rows[index][0]
+
+    def _shard(self, shard: int) -> _Shard:
+        if self._pid != os.getpid():  # forked: the cache belongs to the parent
+            self._shards, self._last, self._pid = OrderedDict(), None, os.getpid()
+        if shard in self._shards:
+            self._shards.move_to_end(shard)
+        else:
+            self._shards[shard] = _Shard(self.split_dir, self.manifest["shards"][shard])
+            while len(self._shards) > self.cache_shards:
+                self._shards.popitem(last=False)
+        return self._shards[shard]
 
     def record(self, index: int) -> ScenarioRecord:
-        """Decode scenario ``index`` (its map arrays may be shared with other scenarios')."""
+        """Scenario ``index`` (its map arrays and features shared with its map's other
+        scenarios: do not modify them in place)."""
         if self._last is not None and self._last[0] == index and self._pid == os.getpid():
             return self._last[1]
         shard, row = self._rows[index]
-        table = self._table(shard)
-        key = (shard, table.column("map_row")[row].as_py())
-        if self._last_map is None or self._last_map[0] != key:
-            self._last_map = (key, decode_map(table.column("map")[key[1]].as_buffer()))
-        record = ScenarioRecord(**decode_scene(table.column("record")[row].as_buffer()),
-                                **self._last_map[1])
+        record = self._shard(shard).record(row)
         self._last = (index, record)
         return record
 
@@ -116,6 +150,11 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def __len__(self) -> int:
         return len(self.index)
+
+    def shard_of(self) -> np.ndarray:
+        """[len(self)] the shard of each window: a sampler that keeps a shard's windows
+        together reads each shard once per pass."""
+        return np.array([self.store.shard_of(s) for s, _ in self.index], dtype=np.int64)
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         scenario, current_step = self.index[i]

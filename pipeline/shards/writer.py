@@ -1,9 +1,10 @@
-"""One shard task: read a batch of scenarios, encode them, write one shard file atomically.
+"""One shard task: read a batch of scenarios, write one shard (two Parquet tables) atomically.
 
-A shard is an Arrow IPC file (one row per scenario: id, city, encoded scene, the row holding
-its encoded map, and the map itself on the first row with that map: scenarios of one log
-share it) plus a JSON sidecar holding its part of the manifest. The sidecar is renamed into
-place last, so its presence marks a complete shard and a rerun skips exactly the finished ones.
+A shard is its scene table ``shard-NNNNN.parquet`` (one row per scenario), its map table
+``maps-NNNNN.parquet`` (one row per distinct map; ``pipeline.shards.schema``) and a JSON
+sidecar holding its part of the manifest. Each file is written under a temporary name and
+renamed; the sidecar is renamed into place last, so its presence marks a complete shard and
+a rerun skips exactly the finished ones.
 """
 
 from __future__ import annotations
@@ -11,25 +12,16 @@ from __future__ import annotations
 import json
 import os
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import pyarrow as pa
-
 from pipeline.config import get_variant
-from pipeline.shards.codec import encode_map, encode_scene
+from pipeline.shards import schema
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.layout import SCHEMA_VERSION, shard_name
 from pipeline.shards.scenario import load_scenario
 from pipeline.shards.windows import check_variant
-
-SHARD_SCHEMA = pa.schema([
-    ("scenario_id", pa.string()),
-    ("city", pa.string()),
-    ("record", pa.large_binary()),  # the scene part
-    ("map_row", pa.int32()),  # the row whose ``map`` holds this scenario's map part
-    ("map", pa.large_binary()),  # null where an earlier row holds the same map
-])
 
 
 @dataclass(frozen=True)
@@ -52,7 +44,11 @@ class ShardTask:
 
     @property
     def shard_path(self) -> Path:
-        return Path(self.out_dir) / f"{self.name}.arrow"
+        return Path(self.out_dir) / f"{self.name}.parquet"
+
+    @property
+    def maps_path(self) -> Path:
+        return Path(self.out_dir) / f"{self.name.replace('shard', 'maps')}.parquet"
 
     @property
     def sidecar_path(self) -> Path:
@@ -69,13 +65,14 @@ def read_sidecar(task: ShardTask) -> dict | None:
         entry.get("schema_version") == SCHEMA_VERSION
         and entry.get("planned") == task.planned_ids
         and entry.get("variants_checked") == list(task.variants)
-        and task.shard_path.is_file()
-        and task.shard_path.stat().st_size == entry.get("bytes")
+        and all(path.is_file() and path.stat().st_size == entry.get("bytes", {}).get(kind)
+                for kind, path in (("scenes", task.shard_path), ("maps", task.maps_path)))
     )
     return entry if complete else None
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """``write(tmp)`` then rename ``tmp`` to ``path``: readers never see a partial file."""
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
     try:
         write(tmp)
@@ -84,21 +81,14 @@ def _atomic_write(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _write_arrow(path: Path, columns: dict[str, list]) -> None:
-    table = pa.table([pa.array(columns[f.name], f.type) for f in SHARD_SCHEMA],
-                     schema=SHARD_SCHEMA)
-    with pa.OSFile(str(path), "wb") as sink, pa.ipc.new_file(sink, SHARD_SCHEMA) as writer:
-        writer.write_table(table)
-
-
 def process_shard(task: ShardTask) -> dict:
     """Build the shard of ``task`` unless it is already complete; return its manifest entry."""
     done = read_sidecar(task)
     if done is not None:
         return {**done, "skipped": True}
-    columns: dict[str, list] = {f.name: [] for f in SHARD_SCHEMA}
-    ids = columns["scenario_id"]
-    map_rows: dict[bytes, int] = {}  # encoded map -> its row
+    scenes: list[dict] = []
+    ids: list[str] = []
+    maps: dict[str, dict] = {}  # map id -> its row, in order of first use
     sources: dict[str, dict[str, str]] = {}
     eligible: dict[str, list[int]] = {v: [] for v in task.variants}
     failures: list[dict] = []
@@ -109,31 +99,32 @@ def process_shard(task: ShardTask) -> dict:
             failures.append({"scenario_id": scenario_dir.name, "file": str(err.path),
                              "reason": err.reason, "variant": None})
             continue
-        row = len(ids)
         for name in task.variants:
-            variant = get_variant(name)
             try:
-                check_variant(record, variant)
+                check_variant(record, get_variant(name))
             except ScenarioError as err:
                 failures.append({"scenario_id": scenario_dir.name, "file": str(err.path),
                                  "reason": err.reason, "variant": name})
             else:
-                eligible[name].append(row)
-        encoded_map = encode_map(record)
-        first = encoded_map not in map_rows
-        columns["scenario_id"].append(scenario_dir.name)
-        columns["city"].append(record.city)
-        columns["record"].append(encode_scene(record))
-        columns["map_row"].append(map_rows.setdefault(encoded_map, row))
-        columns["map"].append(encoded_map if first else None)
+                eligible[name].append(len(scenes))
+        key = schema.map_id(record)
+        if key not in maps:
+            maps[key] = schema.map_row(record, key)
+        scenes.append(schema.scene_row(record, key))
+        ids.append(scenario_dir.name)
         sources[scenario_dir.name] = record.fingerprints  # of the bytes the loaders read
-    _atomic_write(task.shard_path, lambda tmp: _write_arrow(tmp, columns))
+    atomic_write(task.shard_path, lambda tmp: schema.write_table(
+        tmp, scenes, schema.SCENE_SCHEMA, schema.SCENE_LISTS))
+    atomic_write(task.maps_path, lambda tmp: schema.write_table(
+        tmp, list(maps.values()), schema.MAP_SCHEMA, schema.MAP_LISTS))
     entry = {
         "schema_version": SCHEMA_VERSION,
         "split": task.split,
         "name": task.name,
         "file": task.shard_path.name,
-        "bytes": task.shard_path.stat().st_size,
+        "maps_file": task.maps_path.name,
+        "bytes": {"scenes": task.shard_path.stat().st_size,
+                  "maps": task.maps_path.stat().st_size},
         "planned": task.planned_ids,
         "variants_checked": list(task.variants),
         "scenarios": ids,
@@ -141,6 +132,6 @@ def process_shard(task: ShardTask) -> dict:
         "windows": eligible,
         "failures": failures,
     }
-    _atomic_write(task.sidecar_path,
-                  lambda tmp: tmp.write_text(json.dumps(entry, indent=1, sort_keys=True)))
+    atomic_write(task.sidecar_path,
+                 lambda tmp: tmp.write_text(json.dumps(entry, indent=1, sort_keys=True)))
     return {**entry, "skipped": False}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from model.train.data import EpochSubsetSampler
@@ -29,3 +30,22 @@ def test_set_epoch_replays_an_epoch_exactly():
 def test_a_budget_outside_the_dataset_is_refused(limit):
     with pytest.raises(ValueError, match="limit must be in 1..10"):
         EpochSubsetSampler(size=10, limit=limit)
+
+
+def test_groups_keep_each_shard_together():
+    """With the shard of each window, an epoch reads each shard in one stretch (the reader
+    decodes a shard at a time) and still covers other windows each epoch."""
+    groups = np.repeat(np.arange(6), 20)  # 6 shards of 20 windows
+    sampler = EpochSubsetSampler(size=120, limit=40, seed=5, groups=groups)
+    epochs = [list(sampler) for _ in range(3)]
+    for epoch in epochs:
+        shards = groups[epoch]
+        changes = int((shards[1:] != shards[:-1]).sum())
+        assert changes <= 2, "each shard in one stretch: at most three shards per slice"
+    assert sorted(i for e in epochs for i in e) == list(range(120))
+    assert epochs[0] != sorted(epochs[0])  # shuffled within the shards
+    replay = EpochSubsetSampler(size=120, limit=40, seed=5, groups=groups)
+    replay.set_epoch(1)
+    assert list(replay) == epochs[1]
+    with pytest.raises(ValueError, match="groups has 3 entries for 120 windows"):
+        EpochSubsetSampler(size=120, limit=40, groups=groups[:3])

@@ -12,14 +12,16 @@ import uuid
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
+import polars as pl
+import pyarrow.parquet as pq
 import pytest
 from av2_testing import FIXTURES, REPO, copy_scenario, replicate_fixtures
 
 from pipeline.cli import main
 from pipeline.config import V40_70, V50_60
+from pipeline.shards import schema
 from pipeline.shards.reader import ShardFormatError, ShardStore, WindowDataset
-from pipeline.shards.scenario import load_scenario
+from pipeline.shards.scenario import MAP_FIELDS, load_scenario
 from pipeline.shards.windows import cut_window
 
 
@@ -38,12 +40,16 @@ def tree_bytes(out: Path) -> dict[str, bytes]:
     return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
 
 
-def stored_parts(store: ShardStore, index: int) -> tuple[bytes, bytes]:
-    """The encoded scene and map of scenario ``index`` as its shard stores them."""
-    shard, row = store._rows[index]
-    table = store._table(shard)
-    map_row = table.column("map_row")[row].as_py()
-    return table.column("record")[row].as_py(), table.column("map")[map_row].as_py()
+def stored_rows(out: Path) -> dict[str, tuple[dict, dict]]:
+    """Every scenario's scene row and map row as the shards of ``out`` store them."""
+    maps = {}
+    for path in sorted((out / "val").glob("maps-*.parquet")):
+        maps.update({row["map_id"]: row for row in pq.read_table(path).to_pylist()})
+    rows = {}
+    for path in sorted((out / "val").glob("shard-*.parquet")):
+        for row in pq.read_table(path).to_pylist():
+            rows[row["scenario_id"]] = (row, maps[row["map_id"]])
+    return rows
 
 
 @pytest.fixture(scope="module")
@@ -102,23 +108,60 @@ def test_shards_reproduce_the_reference(built, parity_features):
 
 
 def test_shards_store_each_map_once(built):
-    """Replicas share their fixture's map: a shard holds each distinct map once, and the
-    store hands the scenarios of one map the same decoded arrays."""
+    """Replicas share their fixture's map: a shard's map table holds each distinct map once,
+    and the store hands the scenarios of one map the same arrays and features."""
     _, out = built
     store = ShardStore(out, "val")
     shared = 0
     for s, shard in enumerate(store.manifest["shards"]):
-        table = pa.ipc.open_file(str(out / "val" / shard["file"])).read_all()
-        maps = [shard["sources"][sid]["map"] for sid in shard["scenarios"]]
-        assert table.column("map").drop_null().length() == len(set(maps))
-        for row, map_row in enumerate(table.column("map_row").to_pylist()):
-            assert maps[map_row] == maps[row] and table.column("map")[map_row].is_valid
-            if map_row != row:
-                first, again = store._first[s] + map_row, store._first[s] + row
-                assert store.record(again).lane_points is store.record(first).lane_points
-                assert stored_parts(store, again)[1] == stored_parts(store, first)[1]
+        scenes = pq.read_table(out / "val" / shard["file"])
+        maps = pq.read_table(out / "val" / shard["maps_file"])
+        sources = [shard["sources"][sid]["map"] for sid in shard["scenarios"]]
+        assert maps.num_rows == len(set(sources))
+        assert set(maps.column("map_id").to_pylist()) == set(scenes.column("map_id").to_pylist())
+        first_of: dict[str, int] = {}
+        for row, key in enumerate(scenes.column("map_id").to_pylist()):
+            first = first_of.setdefault(key, row)
+            if first != row:
+                a, b = store._first[s] + first, store._first[s] + row
+                assert sources[first] == sources[row]
+                assert store.record(b).lane_points is store.record(a).lane_points
+                assert store.record(b).map_features is store.record(a).map_features
                 shared += 1
     assert shared  # three of the four fixtures share a map
+
+
+def test_shards_are_plain_parquet(built):
+    """Any Parquet reader opens a shard; the README's one-liners run; the schema is the
+    documented one; the failure table is a frame too."""
+    _, out = built
+    manifest = json.loads((out / "val" / "manifest.json").read_text())
+    path = out / "val" / manifest["shards"][0]["file"]
+    agents = pl.read_parquet(path).select("scenario_id", pl.col("track_id").list.len())
+    assert agents.height == len(manifest["shards"][0]["scenarios"])
+    assert agents["track_id"].min() > 0
+    assert pq.read_schema(path).equals(schema.SCENE_SCHEMA, check_metadata=False)
+    maps = pq.read_schema(out / "val" / manifest["shards"][0]["maps_file"])
+    assert maps.names == ["map_id", *MAP_FIELDS]
+    turning = (pl.read_parquet(out / "val" / "shard-*.parquet", glob=True)
+               .explode("obs_track", "heading")
+               .filter(pl.col("obs_track") == pl.col("focal_index"))
+               .group_by("scenario_id")
+               .agg(turn=(pl.col("heading").last() - pl.col("heading").first()).abs()))
+    assert turning.height == manifest["num_scenarios"]
+    failures = pl.read_parquet(out / "val" / "failures.parquet")
+    assert failures.height == 1 and failures["reason"][0].startswith("not a readable parquet")
+
+
+def test_the_readme_one_liners_run(built):
+    _, out = built
+    readme = (REPO / "README.md").read_text()
+    section = readme[readme.index("### Shards"):]
+    code = section[section.index("```python") + len("```python"):]
+    code = code[:code.index("```")].replace("data/shards", str(out))
+    lines = code.strip().splitlines()
+    assert "polars" in lines[0]
+    exec(compile(code, "README.md", "exec"), {})  # noqa: S102 (our own README)
 
 
 def test_store_random_access_and_errors(built, tmp_path):
@@ -157,14 +200,14 @@ def test_sigkill_halfway_then_rerun_gives_identical_shards(built, tmp_path):
     done = list((out / "val").glob("shard-*.json"))
     assert done and len(done) < 9, "the run should have been killed halfway"
     assert not (out / "val" / "manifest.json").exists()
-    subprocess.run(cmd, cwd=REPO, check=True, capture_output=True)
+    rerun = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
     # Same bytes as the uninterrupted run, except shard boundaries (batch size 1 vs 3):
-    # compare every scenario's encoded record instead.
+    # compare every scenario's stored rows instead.
     killed, whole = ShardStore(out, "val"), ShardStore(reference, "val")
     assert killed.scenario_ids == whole.scenario_ids
     assert killed.fingerprint != "" and killed.manifest["failures"][0]["reason"]
-    for i in range(len(whole)):
-        assert stored_parts(killed, i) == stored_parts(whole, i)
+    assert stored_rows(out) == stored_rows(reference)
     # And an uninterrupted run with the same batch size gives exactly the same files.
     fresh = tmp_path / "fresh"
     subprocess.run(command(fresh), cwd=REPO, check=True, capture_output=True)

@@ -1,23 +1,18 @@
-"""load_scenario: parity with the reference preprocessing, agreement with av2's loaders, and
-the exactness of the map JSON scanner."""
+"""load_scenario: parity with the reference preprocessing, and agreement with av2's loaders."""
 
 from __future__ import annotations
 
 import json
 import math
-import struct
 
-import numba as nb
 import numpy as np
 import pyarrow.parquet as pq
-import pytest
 from av2.datasets.motion_forecasting.scenario_serialization import (
     load_argoverse_scenario_parquet,
 )
 from av2.map.map_api import ArgoverseStaticMap
 
 from pipeline.config import TOTAL_STEPS
-from pipeline.shards import scenario
 from pipeline.shards.scenario import VOCABS, ScenarioRecord, load_scenario
 from pipeline.shards.windows import cut_window
 
@@ -98,74 +93,11 @@ def test_arrays_round_trip(records, austin):
 
 
 def test_loaded_twice_is_identical(fixtures_dir, fixture_id):
-    """No state leaks between loads (memoised linspaces, numba buffers)."""
+    """No state leaks between loads."""
     first = load_scenario(fixtures_dir / fixture_id)
     second = load_scenario(fixtures_dir / fixture_id)
     for key, value in first.to_arrays().items():
         np.testing.assert_array_equal(value, second.to_arrays()[key])
-
-
-# --- the JSON number parser -------------------------------------------------------------------
-
-@nb.njit
-def _parse_all(buf):
-    """Parse comma-separated numbers with the scanner's parser: values, exact flags."""
-    values = []
-    exact = []
-    i = 0
-    while i < buf.size:
-        value, i, ok = scenario._number(buf, i)
-        values.append(value)
-        exact.append(ok)
-        i += 1  # the comma
-    return values, exact
-
-
-def _check_numbers(texts: list[str]) -> int:
-    """Assert the scanner parses every text like float(); returns how many needed float()."""
-    buf = np.frombuffer(",".join(texts).encode(), dtype=np.uint8)
-    values, exact = _parse_all(buf)
-    fallbacks = 0
-    for text, value, ok in zip(texts, values, exact, strict=True):
-        expected = float(json.loads(text))
-        if ok:
-            got = struct.pack("<d", value)
-            assert got == struct.pack("<d", expected), (text, value, expected)
-        else:
-            fallbacks += 1
-    return fallbacks
-
-
-def test_number_parser_is_correctly_rounded():
-    rng = np.random.default_rng(7)
-    doubles = rng.standard_normal(20000) * 10.0 ** rng.integers(-12, 12, 20000)
-    texts = [repr(float(x)) for x in doubles]  # shortest round-trip reprs, up to 17 digits
-    texts += [f"{x:.{d}f}" for x, d in zip(doubles[:5000], rng.integers(0, 25, 5000),
-                                            strict=True)]
-    texts += [f"{x:.6e}" for x in doubles[:2000]]
-    texts += ["0", "-0", "0.0", "-0.0", "1e22", "1e23", "1E-5", "123456789012345678",
-              "9007199254740993", "0.1", "-1505.4449999999999", "2.2250738585072014e-308",
-              "1234567890123456789012", "0.000000000000000000000001", "4.35", "1505.445",
-              # 17-18 digits next to a power of two, where the spacing below is half
-              "2047.99999999999999", "1024.00000000000001", "0.500000000000000001",
-              "4095.9999999999995", "4096.0000000000005"]
-    _check_numbers(texts)
-    # Map-like values (metres, up to 17 significant digits) never need the float() fallback.
-    coordinates = rng.uniform(-5000, 5000, 20000)
-    assert _check_numbers([repr(float(x)) for x in coordinates]) == 0
-    assert _check_numbers([f"{x:.2f}" for x in coordinates]) == 0
-    # JSON's integer zero: json gives int 0 for "-0" (a positive zero after float()).
-    assert math.copysign(1.0, _parse_all(np.frombuffer(b"-0", np.uint8))[0][0]) == 1.0
-    assert math.copysign(1.0, _parse_all(np.frombuffer(b"-0.0", np.uint8))[0][0]) == -1.0
-
-
-@pytest.mark.parametrize("text", ["01", "1.", ".5", "-", "1e", "+1", "--1", "1.e5"])
-def test_number_parser_rejects_invalid_json(text):
-    buf = np.frombuffer(text.encode(), dtype=np.uint8)
-    with pytest.raises(ValueError):
-        value, end, _ = scenario._number(buf, 0)
-        if end != buf.size:  # trailing garbage is the caller's error
-            raise ValueError("trailing")
 
 
 # --- crosswalk midlines -------------------------------------------------------------------------
@@ -223,3 +155,26 @@ def test_crosswalks_beyond_two_point_edges(copy_fixture, austin):
     rec = load_scenario(folder)
     assert rec.crosswalk_counts[:2].tolist() == [[3, 2], [2, 4]]
     assert_midlines(rec)
+
+
+def test_a_map_without_crosswalks(copy_fixture, austin, records):
+    """Lanes only (the synthetic world's maps): the lane polygons and points are those of
+    the full map."""
+    folder = copy_fixture(austin)
+    path = folder / f"log_map_archive_{austin}.json"
+    data = json.loads(path.read_text())
+    data["pedestrian_crossings"] = {}
+    path.write_text(json.dumps(data))
+    lanes_only, full = load_scenario(folder).map_features, records(austin).map_features
+    num_lanes = records(austin).lane_counts.shape[0]
+    assert lanes_only["map_polygon__num_nodes"] == num_lanes
+    num_points = lanes_only["map_point__num_nodes"]
+    for key, value in lanes_only.items():
+        if key.startswith("map_polygon__to__"):  # lane topology: unchanged
+            np.testing.assert_array_equal(value, full[key], err_msg=key)
+        elif key.startswith("map_polygon__") and value.ndim:
+            np.testing.assert_array_equal(value, full[key][:num_lanes], err_msg=key)
+        elif key == "map_point__to__map_polygon__edge_index":
+            np.testing.assert_array_equal(value, full[key][:, :num_points], err_msg=key)
+        elif key.startswith("map_point__") and value.ndim:
+            np.testing.assert_array_equal(value, full[key][:num_points], err_msg=key)
