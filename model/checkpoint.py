@@ -17,13 +17,19 @@ import torch
 
 from model.config import QCNetConfig
 from model.qcnet import QCNet
+from pipeline.config import Variant
+from pipeline.errors import InputError
 
 # How many offending names an error message lists.
 _SHOWN = 5
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     """A checkpoint does not match the model or configuration it is loaded for."""
+
+
+class BaseMismatchError(CheckpointError):
+    """A base whose steps or modes are not the variant's: every window would fail late."""
 
 
 def _first(names: list[str]) -> str:
@@ -32,7 +38,20 @@ def _first(names: list[str]) -> str:
 
 
 def read_checkpoint(path: str | os.PathLike, trusted: bool) -> Mapping[str, Any]:
-    """Load a checkpoint dict; unpickling arbitrary objects only when ``trusted``."""
+    """Load a checkpoint dict; unpickling arbitrary objects only when ``trusted``.
+
+    Raises ``CheckpointError`` for a file torch cannot read (truncated, not a checkpoint).
+    """
+    try:
+        return _torch_load(path, trusted)
+    except (RuntimeError, EOFError) as err:
+        # torch's messages run over several lines (the zip reader's C++ frames): keep one.
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint (truncated or not a torch "
+                              f"file?): {first}") from err
+
+
+def _torch_load(path: str | os.PathLike, trusted: bool) -> Mapping[str, Any]:
     if trusted:
         return torch.load(path, map_location="cpu", weights_only=False)
     safe: list[Any] = []
@@ -50,6 +69,41 @@ def read_checkpoint(path: str | os.PathLike, trusted: bool) -> Mapping[str, Any]
             f"{path}: holds objects beyond tensors and plain containers ({err}); "
             "pass trusted=True to unpickle it if you trust its source"
         ) from err
+
+
+def read_base_config(path: str | os.PathLike) -> QCNetConfig:
+    """A base checkpoint's configuration, without building the model."""
+    ckpt = read_checkpoint(path, trusted=False)
+    if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
+        raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
+    try:
+        return QCNetConfig.from_hparams(ckpt["hyper_parameters"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: unusable hyper_parameters: {err}") from err
+
+
+def check_base_variant(config: QCNetConfig, variant: Variant, source: str | os.PathLike,
+                       what: str = "base") -> None:
+    """Raise ``BaseMismatchError`` unless a base of ``config`` can run ``variant``'s windows.
+
+    The variant fixes the observed steps T, the predicted steps F and the mode count K; the
+    base's recurrent steps must divide F. Commands call this before any forward, since a
+    mismatch otherwise surfaces only when a window's outputs are stored, after the base ran.
+    """
+    problems = []
+    have = (config.num_historical_steps, config.num_future_steps)
+    want = (variant.num_historical_steps, variant.num_future_steps)
+    if have != want:
+        problems.append(f"{what} predicts {have[1]} steps from {have[0]}; variant "
+                        f"{variant.name} needs {want[1]} from {want[0]}")
+    if want[1] % config.num_recurrent_steps:
+        problems.append(f"{what}'s {config.num_recurrent_steps} recurrent steps do not divide "
+                        f"variant {variant.name}'s {want[1]} predicted steps")
+    if config.num_modes != variant.num_modes:
+        problems.append(f"{what} predicts {config.num_modes} modes; variant {variant.name} "
+                        f"needs {variant.num_modes}")
+    if problems:
+        raise BaseMismatchError(f"{source}: " + "; ".join(problems))
 
 
 def check_state_dict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor]) -> None:
@@ -83,12 +137,14 @@ def load_base(
     path: str | os.PathLike,
     expected: QCNetConfig | None = None,
     trusted: bool = False,
+    variant: Variant | None = None,
 ) -> QCNet:
     """Load a QCNet from a Lightning-style checkpoint, strictly, in eval mode on CPU.
 
     Raises ``CheckpointError`` if the layout is wrong, if the hyperparameters differ from
     ``expected`` (architecture fields; the optimiser fields are ignored), or if any key or
-    shape of the state_dict does not match the model those hyperparameters build.
+    shape of the state_dict does not match the model those hyperparameters build;
+    ``BaseMismatchError`` if they do not fit ``variant`` (see ``check_base_variant``).
     """
     ckpt = read_checkpoint(path, trusted)
     if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
@@ -97,6 +153,8 @@ def load_base(
         config = QCNetConfig.from_hparams(ckpt["hyper_parameters"])
     except (TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: unusable hyper_parameters: {err}") from err
+    if variant is not None:
+        check_base_variant(config, variant, path)
     if expected is not None:
         diffs = expected.differences(config)
         if diffs:

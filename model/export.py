@@ -18,6 +18,7 @@ from model.batch import collate
 from model.checkpoint import load_base
 from model.config import QCNetConfig
 from pipeline.config import BENCHMARK_OBSERVED, V50_60
+from pipeline.errors import InputError
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.layout import list_scenarios
 from pipeline.shards.scenario import load_scenario
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     expected = QCNetConfig.for_variant(V50_60, size="full")
     model = load_base(args.ckpt, expected=None).eval()
     if model.config.num_historical_steps != expected.num_historical_steps:
-        raise SystemExit(f"{args.ckpt}: base-outputs needs a 50/60 checkpoint, got "
+        raise InputError(f"{args.ckpt}: base-outputs needs a 50/60 checkpoint, got "
                          f"{model.config.num_historical_steps} historical steps")
     args.out.mkdir(parents=True, exist_ok=True)
     dirs = list_scenarios(args.root / args.split)[:args.limit]

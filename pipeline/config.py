@@ -12,6 +12,8 @@ from av2.datasets.motion_forecasting.constants import (
     AV2_SCENARIO_TOTAL_TIMESTEPS,
 )
 
+from pipeline.errors import InputError
+
 #: Steps in one AV2 scenario (11 s at 10 Hz) and the benchmark's observed prefix.
 TOTAL_STEPS: int = AV2_SCENARIO_TOTAL_TIMESTEPS
 BENCHMARK_OBSERVED: int = AV2_SCENARIO_OBS_TIMESTEPS
@@ -86,5 +88,5 @@ def get_variant(name: str) -> Variant:
     """Look a variant up by name (``50_60`` or ``40_70``, a ``V`` prefix is accepted)."""
     key = name.upper().removeprefix("V")
     if key not in VARIANTS:
-        raise ValueError(f"unknown variant {name!r}; choose one of {sorted(VARIANTS)}")
+        raise InputError(f"unknown variant {name!r}; choose one of {sorted(VARIANTS)}")
     return VARIANTS[key]

@@ -24,7 +24,9 @@ from torch import Tensor
 from model.aggregation.decoder import AggregationDecoder
 from model.aggregation.module import PROVENANCE_KEYS
 from model.checkpoint import (
+    BaseMismatchError,
     CheckpointError,
+    check_base_variant,
     check_state_dict,
     read_checkpoint,
     write_checkpoint,
@@ -32,7 +34,7 @@ from model.checkpoint import (
 from model.config import QCNetConfig
 from model.modules.decoder import QCNetDecoder
 from pipeline.cache.ensemble import INPUTS
-from pipeline.config import get_variant
+from pipeline.config import Variant, get_variant
 
 _PREFIX = "decoder."
 #: Ensemble provenance; decoders saved before model ensembling existed read as temporal ones.
@@ -100,6 +102,24 @@ def check_provenance(hparams: Mapping[str, Any], source: str, expect_base_sha: s
         if wanted is not None and have != wanted:
             raise ProvenanceError(f"{source}: {key} is {have!r}, expected {wanted!r}: the "
                                   f"decoder was trained on {what[key]}")
+
+
+def check_aggregation(hparams: Mapping[str, Any], source: str | os.PathLike,
+                      base: QCNetConfig, variant: Variant) -> None:
+    """Raise ``BaseMismatchError`` unless the decoder of ``hparams`` fits the base of
+    ``base`` and ``variant``: trained for that variant, on a base of the same architecture,
+    whose steps and modes are the variant's (``check_base_variant``)."""
+    if hparams["variant"] != variant.name:
+        raise BaseMismatchError(f"{source}: decoder trained for variant {hparams['variant']}; "
+                                f"the command runs variant {variant.name}")
+    trained = QCNetConfig.from_hparams(hparams["base_hparams"])
+    check_base_variant(trained, variant, source, what="decoder's base")
+    diffs = trained.differences(base)
+    if diffs:
+        detail = ", ".join(f"{n}={getattr(trained, n)!r} (base has {getattr(base, n)!r})"
+                           for n in diffs[:5])
+        raise BaseMismatchError(f"{source}: decoder trained on another base architecture: "
+                                f"{detail}")
 
 
 def check_ensemble(hparams: Mapping[str, Any], source: str,

@@ -28,6 +28,7 @@ from torch import Tensor
 
 from model.aggregation.checkpoint import (
     ENSEMBLE_DEFAULTS,
+    check_aggregation,
     check_ensemble,
     check_provenance,
     init_from_base,
@@ -37,13 +38,15 @@ from model.aggregation.checkpoint import (
 from model.aggregation.decoder import AGGREGATIONS
 from model.aggregation.ensemble import EnsembleCacheDataset
 from model.aggregation.module import AggregationModule, CacheDataModule, RankedCacheDataset
-from model.checkpoint import read_checkpoint, sha256_file
+from model.checkpoint import check_base_variant, read_checkpoint, sha256_file
+from model.config import QCNetConfig
 from model.train.module import run_outputs
 from pipeline.cache.ensemble import INPUTS, open_ensemble
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.config import Variant, get_variant
 from pipeline.ensemble.members import member_cache_root, member_name
+from pipeline.errors import InputError
 
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
 # base's weight decay and cosine annealing, batch 32.
@@ -133,6 +136,8 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
         check_provenance(previous, str(last), hparams["base_sha256"],
                          hparams["cache_fingerprint"], ensemble["input"])
         check_ensemble(previous, str(last), ensemble["ensemble"])
+        check_aggregation(previous, last, QCNetConfig.from_hparams(hparams["base_hparams"]),
+                          get_variant(hparams["variant"]))
     checkpoints, loggers = run_outputs(out)
     trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
     trainer = L.Trainer(callbacks=[checkpoints], logger=loggers, deterministic=True,
@@ -155,9 +160,9 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
 def check_input(args: argparse.Namespace) -> None:
     """An ensemble input needs other bases; the temporal one takes none."""
     if args.input == "temporal" and args.ensemble_base_ckpts:
-        raise SystemExit("train-agg: --ensemble-base-ckpts needs --input model or dual")
+        raise InputError("--ensemble-base-ckpts needs --input model or dual")
     if args.input != "temporal" and not args.ensemble_base_ckpts:
-        raise SystemExit(f"train-agg: --input {args.input} needs --ensemble-base-ckpts")
+        raise InputError(f"--input {args.input} needs --ensemble-base-ckpts")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -175,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
     L.seed_everything(args.seed, workers=True)
     base_sha = sha256_file(base_ckpt)
     config, base_state = read_base_decoder(base_ckpt)
+    check_base_variant(config, variant, base_ckpt)
     ensemble_root = args.ensemble_cache or args.cache / "ens"
     member_shas = [sha256_file(c) for c in args.ensemble_base_ckpts]
     common = (args.cache, variant)

@@ -51,6 +51,7 @@ from model.online.predictor import Encoding, Frame, OnlinePredictor, Prediction
 from model.online.scenes import record_frames, synthetic_drive, synthetic_map
 from model.qcnet import QCNet
 from pipeline.config import Variant, get_variant
+from pipeline.errors import InputError
 from pipeline.shards.scenario import ScenarioRecord, load_scenario
 
 PAPER_SINGLE_MS = 80.0
@@ -70,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", default="full", choices=("full", "small"),
                         help="base configuration; full uses the parity checkpoint's random "
                              "weights when the variant is 50_60")
+    parser.add_argument("--base-ckpt", type=Path, default=None,
+                        help="a trained base to time instead of random weights (must fit "
+                             "--variant; --size is then the checkpoint's)")
     parser.add_argument("--frames", type=int, default=5, help="timed frames per setting")
     parser.add_argument("--warmup", type=int, default=1, help="untimed predicted frames first")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -90,14 +94,18 @@ class Scene:
     record: ScenarioRecord | None
 
 
-def build_models(variant: Variant, size: str) -> tuple[QCNet, AggregationDecoder, str]:
+def build_models(variant: Variant, size: str, base_ckpt: Path | None = None
+                 ) -> tuple[QCNet, AggregationDecoder, str]:
     """The frozen base and an ``add`` aggregator started from its decoder -> (.., weights).
 
-    Random weights either way: the parity checkpoint's for ``full`` 50/60, else seed 0.
+    ``base_ckpt``'s weights, refused unless it fits ``variant``; without it random weights,
+    the parity checkpoint's for ``full`` 50/60, else seed 0.
     """
     expected = QCNetConfig.for_variant(variant, size)
+    if base_ckpt is not None:
+        base, weights = load_base(base_ckpt, variant=variant), str(base_ckpt)
     # The parity checkpoint is the reference's 50/60 configuration.
-    if size == "full" and variant.name == "50_60" and PARITY_CKPT.exists():
+    elif size == "full" and variant.name == "50_60" and PARITY_CKPT.exists():
         base, weights = load_base(PARITY_CKPT, expected=expected), str(PARITY_CKPT)
     else:
         torch.manual_seed(0)
@@ -237,7 +245,7 @@ def load_scenes(args: argparse.Namespace, last: int) -> list[Scene]:
     for path in paths:
         record = load_scenario(path)
         if last >= record.num_steps:
-            raise SystemExit(f"bench-online: {path} has {record.num_steps} steps; "
+            raise InputError(f"{path} has {record.num_steps} steps; "
                              f"--warmup + --frames need step {last}")
         scenes.append(Scene(path.name, record.map_features,
                             list(record_frames(record, last=last)), record))
@@ -252,11 +260,11 @@ def _ms(times: list[float]) -> tuple[float, float]:
 @torch.no_grad()
 def run(args: argparse.Namespace) -> int:
     if args.frames < 1 or args.warmup < 0:
-        raise SystemExit("bench-online: --frames must be >= 1 and --warmup >= 0")
+        raise InputError("--frames must be >= 1 and --warmup >= 0")
     torch.set_num_threads(args.threads)
     load_start = os.getloadavg()
     variant = get_variant(args.variant)
-    base, agg, weights = build_models(variant, args.size)
+    base, agg, weights = build_models(variant, args.size, args.base_ckpt)
     first = variant.num_historical_steps - 1  # the first full window
     scenes = load_scenes(args, first + args.warmup + args.frames - 1)
     report: dict[str, dict[str, Any]] = {}

@@ -52,11 +52,12 @@ from model.online.incremental import (
     encode_step,
 )
 from model.qcnet import QCNet
+from pipeline.errors import InputError
 
 Encoding = Literal["incremental", "full"]
 
 
-class FrameError(ValueError):
+class FrameError(InputError):
     """A frame the predictor refuses: it would otherwise give a silently wrong prediction."""
 
 

@@ -28,14 +28,15 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 from PIL import Image
 
-from model.aggregation.checkpoint import init_from_base, load_aggregation
+from model.aggregation.checkpoint import check_aggregation, init_from_base, load_aggregation
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import CheckpointError, load_base, sha256_file
+from model.checkpoint import CheckpointError, check_base_variant, load_base, sha256_file
 from model.config import QCNetConfig
 from model.online.predictor import Frame, OnlinePredictor, Prediction
 from model.online.scenes import record_frames
 from model.qcnet import QCNet
 from pipeline.config import Variant, get_variant
+from pipeline.errors import InputError
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.scenario import ScenarioRecord, load_scenario
 
@@ -43,7 +44,7 @@ SINGLE_COLOUR = "tab:orange"
 ENSEMBLE_COLOUR = "tab:blue"
 
 
-class ReplayError(ValueError):
+class ReplayError(InputError):
     """Inputs the replay cannot use (scenario, checkpoints or steps), with the reason."""
 
 
@@ -90,18 +91,16 @@ def load_models(base_ckpt: Path | None, agg_ckpt: Path | None, variant_name: str
                               f"{hparams['variant']}")
         variant = get_variant(hparams["variant"])
     if base_ckpt is not None:
-        base = load_base(base_ckpt)
+        base = load_base(base_ckpt, variant=variant)
+        if agg_ckpt is not None:
+            check_aggregation(hparams, agg_ckpt, base.config, variant)
     else:
         torch.manual_seed(seed)
         base = QCNet(QCNetConfig.for_variant(variant, "small")).eval()
         warnings.append("no --base-ckpt/--agg-ckpt: random-init 'small' models, the "
                         "predictions are meaningless (the GIF only shows the pipeline)")
     cfg = base.config
-    if (cfg.num_historical_steps, cfg.num_future_steps) != (
-            variant.num_historical_steps, variant.num_future_steps):
-        raise ReplayError(f"the base observes {cfg.num_historical_steps} and predicts "
-                          f"{cfg.num_future_steps} steps, variant {variant.name} needs "
-                          f"{variant.num_historical_steps}/{variant.num_future_steps}")
+    check_base_variant(cfg, variant, base_ckpt or "the random-init base")
     if agg is None:
         agg = AggregationDecoder(cfg, "add", variant.horizon_slice(variant.latest_step))
         init_from_base(agg, base.decoder.state_dict())
@@ -237,9 +236,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         if not args.scenario.is_dir():
             raise ReplayError(f"scenario directory {args.scenario} does not exist")
-        record = load_scenario(args.scenario)
+        # The models first: checking them takes a second, decoding a scenario may not.
         base, agg, variant, warnings = load_models(args.base_ckpt, args.agg_ckpt, args.variant,
                                                    args.seed)
+        record = load_scenario(args.scenario)
         first = variant.num_historical_steps - 1 if args.first is None else args.first
         last = record.num_steps - 1 if args.last is None else args.last
         _check_steps(first, last, record.num_steps)

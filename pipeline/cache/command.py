@@ -37,6 +37,7 @@ from pipeline.cache.store import (
 from pipeline.cache.writer import TARGET_CATEGORIES, PartTask, build_part, field_shapes
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.config import BENCHMARK_OBSERVED, Variant, get_variant
+from pipeline.errors import InputError
 from pipeline.shards.layout import SPLITS
 from pipeline.shards.reader import ShardStore
 
@@ -69,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def check_split(variant: Variant, split: str) -> None:
     """Refuse split/variant combinations that have no windows (50_60 reads test's future)."""
     if split == "test" and variant.needs_future:
-        raise SystemExit(f"cache-queries: variant {variant.name} needs steps past the "
+        raise InputError(f"variant {variant.name} needs steps past the "
                          f"test split's {BENCHMARK_OBSERVED} observed ones; use 40_70 on test")
 
 
@@ -77,7 +78,7 @@ def plan_parts(shards: ShardStore, variant: Variant, per_part: int, limit: int |
                ) -> list[tuple[int, ...]]:
     """Eligible scenarios (those with the variant's windows), in manifest order, cut into parts."""
     if per_part < 1:
-        raise SystemExit(f"--scenarios-per-part must be positive, got {per_part}")
+        raise InputError(f"--scenarios-per-part must be positive, got {per_part}")
     eligible = list(dict.fromkeys(s for s, _ in shards.windows(variant, [variant.latest_step])))
     eligible = eligible[:limit]
     return [tuple(eligible[i:i + per_part]) for i in range(0, len(eligible), per_part)]
@@ -120,8 +121,10 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
     variant = get_variant(args.variant)
     check_split(variant, args.split)
     agents = args.agents or default_agents(args.split)
+    # First, before the shards and the cluster: a base that cannot run the variant's windows
+    # would otherwise fail in every task, after its forwards.
+    base = load_base(args.base_ckpt, variant=variant)
     shards = ShardStore(args.shards, args.split)
-    base = load_base(args.base_ckpt)
     sha = sha256_file(args.base_ckpt)
     plan = plan_parts(shards, variant, args.scenarios_per_part, args.limit)
     shapes = field_shapes(variant, base.config, args.split != "test")

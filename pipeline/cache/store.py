@@ -63,6 +63,7 @@ from zarr.codecs import BloscCodec
 
 from model.config import QCNetConfig
 from pipeline.config import Variant
+from pipeline.errors import InputError
 
 #: Bumped whenever a field, a dtype or the meaning of an attribute changes.
 SCHEMA_VERSION = 1
@@ -103,11 +104,11 @@ PROVENANCE_KEYS = ("schema_version", "code_version", "variant", "split", "base_s
                    "base_hparams", "shard_fingerprint")
 
 
-class CacheMismatchError(ValueError):
+class CacheMismatchError(InputError):
     """A cache built from another checkpoint, other shards or another code/schema version."""
 
 
-class CacheFormatError(ValueError):
+class CacheFormatError(InputError):
     """A cache that is missing, incomplete or not a query cache."""
 
 

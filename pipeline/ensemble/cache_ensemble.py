@@ -15,9 +15,12 @@ import argparse
 import time
 from pathlib import Path
 
+from model.checkpoint import check_base_variant, read_base_config
 from pipeline.cache import command as cache_queries
 from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.config import get_variant
 from pipeline.ensemble.members import forwarded, member_cache_root
+from pipeline.errors import InputError
 from pipeline.shards.layout import SPLITS
 
 #: Set per member and split here, or by this command's cluster options.
@@ -43,7 +46,7 @@ def member_args(args: argparse.Namespace) -> list[argparse.Namespace]:
     cache_queries.add_arguments(parser)
     roots = [member_cache_root(args.out, ckpt) for ckpt in args.base_ckpts]
     if len(set(roots)) < len(roots):
-        raise SystemExit(f"cache-ensemble: a base is listed twice ({[r.name for r in roots]})")
+        raise InputError(f"a base is listed twice ({[r.name for r in roots]})")
     out = []
     for ckpt, root in zip(args.base_ckpts, roots, strict=True):
         for split in args.splits:
@@ -56,7 +59,12 @@ def member_args(args: argparse.Namespace) -> list[argparse.Namespace]:
 
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
-    plans = [cache_queries.plan_cache(ns) for ns in member_args(args)]
+    members = member_args(args)
+    # Every base before any plan: planning one member opens its store and reads the shards.
+    for ns in members:
+        check_base_variant(read_base_config(ns.base_ckpt), get_variant(ns.variant),
+                           ns.base_ckpt)
+    plans = [cache_queries.plan_cache(ns) for ns in members]
     with dask_client(args) as client:
         results = cache_queries.build_caches(client, plans)
     seconds = time.perf_counter() - started

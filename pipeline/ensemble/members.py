@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from model.checkpoint import sha256_file
+from pipeline.errors import InputError
 
 #: Hex digits of the checkpoint's sha256 in a member name.
 SHA_DIGITS = 8
@@ -42,6 +43,6 @@ def forwarded(rest: Sequence[str], owned: Sequence[str], command: str) -> list[s
     args = list(rest[1:] if rest and rest[0] == "--" else rest)
     for arg in args:
         if arg.split("=", 1)[0] in owned:
-            raise SystemExit(f"{arg.split('=', 1)[0]} is set per member; do not pass it to "
+            raise InputError(f"{arg.split('=', 1)[0]} is set per member; do not pass it to "
                              f"{command} (owned: {', '.join(owned)})")
     return args

@@ -26,6 +26,7 @@ from model.train import command as train_base
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.config import get_variant
 from pipeline.ensemble.members import forwarded
+from pipeline.errors import InputError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,12 +46,12 @@ def member_specs(seeds: list[int], epochs: list[int] | None) -> list[tuple[int, 
     epochs_or_none: list[int | None] = list(epochs) if epochs else [None]
     n = max(len(seeds), len(epochs_or_none))
     if {len(seeds), len(epochs_or_none)} - {1, n}:
-        raise SystemExit(f"train-bases: {len(seeds)} seeds and {len(epochs_or_none)} epochs; "
+        raise InputError(f"{len(seeds)} seeds and {len(epochs_or_none)} epochs; "
                          "give one value or one per member")
     specs = list(zip(seeds * (n // len(seeds)),
                      epochs_or_none * (n // len(epochs_or_none)), strict=True))
     if len(set(specs)) < n:
-        raise SystemExit(f"train-bases: members repeat: {specs}")
+        raise InputError(f"members repeat: {specs}")
     return specs
 
 

@@ -22,9 +22,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.aggregation.checkpoint import check_ensemble, load_aggregation
+from model.aggregation.checkpoint import check_aggregation, check_ensemble, load_aggregation
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import sha256_file
+from model.checkpoint import check_base_variant, read_base_config, sha256_file
+from model.config import QCNetConfig
 from pipeline.cache.ensemble import EnsembleCache, open_ensemble
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
@@ -117,15 +118,19 @@ def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
 
 
 def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
-                  member_shas: list[str] | None = None) -> dict[str, Learned]:
+                  member_shas: list[str] | None = None, base: QCNetConfig | None = None
+                  ) -> dict[str, Learned]:
     """Row name (``report.learned_row``) -> decoder. Refuses decoders trained on another base
-    or variant, and ensemble decoders trained with other bases than ``member_shas``."""
+    or variant (and, given the ``base`` configuration, on another architecture), and
+    ensemble decoders trained with other bases than ``member_shas``."""
     decoders = {}
     for path in paths:
         decoder, hparams = load_aggregation(path, expect_base_sha=base_sha)
         if hparams["variant"] != variant.name:
             raise EvaluationError(f"{path}: trained for variant {hparams['variant']}, "
                                   f"not {variant.name}")
+        if base is not None:
+            check_aggregation(hparams, path, base, variant)
         if hparams["input"] != "temporal":
             if not member_shas:
                 raise EvaluationError(f"{path}: a {hparams['input']}-ensemble decoder; pass "
@@ -183,15 +188,23 @@ def open_val(args: argparse.Namespace, variant: Variant) -> tuple[EnsembleCache,
     return cache, members if args.ensemble_base_ckpts else []
 
 
+def check_base(path: Path, variant: Variant) -> QCNetConfig:
+    """The base's configuration, refused unless it fits ``variant`` (before any forward)."""
+    config = read_base_config(path)
+    check_base_variant(config, variant, path)
+    return config
+
+
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     variant = get_variant(args.variant)
+    base = check_base(args.base_ckpt, variant)
     cache, members = open_val(args, variant)
     if not cache.primary.has_gt:
         raise EvaluationError(f"{cache.primary.path}: the {args.split} split has no ground "
                               "truth")
     decoders = load_decoders(args.agg_ckpts, sha256_file(args.base_ckpt), variant,
-                             [m["base_sha256"] for m in members[1:]])
+                             [m["base_sha256"] for m in members[1:]], base)
     indices = focal_indices(cache.primary, args.batch_size)
     arrays = collect(cache, indices, decoders, args.batch_size)
     synthetic = args.av2_root is not None and (args.av2_root / "synth.json").is_file()

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.errors import InputError
 
-class EvaluationError(ValueError):
+
+class EvaluationError(InputError):
     """Inputs the evaluation cannot score: mismatched shapes, non-finite predictions, no ground
     truth (the test split), bad probabilities."""
 

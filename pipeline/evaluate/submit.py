@@ -17,7 +17,7 @@ from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.config import get_variant
 from pipeline.evaluate.aggregation import softmax
-from pipeline.evaluate.command import collect, focal_indices, load_decoders
+from pipeline.evaluate.command import check_base, collect, focal_indices, load_decoders
 from pipeline.evaluate.errors import EvaluationError
 from pipeline.evaluate.submission import agent_to_world, write_submission
 
@@ -38,9 +38,10 @@ def run(args: argparse.Namespace) -> int:
     if variant.needs_future:
         raise EvaluationError(f"variant {variant.name} observes steps the test split does not "
                               "have; submit with 40_70")
+    base = check_base(args.base_ckpt, variant)
     expect = expected_provenance(args.base_ckpt, args.shards, "test", variant)
     cache = QueryCache(cache_path(args.cache, variant, "test"), expect)
-    decoders = load_decoders([args.agg_ckpt], sha256_file(args.base_ckpt), variant)
+    decoders = load_decoders([args.agg_ckpt], sha256_file(args.base_ckpt), variant, base=base)
     [name] = decoders
     indices = focal_indices(cache, args.batch_size)
     arrays = collect(cache, indices, decoders, args.batch_size)

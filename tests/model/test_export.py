@@ -6,6 +6,7 @@ from av2_testing import FIXTURES, REPO
 
 from model.export import OUTPUT_KEYS
 from pipeline.cli import main
+from pipeline.errors import InputError
 
 PARITY = REPO / ".." / "shared" / "qcnet-parity"
 
@@ -30,6 +31,6 @@ def test_base_outputs_refuses_a_40_70_checkpoint(tmp_path):
     from pipeline.config import V40_70
 
     ckpt = save_base(QCNet(QCNetConfig.for_variant(V40_70, "small")), tmp_path / "b.ckpt")
-    with pytest.raises(SystemExit, match="50/60"):
+    with pytest.raises(InputError, match="50/60"):
         main(["base-outputs", "--ckpt", str(ckpt), "--root", str(FIXTURES.parent),
               "--out", str(tmp_path / "o")])

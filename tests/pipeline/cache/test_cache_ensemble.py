@@ -20,6 +20,7 @@ from pipeline.cli import main
 from pipeline.config import V50_60
 from pipeline.ensemble import cache_ensemble
 from pipeline.ensemble.members import member_cache_root, member_name
+from pipeline.errors import InputError
 
 EXPECT = {"variant": "50_60", "split": "val"}
 
@@ -136,10 +137,10 @@ def test_cache_ensemble_refuses_per_member_options_and_a_base_twice(base_ckpt, t
     cache_ensemble.add_arguments(parser)
     twice = parser.parse_args(["--base-ckpts", str(base_ckpt), str(base_ckpt), "--",
                                "--variant", "50_60"])
-    with pytest.raises(SystemExit, match="listed twice"):
+    with pytest.raises(InputError, match="listed twice"):
         cache_ensemble.member_args(twice)
     owned = parser.parse_args(["--base-ckpts", str(base_ckpt), "--", "--split", "train"])
-    with pytest.raises(SystemExit, match="--split is set per member"):
+    with pytest.raises(InputError, match="--split is set per member"):
         cache_ensemble.member_args(owned)
     args = parser.parse_args(["--base-ckpts", str(base_ckpt), "--out", str(tmp_path),
                               "--threads-per-worker", "2", "--", "--variant", "50_60",

@@ -18,6 +18,7 @@ from pipeline.cache import writer
 from pipeline.cache.store import CacheMismatchError
 from pipeline.cache.writer import PartTask, build_part
 from pipeline.cli import main
+from pipeline.errors import InputError
 
 
 def complete_parts(store: Path) -> list[str]:
@@ -85,7 +86,7 @@ def test_refuses_a_store_of_other_inputs(store, workdir, shards, tmp_path):
 def test_variant_without_windows_on_test_is_refused(base_ckpt, shards, tmp_path):
     args = cache_args(tmp_path, base_ckpt, shards)
     args[args.index("val")] = "test"
-    with pytest.raises(SystemExit, match="use 40_70"):
+    with pytest.raises(InputError, match="use 40_70"):
         main(args)
 
 

@@ -11,6 +11,7 @@ from model.checkpoint import load_base, sha256_file
 from pipeline.cli import main
 from pipeline.ensemble import train_bases
 from pipeline.ensemble.members import forwarded
+from pipeline.errors import InputError
 
 # One tiny epoch per member: enough to write a base.ckpt.
 TINY = ["--epochs", "1", "--max-train-windows", "4", "--max-val-windows", "2",
@@ -48,13 +49,13 @@ def test_members_get_their_own_seed_epochs_and_run_folder(tmp_path):
 
 
 def test_member_options_are_refused_after_the_separator():
-    with pytest.raises(SystemExit, match="--seed is set per member"):
+    with pytest.raises(InputError, match="--seed is set per member"):
         train_bases.member_args(parsed("--seeds", "1", "--", "--seed=3"))
-    with pytest.raises(SystemExit, match="--epochs is set per member"):
+    with pytest.raises(InputError, match="--epochs is set per member"):
         train_bases.member_args(parsed("--seeds", "1", "--epochs", "2", "--", "--epochs", "3"))
-    with pytest.raises(SystemExit, match="one value or one per member"):
+    with pytest.raises(InputError, match="one value or one per member"):
         train_bases.member_specs([1, 2, 3], [4, 5])
-    with pytest.raises(SystemExit, match="repeat"):
+    with pytest.raises(InputError, match="repeat"):
         train_bases.member_specs([1, 1], None)
     assert forwarded(["--", "--lr", "1"], ("--seed",), "x") == ["--lr", "1"]
 

@@ -19,6 +19,7 @@ from pipeline.cache.store import cache_path
 from pipeline.cli import main
 from pipeline.config import V50_60
 from pipeline.ensemble.members import member_cache_root, member_name
+from pipeline.errors import InputError
 from pipeline.evaluate import DatasetInfo, EvaluationError, evaluate, write_report
 from pipeline.evaluate.aggregation import kmeans, softmax
 from pipeline.evaluate.metrics import METRICS, agent_metrics
@@ -186,7 +187,7 @@ def test_eval_refuses_an_ensemble_decoder_without_its_bases(world):
 
 
 def test_train_agg_checks_the_input_against_the_members(world):
-    with pytest.raises(SystemExit, match="--input model needs --ensemble-base-ckpts"):
+    with pytest.raises(InputError, match="--input model needs --ensemble-base-ckpts"):
         main(["train-agg", *world["primary"], "--input", "model", *TRAIN])
-    with pytest.raises(SystemExit, match="needs --input model or dual"):
+    with pytest.raises(InputError, match="needs --input model or dual"):
         main(["train-agg", *world["primary"], *world["members"], *TRAIN])
