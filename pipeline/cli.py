@@ -3,13 +3,21 @@
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and
 ``run(args) -> int``; modules are imported only when their subcommand runs, so
 ``tempens --help`` stays fast and one stage's heavy imports never slow another.
+
+Errors: the project's own (``pipeline.errors``) and the usual user mistakes (missing or
+unreadable files) print as ``tempens <command>: error: <message>`` and exit with 2 for input
+errors, 1 for failures; ``--debug`` (or ``TEMPENS_DEBUG=1``) shows their traceback instead.
+Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+from pipeline.errors import InputError, TempensError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipeline.synth.command", "generate the synthetic AV2 world"),
@@ -40,8 +48,53 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+#: The shard package's own errors (its reader, decoder and scenario checks), by module and
+#: name: they are ValueErrors that predate ``pipeline.errors``. Looked up only in modules
+#: already imported, since an error of a module that never loaded cannot have been raised.
+_SHARD_ERRORS = (("pipeline.shards.reader", "ShardFormatError"),
+                 ("pipeline.shards.codec", "CodecError"),
+                 ("pipeline.shards.errors", "ScenarioError"))
+#: Missing or unreadable inputs; any other OSError (a full disk, a lost connection) is a
+#: failure of the stage.
+_INPUT_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
+#: Lines of a message shown; the rest is what --debug is for.
+_MESSAGE_LINES = 2
+
+
+def exit_code(err: BaseException) -> int | None:
+    """The exit status ``tempens`` reports ``err`` with, or None for a bug (traceback)."""
+    if isinstance(err, TempensError):
+        return err.exit_code
+    if isinstance(err, _INPUT_OS_ERRORS):
+        return InputError.exit_code
+    if isinstance(err, OSError):
+        return 1
+    for module, name in _SHARD_ERRORS:
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None and isinstance(err, cls):
+            return InputError.exit_code
+    return None
+
+
+def error_message(err: BaseException) -> str:
+    if isinstance(err, OSError) and err.filename is not None and err.strerror:
+        text = f"{err.filename}: {err.strerror}"
+    else:
+        text = str(err).strip() or type(err).__name__
+    return "\n".join(text.splitlines()[:_MESSAGE_LINES])
+
+
+def main(argv: list[str] | None = None, report_errors: bool | None = None) -> int:
+    """Run one subcommand; -> its exit status.
+
+    ``report_errors`` (default: when ``argv`` is None, i.e. as the console script) turns the
+    errors ``exit_code`` knows into one printed line and their status; a caller that passes
+    ``argv`` gets the exceptions themselves.
+    """
+    report_errors = argv is None if report_errors is None else report_errors
     argv = sys.argv[1:] if argv is None else argv
+    debug = argv[:1] == ["--debug"]  # also accepted before the command
+    argv = argv[1:] if debug else argv
     if not argv or argv[0] not in COMMANDS:
         build_parser().parse_args(argv)  # prints usage / error and exits
         return 2
@@ -49,8 +102,26 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(COMMANDS[name][0])
     parser = argparse.ArgumentParser(prog=f"tempens {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error (or set TEMPENS_DEBUG=1)")
     args = parser.parse_args(rest)
-    return int(module.run(args) or 0)
+    debug = debug or args.debug or os.environ.get("TEMPENS_DEBUG", "") not in ("", "0")
+    raw = debug or not report_errors
+    try:
+        return int(module.run(args) or 0)
+    except SystemExit as stop:
+        # A stage that still stops with a message (the shard stage's own checks): the same
+        # format, without repeating the stage's name.
+        if raw or not isinstance(stop.code, str):
+            raise
+        print(f"tempens {name}: error: {stop.code.removeprefix(f'{name}: ')}", file=sys.stderr)
+        return InputError.exit_code
+    except Exception as err:
+        code = exit_code(err)
+        if code is None or raw:
+            raise
+        print(f"tempens {name}: error: {error_message(err)}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     base_ckpt = args.base_ckpt or (
         Path("data/checkpoints") / f"base-{variant.name}-small-s2023" / "base.ckpt")
-    L.seed_everything(args.seed, workers=True)
+    L.seed_everything(args.seed, workers=True, verbose=False)  # keeps stderr for errors
     base_sha = sha256_file(base_ckpt)
     config, base_state = read_base_decoder(base_ckpt)
     check_base_variant(config, variant, base_ckpt)
