@@ -15,11 +15,12 @@ import math
 import shutil
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zarr
-from distributed import Client, as_completed
+from distributed import Client, KilledWorker, as_completed
+from distributed.comm import CommClosedError
 from tqdm import tqdm
 
 from model.checkpoint import load_base, sha256_file
@@ -37,9 +38,16 @@ from pipeline.cache.store import (
 from pipeline.cache.writer import TARGET_CATEGORIES, PartTask, build_part, field_shapes
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.config import BENCHMARK_OBSERVED, Variant, get_variant
-from pipeline.errors import InputError
+from pipeline.errors import InputError, StageError
 from pipeline.shards.layout import SPLITS
 from pipeline.shards.reader import ShardStore
+
+#: Resubmissions of a part whose worker was lost (the scheduler's own reschedules of a dead
+#: worker's tasks come first). A part that raises is not resubmitted: it runs the same
+#: scenarios through the same code, so it would raise again.
+LOST_WORKER_RETRIES = 2
+#: Losses of the worker or of the connection to it, as opposed to an error of the part.
+LOST_WORKER = (KilledWorker, CommClosedError)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -110,6 +118,7 @@ class CachePlan:
     root: zarr.Group
     attrs: dict
     tasks: list[PartTask]
+    first_scenarios: list[str] = field(default_factory=list)  # per task, for its errors
 
 
 def default_agents(split: str) -> str:
@@ -150,7 +159,8 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
                       str(args.base_ckpt), sha, agents, args.dtype, args.device,
                       args.windows_per_batch, block, args.threads_per_worker)
              for i, scenarios in enumerate(plan)]
-    return CachePlan(path, root, attrs, tasks)
+    first = [shards.scenario_ids[scenarios[0]] for scenarios in plan]
+    return CachePlan(path, root, attrs, tasks, first)
 
 
 def finish_cache(plan: CachePlan, summaries: list[dict]) -> dict:
@@ -165,22 +175,52 @@ def finish_cache(plan: CachePlan, summaries: list[dict]) -> dict:
     return attrs
 
 
+def _part_label(plan: CachePlan, task: PartTask) -> str:
+    first = plan.first_scenarios[task.index] if plan.first_scenarios else "?"
+    return (f"{plan.path} part {task.name} ({len(task.scenarios)} scenarios from "
+            f"{first})")
+
+
 def build_caches(client: Client, plans: Sequence[CachePlan]) -> list[tuple[dict, list[dict]]]:
     """Run the parts of every plan on ``client`` at once, then finish each cache.
 
     Returns, per plan, its final root attrs and its parts' summaries in part order.
+    Raises ``StageError`` naming the part and its first scenario when a part raises (once:
+    the other parts are cancelled), or when its worker is lost more than
+    ``LOST_WORKER_RETRIES`` times.
     """
     summaries: list[dict[int, dict]] = [{} for _ in plans]
-    owner = {}
+    owner: dict = {}  # future -> (plan index, task)
+    lost: dict[tuple[int, int], int] = {}
     desc = (f"cache {plans[0].attrs['variant']}/{plans[0].attrs['split']}" if len(plans) == 1
             else f"cache {len(plans)} stores")
     with tqdm(total=sum(len(p.tasks) for p in plans), unit="part", desc=desc) as bar:
         for i, plan in enumerate(plans):
-            for future in client.map(build_part, plan.tasks, retries=2, pure=False):
-                owner[future] = i
-        for future in as_completed(list(owner)):
-            summary = future.result()
-            summaries[owner.pop(future)][summary["index"]] = summary
+            for task, future in zip(plan.tasks, client.map(build_part, plan.tasks, pure=False),
+                                    strict=True):
+                owner[future] = (i, task)
+        pending = as_completed(list(owner))
+        for future in pending:
+            i, task = owner.pop(future)
+            try:
+                summary = future.result()
+            except LOST_WORKER as err:
+                key = (i, task.index)
+                lost[key] = lost.get(key, 0) + 1
+                if lost[key] > LOST_WORKER_RETRIES:
+                    client.cancel(list(owner))
+                    raise StageError(f"{_part_label(plans[i], task)}: its worker was lost "
+                                     f"{lost[key]} times ({type(err).__name__}: {err})"
+                                     ) from err
+                retry = client.submit(build_part, task, pure=False)
+                owner[retry] = (i, task)
+                pending.add(retry)
+                continue
+            except Exception as err:
+                client.cancel(list(owner))
+                raise StageError(f"{_part_label(plans[i], task)} failed: "
+                                 f"{type(err).__name__}: {err}") from err
+            summaries[i][summary["index"]] = summary
             bar.update(1)
             future.release()
     out = []
