@@ -7,6 +7,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from model.online.predictor import Frame
+from pipeline.config import Variant
 from pipeline.shards.scenario import ScenarioRecord
 
 
@@ -87,3 +88,43 @@ def synthetic_drive(rng: np.random.Generator, num_agents: int, num_steps: int,
         yield Frame(step=step, track_id=[str(i) for i in ids[seen]],
                     agent_type=types[seen], position=pos[seen].astype(np.float32),
                     heading=head[seen].astype(np.float32), velocity=vel[seen].astype(np.float32))
+
+
+def dense_windows(variant: Variant, num_agents: int, num_polygons: int, seed: int = 0,
+                  extent: float = 80.0) -> list[dict[str, np.ndarray]]:
+    """The M windows of a synthetic scene of ``synthetic_drive`` and ``synthetic_map``, as
+    ``cut_window`` cuts them (every agent observed at every step): the offline path's view
+    of the dense scene ``bench-online`` streams. Agent 0 is the focal track, every tenth
+    agent a scored one."""
+    rng = np.random.default_rng(seed)
+    map_features = synthetic_map(rng, num_polygons, extent)
+    steps = variant.latest_step + variant.num_future_steps + 1
+    frames = list(synthetic_drive(rng, num_agents, steps, extent))
+    pos = np.stack([f.position for f in frames], 1)  # [A, S, 2]
+    head = np.stack([f.heading for f in frames], 1)
+    vel = np.stack([f.velocity for f in frames], 1)
+    category = np.where(np.arange(num_agents) % 10 == 0, 2, 1).astype(np.uint8)
+    category[0] = 3
+    windows = []
+    for current in variant.frame_steps:
+        start, end = variant.window(current)
+        span = end - start
+        observed = np.ones((num_agents, span), bool)
+        valid = observed.copy()
+        valid[:, 0] = False
+        predict = observed.copy()
+        predict[:, :variant.num_historical_steps] = False
+        windows.append({
+            "agent__num_nodes": np.array(num_agents),
+            "agent__av_index": np.array(num_agents - 1),
+            "agent__valid_mask": valid,
+            "agent__predict_mask": predict,
+            "agent__id": np.array([str(i) for i in frames[0].track_id]),
+            "agent__type": frames[0].agent_type.astype(np.uint8),
+            "agent__category": category,
+            "agent__position": np.pad(pos[:, start:end], ((0, 0), (0, 0), (0, 1))),
+            "agent__heading": head[:, start:end],
+            "agent__velocity": np.pad(vel[:, start:end], ((0, 0), (0, 0), (0, 1))),
+            **map_features,
+        })
+    return windows

@@ -12,7 +12,11 @@ On shards of the four AV2 fixtures (built into a temporary folder) or of ``--sha
 - read: samples/s of ``CacheDataset`` in training order in this one process, and the ratio
   to ``--agg-rate`` (the aggregation decoder's training consumption, measured elsewhere);
 - codecs: each array of the first part re-encoded with candidate codecs (stored bytes,
-  decode MB/s) and read in blocks of several chunk lengths.
+  decode MB/s) and read in blocks of several chunk lengths;
+- memory: the peak RSS of one worker process (a fresh one per scene: imports, the base and
+  the cache task's forwards over the scene's M windows, batched as ``cache-queries``
+  batches them) on the densest fixture and on ``bench-online``'s dense scene (190 agents,
+  169 polygons); ``--memory-windows N`` adds the same with a fixed N windows per forward.
 
 Bases are randomly initialised (``--size``, seed 0): time, bytes and read rates do not depend
 on trained weights, except float16 compressibility a little.
@@ -22,6 +26,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import resource
 import shutil
 import tempfile
 import time
@@ -32,8 +38,10 @@ import zarr
 from zarr.codecs import BloscCodec, ZstdCodec
 
 from model.batch import collate, to_device
+from model.budget import DEFAULT_BATCH_EDGES, window_edges
 from model.checkpoint import save_base
 from model.config import QCNetConfig
+from model.online.scenes import dense_windows
 from model.qcnet import QCNet
 from pipeline.cache import writer
 from pipeline.cache.command import add_arguments as add_cache_arguments
@@ -76,7 +84,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="targets (scored: as on train, whose size is projected)")
     parser.add_argument("--limit", type=int, default=None, help="first N scenarios")
     parser.add_argument("--scenarios-per-part", type=int, default=128)
-    parser.add_argument("--windows-per-batch", type=int, default=16)
+    parser.add_argument("--batch-edges", type=int, default=DEFAULT_BATCH_EDGES)
+    parser.add_argument("--windows-per-batch", type=int, default=None)
+    parser.add_argument("--dense-agents", type=int, default=190)
+    parser.add_argument("--dense-polygons", type=int, default=169)
+    parser.add_argument("--memory-windows", type=int, default=None,
+                        help="also measure the memory with this fixed number of windows per "
+                             "forward (the old batching was 16)")
+    parser.add_argument("--memory-only", action="store_true",
+                        help="only the memory section (of --timing-variant)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (as a worker)")
     parser.add_argument("--batch-size", type=int, default=64, help="read batch size")
     parser.add_argument("--read-seconds", type=float, default=3.0)
@@ -109,8 +125,10 @@ def cache_args(args: argparse.Namespace, variant: Variant, shards: Path, ckpt: P
     add_cache_arguments(parser)
     argv = ["--variant", variant.name, "--split", args.split, "--base-ckpt", str(ckpt),
             "--shards", str(shards), "--out", str(out), "--agents", args.agents, "--device",
-            "cpu", "--scenarios-per-part", str(args.scenarios_per_part), "--windows-per-batch",
-            str(args.windows_per_batch), "--threads-per-worker", str(args.threads)]
+            "cpu", "--scenarios-per-part", str(args.scenarios_per_part), "--batch-edges",
+            str(args.batch_edges), "--threads-per-worker", str(args.threads)]
+    if args.windows_per_batch is not None:
+        argv += ["--windows-per-batch", str(args.windows_per_batch)]
     if args.limit is not None:
         argv += ["--limit", str(args.limit)]
     return parser.parse_args(argv)
@@ -275,6 +293,70 @@ def _timed(fn) -> float:
     return time.perf_counter() - start
 
 
+def _worker_peak(result: multiprocessing.Queue, variant_name: str, size: str, threads: int,
+                 windows: list[dict], batch_edges: int | None,
+                 windows_per_batch: int | None) -> None:
+    """In a fresh process: the cache task's forwards over one scene -> its peak RSS."""
+    torch.set_num_threads(threads)
+    variant = get_variant(variant_name)
+    torch.manual_seed(0)
+    model = QCNet(QCNetConfig.for_variant(variant, size)).eval()
+    batches: list[int] = []
+    builder = writer.PartBuilder(model, variant, "scored", True, "cpu", windows_per_batch,
+                                 lambda ws: batches.append(len(ws)), batch_edges)
+    start = time.perf_counter()
+    builder.add_windows("scene", lambda: windows)
+    builder.finish()
+    result.put({"peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+                "batches": batches, "seconds": time.perf_counter() - start})
+
+
+def densest_fixture(shards: Path, split: str, variant: Variant) -> tuple[str, list[dict]]:
+    """The scenario whose latest window has the most agents, and its M windows."""
+    store = writer.shard_store(str(shards), split)
+    best: tuple[int, str, list[dict]] | None = None
+    for i, sid in enumerate(store.scenario_ids):
+        record = store.record(i)
+        windows = [cut_window(record, variant.num_historical_steps, variant.num_future_steps,
+                              c) for c in variant.frame_steps]
+        agents = int(windows[-1]["agent__num_nodes"])
+        if best is None or agents > best[0]:
+            best = (agents, sid, windows)
+    assert best is not None, f"no scenarios under {shards}/{split}"
+    return best[1], best[2]
+
+
+def memory(args: argparse.Namespace, shards: Path, variant: Variant) -> dict:
+    """Peak RSS of one worker per scene and batching (see the module docstring)."""
+    sid, fixture = densest_fixture(shards, args.split, variant)
+    scenes = {f"fixture_{sid[:8]}": fixture,
+              f"dense_{args.dense_agents}x{args.dense_polygons}": dense_windows(
+                  variant, args.dense_agents, args.dense_polygons)}
+    batchings = {f"budget_{args.batch_edges}_edges": (args.batch_edges, args.windows_per_batch)}
+    if args.memory_windows:
+        batchings[f"fixed_{args.memory_windows}_windows"] = (None, args.memory_windows)
+    config = QCNetConfig.for_variant(variant, args.size)
+    out: dict = {}
+    context = multiprocessing.get_context("spawn")
+    for name, windows in scenes.items():
+        edges = [window_edges(w, config) for w in windows]
+        out[name] = {"agents": int(windows[-1]["agent__num_nodes"]),
+                     "polygons": int(len(windows[-1]["map_polygon__position"])),
+                     "edges_per_window_max": max(edges)}
+        for label, (budget, cap) in batchings.items():
+            result = context.Queue()
+            proc = context.Process(target=_worker_peak, args=(
+                result, variant.name, args.size, args.threads, windows, budget, cap))
+            proc.start()
+            out[name][label] = result.get()
+            proc.join()
+            print(f"bench-cache memory {name} ({out[name]['agents']} agents, "
+                  f"{out[name]['polygons']} polygons), {label}: peak RSS "
+                  f"{out[name][label]['peak_rss_gib']:.2f} GiB, batches "
+                  f"{out[name][label]['batches']}", flush=True)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(prefix="bench-cache-") as tmp:
@@ -283,7 +365,8 @@ def run(args: argparse.Namespace) -> int:
         shards = args.shards or fixture_shards(work)
         report: dict = {"shards": str(shards), "split": args.split, "size": args.size,
                         "agents": args.agents, "threads": args.threads, "variants": {}}
-        for name in args.variants:
+        report["memory"] = memory(args, shards, get_variant(args.timing_variant))
+        for name in [] if args.memory_only else args.variants:
             variant = get_variant(name)
             built = build(args, variant, shards, work, timed=name == args.timing_variant)
             path = Path(built.pop("path"))

@@ -23,6 +23,7 @@ from distributed import Client, KilledWorker, as_completed
 from distributed.comm import CommClosedError
 from tqdm import tqdm
 
+from model.budget import DEFAULT_BATCH_EDGES
 from model.checkpoint import load_base, sha256_file
 from pipeline.cache.store import (
     EMBEDDING_DTYPES,
@@ -67,8 +68,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="auto (cuda where a worker sees a GPU), cpu or cuda[:i]")
     parser.add_argument("--scenarios-per-part", type=int, default=128,
                         help="scenarios per part (one Dask task, one writer)")
-    parser.add_argument("--windows-per-batch", type=int, default=16,
-                        help="windows per base forward (part of the plan: fixes the floats)")
+    parser.add_argument("--batch-edges", type=int, default=DEFAULT_BATCH_EDGES,
+                        help="encoder edges per base forward, the memory budget (part of the "
+                             "plan: fixes the floats; a larger window runs alone)")
+    parser.add_argument("--windows-per-batch", type=int, default=None,
+                        help="also cap the windows per base forward (default: no cap)")
     parser.add_argument("--limit", type=int, default=None, help="first N eligible scenarios")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a cache built from other inputs instead of refusing")
@@ -136,6 +140,10 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
     shards = ShardStore(args.shards, args.split)
     sha = sha256_file(args.base_ckpt)
     plan = plan_parts(shards, variant, args.scenarios_per_part, args.limit)
+    for name in ("batch_edges", "windows_per_batch"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')} must be positive, got "
+                             f"{getattr(args, name)}")
     shapes = field_shapes(variant, base.config, args.split != "test")
     block = sample_block({k: field_dtype(k, args.dtype).itemsize * math.prod(shapes[k])
                           for k in shapes if k in SAMPLE_FIELDS})
@@ -147,6 +155,7 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
         "limit": args.limit,
         "scenarios_per_part": args.scenarios_per_part,
         "windows_per_batch": args.windows_per_batch,
+        "batch_edges": args.batch_edges,
         "sample_block": block,
         "num_parts": len(plan),
         "complete": False,
@@ -157,7 +166,8 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
     shutil.rmtree(path / ".tmp", ignore_errors=True)  # parts of a killed run
     tasks = [PartTask(i, scenarios, str(args.shards), args.split, variant.name, str(path),
                       str(args.base_ckpt), sha, agents, args.dtype, args.device,
-                      args.windows_per_batch, block, args.threads_per_worker)
+                      args.windows_per_batch, block, args.threads_per_worker,
+                      args.batch_edges)
              for i, scenarios in enumerate(plan)]
     first = [shards.scenario_ids[scenarios[0]] for scenarios in plan]
     return CachePlan(path, root, attrs, tasks, first)

@@ -4,7 +4,8 @@ Per scenario, the targets are the latest window's agents of the wanted categorie
 focal and scored with ``agents="scored"``) that the base predicts there (observed at the
 current step, ``mask_dst``) and, where ground truth exists, with a valid step in the
 evaluation interval. For each of the variant's M frames the base runs in eval mode on the
-window, many windows per forward; for each target the task keeps the refined mode queries,
+window, several windows per forward (as many as fit the edge budget, see ``model.budget``);
+for each target the task keeps the refined mode queries,
 the mode logits and ``loc_refine`` sliced to the horizon and moved from that frame's agent
 frame into the latest one. From the latest frame it keeps the decoder inputs of the targets
 and, per scene, of the neighbours and polygons within the decoder's radii of them (see
@@ -31,6 +32,7 @@ import zarr
 from torch import Tensor
 
 from model.batch import collate, to_device
+from model.budget import plan_batches, window_edges
 from model.checkpoint import load_base
 from model.config import QCNetConfig
 from model.graph import MAX_NEIGHBORS, radius_search
@@ -75,9 +77,10 @@ class PartTask:
     agents: str
     dtype: str
     device: str
-    windows_per_batch: int
+    windows_per_batch: int | None  # cap on windows per forward (None: the budget only)
     sample_block: int
     threads: int | None = None  # torch intra-op threads of the worker (None: leave as is)
+    batch_edges: int | None = None  # encoder edges per forward (``model.budget``)
 
     @property
     def name(self) -> str:
@@ -227,19 +230,24 @@ def base_forward(model: QCNet, scenes: Sequence[dict], device: str,
 class PartBuilder:
     """Accumulates the samples of one part, scenario by scenario, in order.
 
-    ``add(scenario_id, record)`` queues a scenario's M windows; forwards run whenever
-    ``windows_per_batch`` windows are queued (and at ``finish``), so the batching, and with it
-    every float, depends only on the part's scenarios.
+    ``add(scenario_id, record)`` queues a scenario's M windows; a forward runs once the queue
+    holds more than the next batch of ``model.budget.plan_batches`` (at most ``batch_edges``
+    encoder edges and ``windows_per_batch`` windows; the rest at ``finish``). The batches are
+    the greedy plan over the part's windows in order, so they, and with them every float,
+    depend only on the part's scenarios and the budget, never on memory at run time.
     """
 
     def __init__(self, model: QCNet, variant: Variant, agents: str, with_gt: bool,
-                 device: str, windows_per_batch: int,
-                 on_batch: Callable[[list[dict]], None] | None = None):
+                 device: str, windows_per_batch: int | None,
+                 on_batch: Callable[[list[dict]], None] | None = None,
+                 batch_edges: int | None = None):
         self.model, self.variant, self.config = model, variant, model.config
         self.on_batch = on_batch  # called with each batch's windows before its forward
         self.categories = TARGET_CATEGORIES[agents]
         self.with_gt, self.device, self.windows_per_batch = with_gt, device, windows_per_batch
+        self.batch_edges = batch_edges
         self.queue: list[tuple[_Scenario, int, dict]] = []
+        self.costs: list[int] = []  # encoder edges of each queued window
         self.open: list[_Scenario] = []  # scenarios with windows still to run, in order
         self.samples: list[dict[str, np.ndarray]] = []
         self.scenes: list[dict[str, np.ndarray]] = []
@@ -252,28 +260,36 @@ class PartBuilder:
 
     def add(self, scenario_id: str, record: ScenarioRecord) -> None:
         """Queue a scenario; a scenario whose windows cannot be prepared is recorded and skipped."""
+        v = self.variant
+        self.add_windows(scenario_id, lambda: [
+            cut_window(record, v.num_historical_steps, v.num_future_steps, c)
+            for c in v.frame_steps])
+
+    def add_windows(self, scenario_id: str, cut: Callable[[], list[dict]]) -> None:
+        """Queue the M windows ``cut()`` returns (``cut_window`` layout, oldest first)."""
         start = time.perf_counter()
         try:
-            prepared = self._prepare(scenario_id, record)
-        except Exception as err:  # any bad scenario is recorded and skipped, never fatal
+            prepared = self._prepare(scenario_id, cut())
+        except ValueError as err:  # a bad scenario (ScenarioError, cut_window) is skipped
             self.failures.append({"scenario_id": scenario_id, "stage": "prepare",
                                   "reason": f"{type(err).__name__}: {err}"})
             prepared = None
-        self.timing.prepare += time.perf_counter() - start
-        if prepared is None:
-            return
-        job, windows = prepared
-        if job is not None:
+        if prepared is not None and prepared[0] is not None:
+            job, windows = prepared
             job.pending = len(windows)
             self.open.append(job)
             self.queue.extend((job, f, w) for f, w in enumerate(windows))
-        while len(self.queue) >= self.windows_per_batch:
-            self._flush(self.windows_per_batch)
+            self.costs.extend(window_edges(w, self.config) for w in windows)
+        self.timing.prepare += time.perf_counter() - start
+        while len(sizes := self._plan()) > 1:  # the first batch is final once one follows
+            self._flush(sizes[0])
 
-    def _prepare(self, scenario_id: str, record: ScenarioRecord
+    def _plan(self) -> list[int]:
+        return plan_batches(self.costs, self.batch_edges, self.windows_per_batch)
+
+    def _prepare(self, scenario_id: str, windows: list[dict]
                  ) -> tuple[_Scenario | None, list[dict]]:
         v, t = self.variant, self.variant.num_historical_steps
-        windows = [cut_window(record, t, v.num_future_steps, c) for c in v.frame_steps]
         latest = windows[-1]
         horizon = v.horizon_slice(v.latest_step)
         predict = latest["agent__predict_mask"]
@@ -313,6 +329,7 @@ class PartBuilder:
 
     def _flush(self, count: int) -> None:
         batch, self.queue = self.queue[:count], self.queue[count:]
+        self.costs = self.costs[count:]
         if self.on_batch is not None:
             self.on_batch([w for _, _, w in batch])
         start = time.perf_counter()
@@ -412,7 +429,7 @@ class PartBuilder:
     def finish(self) -> dict[str, np.ndarray]:
         """Run what is queued; -> the part's arrays (``write_part`` casts to store dtypes)."""
         while self.queue:
-            self._flush(self.windows_per_batch)
+            self._flush(self._plan()[0])
         shapes = field_shapes(self.variant, self.config, self.with_gt)
         arrays: dict[str, np.ndarray] = {}
         for key in SAMPLE_FIELDS:
@@ -479,12 +496,12 @@ def build_part(task: PartTask, on_batch: Callable[[list[dict]], None] | None = N
     shards = shard_store(task.shards, task.split)
     variant = get_variant(task.variant)
     builder = PartBuilder(model, variant, task.agents, task.split != "test", device,
-                          task.windows_per_batch, on_batch)
+                          task.windows_per_batch, on_batch, task.batch_edges)
     for i in task.scenarios:
         sid = shards.scenario_ids[i]
         try:
             record = shards.record(i)
-        except Exception as err:  # an undecodable record is recorded and skipped
+        except (ValueError, OSError) as err:  # an undecodable or unreadable record: skipped
             builder.failures.append({"scenario_id": sid, "stage": "read",
                                      "reason": f"{type(err).__name__}: {err}"})
             continue
