@@ -15,13 +15,15 @@ import math
 import shutil
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zarr
-from distributed import Client, as_completed
+from distributed import Client, KilledWorker, as_completed
+from distributed.comm import CommClosedError
 from tqdm import tqdm
 
+from model.budget import DEFAULT_BATCH_EDGES
 from model.checkpoint import load_base, sha256_file
 from pipeline.cache.store import (
     EMBEDDING_DTYPES,
@@ -37,8 +39,16 @@ from pipeline.cache.store import (
 from pipeline.cache.writer import TARGET_CATEGORIES, PartTask, build_part, field_shapes
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.config import BENCHMARK_OBSERVED, Variant, get_variant
+from pipeline.errors import InputError, StageError
 from pipeline.shards.layout import SPLITS
 from pipeline.shards.reader import ShardStore
+
+#: Resubmissions of a part whose worker was lost (the scheduler's own reschedules of a dead
+#: worker's tasks come first). A part that raises is not resubmitted: it runs the same
+#: scenarios through the same code, so it would raise again.
+LOST_WORKER_RETRIES = 2
+#: Losses of the worker or of the connection to it, as opposed to an error of the part.
+LOST_WORKER = (KilledWorker, CommClosedError)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,8 +68,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="auto (cuda where a worker sees a GPU), cpu or cuda[:i]")
     parser.add_argument("--scenarios-per-part", type=int, default=128,
                         help="scenarios per part (one Dask task, one writer)")
-    parser.add_argument("--windows-per-batch", type=int, default=16,
-                        help="windows per base forward (part of the plan: fixes the floats)")
+    parser.add_argument("--batch-edges", type=int, default=DEFAULT_BATCH_EDGES,
+                        help="encoder edges per base forward, the memory budget (part of the "
+                             "plan: fixes the floats; a larger window runs alone)")
+    parser.add_argument("--windows-per-batch", type=int, default=None,
+                        help="also cap the windows per base forward (default: no cap)")
     parser.add_argument("--limit", type=int, default=None, help="first N eligible scenarios")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a cache built from other inputs instead of refusing")
@@ -69,7 +82,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def check_split(variant: Variant, split: str) -> None:
     """Refuse split/variant combinations that have no windows (50_60 reads test's future)."""
     if split == "test" and variant.needs_future:
-        raise SystemExit(f"cache-queries: variant {variant.name} needs steps past the "
+        raise InputError(f"variant {variant.name} needs steps past the "
                          f"test split's {BENCHMARK_OBSERVED} observed ones; use 40_70 on test")
 
 
@@ -77,7 +90,7 @@ def plan_parts(shards: ShardStore, variant: Variant, per_part: int, limit: int |
                ) -> list[tuple[int, ...]]:
     """Eligible scenarios (those with the variant's windows), in manifest order, cut into parts."""
     if per_part < 1:
-        raise SystemExit(f"--scenarios-per-part must be positive, got {per_part}")
+        raise InputError(f"--scenarios-per-part must be positive, got {per_part}")
     eligible = list(dict.fromkeys(s for s, _ in shards.windows(variant, [variant.latest_step])))
     eligible = eligible[:limit]
     return [tuple(eligible[i:i + per_part]) for i in range(0, len(eligible), per_part)]
@@ -109,6 +122,7 @@ class CachePlan:
     root: zarr.Group
     attrs: dict
     tasks: list[PartTask]
+    first_scenarios: list[str] = field(default_factory=list)  # per task, for its errors
 
 
 def default_agents(split: str) -> str:
@@ -120,10 +134,16 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
     variant = get_variant(args.variant)
     check_split(variant, args.split)
     agents = args.agents or default_agents(args.split)
+    # First, before the shards and the cluster: a base that cannot run the variant's windows
+    # would otherwise fail in every task, after its forwards.
+    base = load_base(args.base_ckpt, variant=variant)
     shards = ShardStore(args.shards, args.split)
-    base = load_base(args.base_ckpt)
     sha = sha256_file(args.base_ckpt)
     plan = plan_parts(shards, variant, args.scenarios_per_part, args.limit)
+    for name in ("batch_edges", "windows_per_batch"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')} must be positive, got "
+                             f"{getattr(args, name)}")
     shapes = field_shapes(variant, base.config, args.split != "test")
     block = sample_block({k: field_dtype(k, args.dtype).itemsize * math.prod(shapes[k])
                           for k in shapes if k in SAMPLE_FIELDS})
@@ -135,6 +155,7 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
         "limit": args.limit,
         "scenarios_per_part": args.scenarios_per_part,
         "windows_per_batch": args.windows_per_batch,
+        "batch_edges": args.batch_edges,
         "sample_block": block,
         "num_parts": len(plan),
         "complete": False,
@@ -145,9 +166,11 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
     shutil.rmtree(path / ".tmp", ignore_errors=True)  # parts of a killed run
     tasks = [PartTask(i, scenarios, str(args.shards), args.split, variant.name, str(path),
                       str(args.base_ckpt), sha, agents, args.dtype, args.device,
-                      args.windows_per_batch, block, args.threads_per_worker)
+                      args.windows_per_batch, block, args.threads_per_worker,
+                      args.batch_edges)
              for i, scenarios in enumerate(plan)]
-    return CachePlan(path, root, attrs, tasks)
+    first = [shards.scenario_ids[scenarios[0]] for scenarios in plan]
+    return CachePlan(path, root, attrs, tasks, first)
 
 
 def finish_cache(plan: CachePlan, summaries: list[dict]) -> dict:
@@ -162,22 +185,52 @@ def finish_cache(plan: CachePlan, summaries: list[dict]) -> dict:
     return attrs
 
 
+def _part_label(plan: CachePlan, task: PartTask) -> str:
+    first = plan.first_scenarios[task.index] if plan.first_scenarios else "?"
+    return (f"{plan.path} part {task.name} ({len(task.scenarios)} scenarios from "
+            f"{first})")
+
+
 def build_caches(client: Client, plans: Sequence[CachePlan]) -> list[tuple[dict, list[dict]]]:
     """Run the parts of every plan on ``client`` at once, then finish each cache.
 
     Returns, per plan, its final root attrs and its parts' summaries in part order.
+    Raises ``StageError`` naming the part and its first scenario when a part raises (once:
+    the other parts are cancelled), or when its worker is lost more than
+    ``LOST_WORKER_RETRIES`` times.
     """
     summaries: list[dict[int, dict]] = [{} for _ in plans]
-    owner = {}
+    owner: dict = {}  # future -> (plan index, task)
+    lost: dict[tuple[int, int], int] = {}
     desc = (f"cache {plans[0].attrs['variant']}/{plans[0].attrs['split']}" if len(plans) == 1
             else f"cache {len(plans)} stores")
     with tqdm(total=sum(len(p.tasks) for p in plans), unit="part", desc=desc) as bar:
         for i, plan in enumerate(plans):
-            for future in client.map(build_part, plan.tasks, retries=2, pure=False):
-                owner[future] = i
-        for future in as_completed(list(owner)):
-            summary = future.result()
-            summaries[owner.pop(future)][summary["index"]] = summary
+            for task, future in zip(plan.tasks, client.map(build_part, plan.tasks, pure=False),
+                                    strict=True):
+                owner[future] = (i, task)
+        pending = as_completed(list(owner))
+        for future in pending:
+            i, task = owner.pop(future)
+            try:
+                summary = future.result()
+            except LOST_WORKER as err:
+                key = (i, task.index)
+                lost[key] = lost.get(key, 0) + 1
+                if lost[key] > LOST_WORKER_RETRIES:
+                    client.cancel(list(owner))
+                    raise StageError(f"{_part_label(plans[i], task)}: its worker was lost "
+                                     f"{lost[key]} times ({type(err).__name__}: {err})"
+                                     ) from err
+                retry = client.submit(build_part, task, pure=False)
+                owner[retry] = (i, task)
+                pending.add(retry)
+                continue
+            except Exception as err:
+                client.cancel(list(owner))
+                raise StageError(f"{_part_label(plans[i], task)} failed: "
+                                 f"{type(err).__name__}: {err}") from err
+            summaries[i][summary["index"]] = summary
             bar.update(1)
             future.release()
     out = []
