@@ -37,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenarios", nargs="*", default=None, help="scenario ids (all)")
     parser.add_argument("--modes", nargs="+", choices=["eval", "train"],
                         default=["eval", "train"])
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     parser.add_argument("--memory-epochs", type=int, default=8,
                         help="epochs over all fixtures for the memory-growth run (0: skip)")
 
@@ -54,35 +55,46 @@ def _build_model(fixtures: Path, size: str) -> torch.nn.Module:
     return QCNet(QCNetConfig.for_variant(V50_60, size=size))
 
 
+def _sync(device: torch.device) -> None:
+    """Wait for the device: CUDA calls return before their kernels finish."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def _measure(setting: dict[str, Any]) -> dict[str, Any]:
     """Run one setting in this process and return its timings."""
-    from model.batch import collate
+    from model.batch import collate, to_device
     from model.losses import qcnet_loss
 
     torch.set_num_threads(setting["threads"])
+    device = torch.device(setting.get("device", "cpu"))
     fixtures = Path(setting["fixtures"])
-    model = _build_model(fixtures, setting["size"])
+    model = _build_model(fixtures, setting["size"]).to(device)
     with np.load(fixtures / f"features_{setting['scenario']}.npz") as data:
         scene = {k: data[k] for k in data.files if not k.startswith("vocab_")}
-    batch = collate([scene])
+    batch = to_device(collate([scene]), device)
     times = []
     if setting["mode"] == "eval":
         model.eval()
         with torch.inference_mode():
             for n in range(setting["warmup"] + setting["repeats"]):
+                _sync(device)
                 start = time.perf_counter()
                 model(batch)
+                _sync(device)
                 if n >= setting["warmup"]:
                     times.append(time.perf_counter() - start)
     else:
         model.train()
         optimizer = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
         for n in range(setting["warmup"] + setting["repeats"]):
+            _sync(device)
             start = time.perf_counter()
             optimizer.zero_grad(set_to_none=True)
             loss = qcnet_loss(model(batch), batch, model.config)["total"]
             loss.backward()
             optimizer.step()
+            _sync(device)
             if n >= setting["warmup"]:
                 times.append(time.perf_counter() - start)
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
@@ -94,6 +106,9 @@ def _measure(setting: dict[str, Any]) -> dict[str, Any]:
         "min_s": min(times),
         "times_s": times,
         "peak_rss_mib": peak_kib / 1024,
+        "device": str(device),
+        "peak_gpu_mib": (torch.cuda.max_memory_allocated(device) / 2**20
+                         if device.type == "cuda" else None),
     }
 
 
@@ -158,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
             for threads in args.threads:
                 setting = {"scenario": scenario, "threads": threads, "mode": mode,
                            "size": args.size, "fixtures": str(fixtures),
-                           "repeats": args.repeats, "warmup": args.warmup}
+                           "repeats": args.repeats, "warmup": args.warmup,
+                           "device": args.device}
                 res = _run_subprocess(setting)
                 results.append(res)
                 print(f"{scenario[:8]:10} {res['agents']:4} {res['polygons']:4} {mode:5} "

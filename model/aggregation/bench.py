@@ -32,6 +32,7 @@ from model.aggregation.decoder import AGGREGATIONS, AggregationDecoder
 from model.aggregation.frames import assemble, frame_batches
 from model.aggregation.losses import aggregation_loss
 from model.aggregation.module import RankedCacheDataset
+from model.batch import to_device
 from model.config import QCNetConfig
 from model.qcnet import QCNet
 from model.train.module import parameter_groups
@@ -61,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", type=Path, default=None,
                         help="query cache root: also time one training epoch on its train split")
     parser.add_argument("--batch-size", type=int, default=32, help="batch of the epoch timing")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     parser.add_argument("--out", type=Path, default=Path("data/bench/agg.json"))
 
 
@@ -68,6 +70,7 @@ def _decoder(base: QCNet, agg: str, variant: Variant
              ) -> tuple[AggregationDecoder, torch.optim.Optimizer]:
     decoder = AggregationDecoder(base.config, agg, variant.horizon_slice(variant.latest_step))
     init_from_base(decoder, base.decoder.state_dict())
+    decoder.to(next(base.parameters()).device)
     optimizer = torch.optim.AdamW(parameter_groups(decoder, 1e-4), lr=2.5e-4)
     return decoder.train(), optimizer
 
@@ -85,6 +88,8 @@ def train_step(decoder: AggregationDecoder, optimizer: torch.optim.Optimizer,
 def _timed(fn, *args) -> tuple[Any, float]:
     start = time.perf_counter()
     result = fn(*args)
+    if torch.cuda.is_initialized():
+        torch.cuda.synchronize()  # the kernels queued by ``fn`` belong to its time
     return result, time.perf_counter() - start
 
 
@@ -124,18 +129,20 @@ def compare_steps(base: QCNet, frames: Sequence[list[dict]], scenario_ids: Seque
     return out
 
 
-def time_epoch(path: Path, variant: Variant, agg: str, batch_size: int) -> dict[str, Any]:
+def time_epoch(path: Path, variant: Variant, agg: str, batch_size: int,
+               device: torch.device | str = "cpu") -> dict[str, Any]:
     """One training epoch on the query cache at ``path`` (reading included), with a decoder
-    of the cache's base configuration (random weights)."""
+    of the cache's base configuration (random weights), on ``device``."""
     config = QCNetConfig.from_hparams(QueryCache(path).attrs["base_hparams"])
     torch.manual_seed(0)
-    decoder = AggregationDecoder(config, agg, variant.horizon_slice(variant.latest_step)).train()
+    decoder = AggregationDecoder(config, agg, variant.horizon_slice(variant.latest_step))
+    decoder = decoder.to(device).train()
     optimizer = torch.optim.AdamW(parameter_groups(decoder, 1e-4), lr=2.5e-4)
     dataset = RankedCacheDataset(path, batch_size, shuffle=True)
     start = time.perf_counter()
     samples = batches = 0
     for batch in dataset:
-        train_step(decoder, optimizer, batch)
+        train_step(decoder, optimizer, batch.to(device))
         samples += len(batch.track_id)
         batches += 1
     seconds = time.perf_counter() - start
@@ -150,14 +157,14 @@ def run(args: argparse.Namespace) -> int:
     dirs = sorted(p for p in args.scenarios.iterdir() if p.is_dir())
     records = [load_scenario(d) for d in dirs]
     torch.manual_seed(0)
-    base = QCNet(QCNetConfig.for_variant(variant, args.size)).eval()
-    frames = [frame_batches([r], variant) for r in records]
+    base = QCNet(QCNetConfig.for_variant(variant, args.size)).eval().to(args.device)
+    frames = [[to_device(b, args.device) for b in frame_batches([r], variant)] for r in records]
     load_before = os.getloadavg()
     steps = compare_steps(base, frames, [d.name for d in dirs], variant, args.agg,
                           TARGET_CATEGORIES[args.agents], args.repeats)
     result: dict[str, Any] = {
         "variant": variant.name, "agg": args.agg, "size": args.size, "agents": args.agents,
-        "repeats": args.repeats, "threads": torch.get_num_threads(),
+        "repeats": args.repeats, "threads": torch.get_num_threads(), "device": args.device,
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "loadavg_before": load_before, "loadavg_after": os.getloadavg()},
         **steps, "target_speedup": TARGET_SPEEDUP,
@@ -169,7 +176,8 @@ def run(args: argparse.Namespace) -> int:
     elif not train_cache.exists():
         result["epoch"] = {"skipped": f"no query cache at {train_cache} (run cache-queries)"}
     else:
-        result["epoch"] = time_epoch(train_cache, variant, args.agg, args.batch_size)
+        result["epoch"] = time_epoch(train_cache, variant, args.agg, args.batch_size,
+                                     args.device)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     print(f"bench-agg: {variant.name}/{args.agg} {args.size}, {torch.get_num_threads()} threads, "

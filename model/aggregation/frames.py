@@ -61,8 +61,10 @@ def assemble(base: QCNet, frames: Sequence[dict], variant: Variant, scenario_ids
     gt_mask = latest["agent__predict_mask"][:, t:][:, horizon]
     wanted = gt_mask.any(dim=1)
     if categories is not None:
-        wanted &= torch.isin(latest["agent__category"], torch.tensor(categories, dtype=torch.uint8))
+        wanted &= torch.isin(latest["agent__category"],
+                             torch.tensor(categories, dtype=torch.uint8, device=wanted.device))
     rows = wanted.nonzero().view(-1)
+    dev = rows.device
     full = DecoderInputs.from_scene(latest, out, cfg)
     inputs = dataclasses.replace(
         full,
@@ -71,20 +73,22 @@ def assemble(base: QCNet, frames: Sequence[dict], variant: Variant, scenario_ids
         batch_target=full.batch_target[rows], target_nbr=rows,
     )
     origin, heading = inputs.pos_hist[:, -1], inputs.head_hist[:, -1]
-    keys = [(int(latest["agent__batch"][r]), latest["agent__id"][r]) for r in rows.tolist()]
+    # One host copy for all rows: ``int()`` per row is a GPU sync per row.
+    keys = [(s, latest["agent__id"][r]) for s, r in zip(
+        latest["agent__batch"][rows].tolist(), rows.tolist(), strict=True)]
 
     b, m, k = len(rows), len(frames), cfg.num_modes
     steps = variant.eval_steps
-    queries = torch.zeros(b, m, k, cfg.hidden_dim)
-    frame_mask = torch.zeros(b, m, dtype=torch.bool)
-    traj = torch.zeros(b, m, k, steps, 2)
-    pi = torch.zeros(b, m, k)
+    queries = torch.zeros(b, m, k, cfg.hidden_dim, device=dev)
+    frame_mask = torch.zeros(b, m, dtype=torch.bool, device=dev)
+    traj = torch.zeros(b, m, k, steps, 2, device=dev)
+    pi = torch.zeros(b, m, k, device=dev)
     for f_idx, (batch, o, step) in enumerate(zip(frames, outs, variant.frame_steps, strict=True)):
         index = {(int(s), a): i for i, (s, a) in enumerate(
             zip(batch["agent__batch"].tolist(), batch["agent__id"], strict=True))}
         found = [(j, index[key]) for j, key in enumerate(keys) if key in index]
-        js = torch.tensor([j for j, _ in found], dtype=torch.long)
-        src = torch.tensor([i for _, i in found], dtype=torch.long)
+        js = torch.tensor([j for j, _ in found], dtype=torch.long, device=dev)
+        src = torch.tensor([i for _, i in found], dtype=torch.long, device=dev)
         predicted = batch["agent__predict_mask"][src].any(dim=1)
         js, src = js[predicted], src[predicted]
         frame_mask[js, f_idx] = True

@@ -8,7 +8,7 @@ a later stage can cache ``DecoderInputs`` and run a decoder without the encoder.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import torch
 import torch.nn.functional as F
@@ -44,6 +44,12 @@ class DecoderInputs:
     orient_pl: Tensor  # [P]
     batch_pl: Tensor  # [P]
     num_scenes: int
+
+    def to(self, device: torch.device | str) -> DecoderInputs:
+        """The same inputs on ``device``."""
+        return DecoderInputs(**{f.name: getattr(self, f.name).to(device, non_blocking=True)
+                                if isinstance(getattr(self, f.name), Tensor)
+                                else getattr(self, f.name) for f in fields(self)})
 
     @classmethod
     def from_scene(

@@ -73,6 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=5, help="timed frames per setting")
     parser.add_argument("--warmup", type=int, default=1, help="untimed predicted frames first")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     parser.add_argument("--scenarios", type=Path, nargs="*", default=None,
                         help="AV2 scenario folders (default: the real fixtures)")
     parser.add_argument("--dense-agents", type=int, default=190)
@@ -105,6 +106,18 @@ def build_models(variant: Variant, size: str) -> tuple[QCNet, AggregationDecoder
     agg = AggregationDecoder(base.config, "add", variant.horizon_slice(variant.latest_step))
     init_from_base(agg, base.decoder.state_dict())
     return base, agg.eval(), weights
+
+
+def make_predictors(base: QCNet, agg: AggregationDecoder, variant: Variant,
+                    map_features: dict[str, np.ndarray], device: torch.device | str
+                    ) -> dict[str, OnlinePredictor]:
+    """One predictor per setting of ``SETTINGS`` on ``device``, the map set."""
+    predictors = {}
+    for setting, ensemble, encoding in SETTINGS:
+        predictors[setting] = OnlinePredictor(base, agg if ensemble else None,
+                                              variant.num_frames, encoding, device=device)
+        predictors[setting].set_map(map_features)
+    return predictors
 
 
 def run_streams(predictors: dict[str, OnlinePredictor], frames: Sequence[Frame], first: int,
@@ -266,11 +279,7 @@ def run(args: argparse.Namespace) -> int:
             "agents_max": max(len(f.track_id) for f in scene.frames[first:]),
             "polygons": int(len(scene.map_features["map_polygon__position"])),
         }
-        predictors = {}
-        for setting, ensemble, encoding in SETTINGS:
-            predictors[setting] = OnlinePredictor(base, agg if ensemble else None,
-                                                  variant.num_frames, encoding)
-            predictors[setting].set_map(scene.map_features)
+        predictors = make_predictors(base, agg, variant, scene.map_features, args.device)
         times, preds = run_streams(predictors, scene.frames, first, args.warmup)
         for setting, _, _ in SETTINGS:
             row[f"{setting}_median_ms"], row[f"{setting}_p90_ms"] = _ms(times[setting])
@@ -292,7 +301,8 @@ def run(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
         "variant": variant.name, "size": args.size, "weights": weights,
-        "threads": args.threads, "frames": args.frames, "warmup": args.warmup,
+        "threads": args.threads, "device": args.device, "frames": args.frames,
+        "warmup": args.warmup,
         "first_predicted_step": first, "machine": platform.processor() or platform.machine(),
         "load_average_start": load_start, "load_average_end": os.getloadavg(),
         "paper": {"single_ms": PAPER_SINGLE_MS, "te_ms": PAPER_TE_MS, "ratio": PAPER_RATIO},

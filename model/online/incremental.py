@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from model.batch import to_device
 from model.geometry import angle_between, norm2d, unit_vector
 from model.graph import MAX_NEIGHBORS, radius_graph, radius_search
 from model.layers import FourierEmbedding
@@ -91,9 +92,10 @@ class MapContext:
 
 
 @torch.no_grad()
-def encode_map(base: QCNet, features: Mapping[str, np.ndarray]) -> MapContext:
-    """Run the map encoder once and project its output for every pl2a layer."""
-    batch = map_batch(features)
+def encode_map(base: QCNet, features: Mapping[str, np.ndarray],
+               device: torch.device | str = "cpu") -> MapContext:
+    """Run the map encoder once on ``device`` and project its output for every pl2a layer."""
+    batch = to_device(map_batch(features), device)
     x_pl = base.encoder.map_encoder(batch)
     kv = [layer.project_src(x_pl) for layer in base.encoder.agent_encoder.pl2a_attn_layers]
     return MapContext(batch, x_pl, kv)
@@ -165,7 +167,7 @@ def encode_step(encoder: AgentEncoder, ctx: MapContext, step: StepInputs
     ], dim=-1)
     r_t = embed(encoder.r_t_emb, r_t)
 
-    zeros_a = torch.zeros(num, dtype=torch.long)
+    zeros_a = torch.zeros(num, dtype=torch.long, device=step.pos.device)
     pos_pl, orient_pl = ctx.pos_pl, ctx.orient_pl
     agent, pl = radius_search(pos_pl, ctx.batch["map_polygon__batch"], step.pos, zeros_a, 1,
                               cfg.pl2a_radius, MAX_NEIGHBORS)

@@ -111,10 +111,14 @@ class OnlinePredictor:
         aggregator: the aggregation decoder (eval mode), or None for single-frame prediction.
         num_frames: M, the frames whose mode queries are aggregated.
         encoding: ``"incremental"`` or ``"full"`` (see the module docstring).
+        device: where the models run and the state lives (default: the base's parameters');
+            the models are moved there. Predictions come back on the CPU: the one copy to
+            the host per frame, which also makes a frame's latency include the GPU's work.
     """
 
     def __init__(self, base: QCNet, aggregator: AggregationDecoder | None, num_frames: int = 10,
-                 encoding: Encoding = "incremental", capacity: int = 64) -> None:
+                 encoding: Encoding = "incremental", capacity: int = 64,
+                 device: torch.device | str | None = None) -> None:
         if base.training or (aggregator is not None and aggregator.training):
             raise ValueError("the online predictor runs frozen models: put them in eval mode")
         if encoding not in ("incremental", "full"):
@@ -124,6 +128,11 @@ class OnlinePredictor:
             raise ValueError("incremental encoding needs time_span < num_historical_steps")
         if aggregator is not None and aggregator.config.differences(cfg):
             raise ValueError("the aggregation decoder was built for another base configuration")
+        self.device = torch.device(device) if device is not None else next(
+            base.parameters()).device
+        base.to(self.device)
+        if aggregator is not None:
+            aggregator.to(self.device)
         self.base, self.aggregator, self.encoding = base, aggregator, encoding
         self.config = cfg
         self.window = cfg.num_historical_steps  # W
@@ -153,7 +162,7 @@ class OnlinePredictor:
             shapes[f"k{l_idx}"] = ((w, heads, dim), torch.float32)
             shapes[f"v{l_idx}"] = ((w, heads, dim), torch.float32)
         for name, (shape, dtype) in shapes.items():
-            fresh = torch.zeros((capacity - old, *shape), dtype=dtype)
+            fresh = torch.zeros((capacity - old, *shape), dtype=dtype, device=self.device)
             setattr(self, name, fresh if old == 0 else torch.cat([getattr(self, name), fresh]))
         self.slot_id.extend([None] * (capacity - old))
 
@@ -181,7 +190,7 @@ class OnlinePredictor:
         With incremental encoding, the cached agent features of a previous map are rebuilt
         from the stored raw history (the window's steps replayed through the encoder).
         """
-        self.map = encode_map(self.base, features)
+        self.map = encode_map(self.base, features, self.device)
         if self.encoding == "incremental" and self.last_step is not None:
             first = self.last_step - self.window + 1
             for step in range(first, self.last_step + 1):
@@ -239,17 +248,21 @@ class OnlinePredictor:
             self.qmask[:, s % self.num_frames] = False
         self.last_step = step
         self._evict()
-        slots = torch.tensor([self._slot(t) for t in frame.track_id], dtype=torch.long)
+        dev = self.device
+        slots = torch.tensor([self._slot(t) for t in frame.track_id], dtype=torch.long,
+                             device=dev)
         col = self._col(step)
-        self.agent_type[slots] = torch.from_numpy(types)
-        self.pos[slots, col] = torch.from_numpy(pos)
-        self.head[slots, col] = torch.from_numpy(head)
-        self.vel[slots, col] = torch.from_numpy(vel)
+        self.agent_type[slots] = torch.from_numpy(types).to(dev)
+        self.pos[slots, col] = torch.from_numpy(pos).to(dev)
+        self.head[slots, col] = torch.from_numpy(head).to(dev)
+        self.vel[slots, col] = torch.from_numpy(vel).to(dev)
         self.obs[slots, col] = True
         self.valid[slots, col] = self.obs[slots, self._col(step - 1)]
 
     def _evict(self) -> None:
-        gone = [t for t, s in self.slot_of.items() if not bool(self.obs[s].any())]
+        # One host copy for all slots: a per-track ``bool()`` is a GPU sync per track.
+        alive = self.obs.any(dim=1).tolist()
+        gone = [t for t, s in self.slot_of.items() if not alive[s]]
         for track in gone:
             self.slot_id[self.slot_of.pop(track)] = None
 
@@ -287,8 +300,8 @@ class OnlinePredictor:
         if not len(slots):
             return
         span = self.config.span
-        lags = torch.arange(1, span + 1)
-        cols = self._col(torch.full((span,), step) - lags).view(1, -1).expand(len(slots), -1)
+        lags = torch.arange(1, span + 1, device=self.device)
+        cols = self._col(step - lags).view(1, -1).expand(len(slots), -1)
         pos_h, head_h, _, _ = self._masked(slots, cols)
         valid_h = self.valid[slots.unsqueeze(1), cols]
         valid = self.valid[slots, col]
@@ -316,7 +329,7 @@ class OnlinePredictor:
 
     def _window_cols(self, step: int, length: int) -> Tensor:
         """Ring columns of the ``length`` steps ending at ``step``, oldest first -> [length]."""
-        return self._col(torch.arange(step - length + 1, step + 1))
+        return self._col(torch.arange(step - length + 1, step + 1, device=self.device))
 
     def _incremental_inputs(self, step: int, targets: Tensor) -> DecoderInputs:
         """Decoder inputs from the caches: targets are the tracks observed at ``step``."""
@@ -328,16 +341,17 @@ class OnlinePredictor:
         if t2m == self.window:
             mask_h[:, 0] = False  # the window's first step is never valid
         col = self._col(step)
-        zeros = torch.zeros(len(targets), dtype=torch.long)
+        dev = self.device
+        zeros = torch.zeros(len(targets), dtype=torch.long, device=dev)
         assert self.map is not None
         return DecoderInputs(
             x_hist=self.x_a[targets.unsqueeze(1), cols], pos_hist=pos_h, head_hist=head_h,
-            mask_hist=mask_h, mask_dst=torch.ones(len(targets), dtype=torch.bool),
+            mask_hist=mask_h, mask_dst=torch.ones(len(targets), dtype=torch.bool, device=dev),
             batch_target=zeros, x_nbr=self.x_a[targets, col], pos_nbr=pos_h[:, -1],
             head_nbr=head_h[:, -1], valid_nbr=self.valid[targets, col], batch_nbr=zeros,
-            target_nbr=torch.arange(len(targets)), x_pl=self.map.x_pl, pos_pl=self.map.pos_pl,
-            orient_pl=self.map.orient_pl, batch_pl=self.map.batch["map_polygon__batch"],
-            num_scenes=1)
+            target_nbr=torch.arange(len(targets), device=dev), x_pl=self.map.x_pl,
+            pos_pl=self.map.pos_pl, orient_pl=self.map.orient_pl,
+            batch_pl=self.map.batch["map_polygon__batch"], num_scenes=1)
 
     def window_batch(self, step: int) -> tuple[dict, Tensor]:
         """The full T-step window ending at ``step`` as a model batch -> (batch, slots [A]).
@@ -347,7 +361,7 @@ class OnlinePredictor:
         valid), unobserved steps are zero.
         """
         cols = self._window_cols(step, self.window)
-        slots = torch.tensor(sorted(self.slot_of.values()), dtype=torch.long)
+        slots = torch.tensor(sorted(self.slot_of.values()), dtype=torch.long, device=self.device)
         grid = cols.view(1, -1).expand(len(slots), -1)
         pos, head, vel, obs = self._masked(slots, grid)
         # Two sentinel agents, always observed, beside the sentinel polygon (last rows).
@@ -370,7 +384,7 @@ class OnlinePredictor:
             "agent__valid_mask": valid,
             "agent__type": torch.cat([self.agent_type[slots], slots.new_zeros(2)]),
             "agent__predict_mask": predict,
-            "agent__batch": torch.zeros(len(slots) + 2, dtype=torch.long),
+            "agent__batch": torch.zeros(len(slots) + 2, dtype=torch.long, device=self.device),
         }
         return batch, slots
 
@@ -431,11 +445,13 @@ class OnlinePredictor:
         self.qmask[targets, qcol] = True
 
         row_of = {int(s): r for r, s in enumerate(targets.tolist())}
-        rows = torch.tensor([row_of[self.slot_of[t]] for t in tracks], dtype=torch.long)
+        rows = torch.tensor([row_of[self.slot_of[t]] for t in tracks], dtype=torch.long,
+                            device=self.device)
         sub = _select(inputs, rows)
         origin, heading = sub.pos_hist[:, -1], sub.head_hist[:, -1]
         sel = targets[rows]
-        qcols = torch.arange(step - self.num_frames + 1, step + 1) % self.num_frames
+        qcols = torch.arange(step - self.num_frames + 1, step + 1,
+                             device=self.device) % self.num_frames
         frame_mask = self.qmask[sel.unsqueeze(1), qcols.view(1, -1)]
         single_traj = to_world(single["loc_refine"][rows], origin, heading)
         single_prob = torch.softmax(single["pi"][rows], dim=-1)
@@ -449,9 +465,9 @@ class OnlinePredictor:
                 torch.cat([frame_mask, frame_mask.new_zeros(1, frame_mask.shape[1])])), sub)
             traj = to_world(out["loc_refine"], origin, heading)
             prob = torch.softmax(out["pi"], dim=-1)
-        return Prediction(step=step, track_id=list(tracks), traj=traj, prob=prob,
-                          single_traj=single_traj, single_prob=single_prob,
-                          num_frames=frame_mask.sum(dim=1))
+        return Prediction(step=step, track_id=list(tracks), traj=traj.cpu(), prob=prob.cpu(),
+                          single_traj=single_traj.cpu(), single_prob=single_prob.cpu(),
+                          num_frames=frame_mask.sum(dim=1).cpu())
 
 
 def _select(inputs: DecoderInputs, rows: Tensor) -> DecoderInputs:
@@ -471,18 +487,20 @@ def _decode(run: Callable[[DecoderInputs], dict[str, Tensor]], inputs: DecoderIn
     ``SENTINEL_XY``: every decoder edge set is non-empty, and no edge touches a real target.
     """
     far = inputs.pos_hist.new_full((1, 2), SENTINEL_XY)
-    one = torch.ones(1, dtype=torch.bool)
-    zero = torch.zeros(1, dtype=torch.long)
+    dev = far.device
+    one = torch.ones(1, dtype=torch.bool, device=dev)
+    zero = torch.zeros(1, dtype=torch.long, device=dev)
     hist = inputs.mask_hist.shape[1]
     padded = DecoderInputs(
         x_hist=torch.cat([inputs.x_hist, inputs.x_hist.new_zeros(1, *inputs.x_hist.shape[1:])]),
         pos_hist=torch.cat([inputs.pos_hist, far.expand(hist, 2).unsqueeze(0)]),
         head_hist=torch.cat([inputs.head_hist, inputs.head_hist.new_zeros(1, hist)]),
-        mask_hist=torch.cat([inputs.mask_hist, (torch.arange(hist) == hist - 1).view(1, -1)]),
+        mask_hist=torch.cat([inputs.mask_hist,
+                             (torch.arange(hist, device=dev) == hist - 1).view(1, -1)]),
         mask_dst=torch.cat([inputs.mask_dst, one]),
         batch_target=torch.cat([inputs.batch_target, zero]),
         x_nbr=torch.cat([inputs.x_nbr, inputs.x_nbr.new_zeros(1, inputs.x_nbr.shape[1])]),
-        pos_nbr=torch.cat([inputs.pos_nbr, far + torch.tensor([[1.0, 0.0]])]),
+        pos_nbr=torch.cat([inputs.pos_nbr, far + torch.tensor([[1.0, 0.0]], device=dev)]),
         head_nbr=torch.cat([inputs.head_nbr, inputs.head_nbr.new_zeros(1)]),
         valid_nbr=torch.cat([inputs.valid_nbr, one]),
         batch_nbr=torch.cat([inputs.batch_nbr, zero]),

@@ -64,6 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=float, default=10.0, help="GIF frames per second")
     parser.add_argument("--seed", type=int, default=0, help="seed of random-init models")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--device", default="cpu", help="where the models run: cpu or cuda[:i]")
     parser.add_argument("--out", type=Path, required=True, help="the GIF to write")
 
 
@@ -252,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for warning in warnings:
         print(f"WARNING: {warning}")
-    predictor = OnlinePredictor(base, agg, variant.num_frames, "incremental")
+    predictor = OnlinePredictor(base, agg, variant.num_frames, "incremental", device=args.device)
     predictor.set_map(record.map_features)
     note = ("RANDOM WEIGHTS: predictions are meaningless" if args.base_ckpt is None
             else f"base {args.base_ckpt.name}, decoder "

@@ -6,8 +6,9 @@ training (``model.aggregation``) and the evaluation (``pipeline.evaluate``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
+import torch
 from torch import Tensor
 
 from model.modules.decoder import DecoderInputs
@@ -34,3 +35,9 @@ class CacheBatch:
     category: Tensor  # [B] AV2 track category (3 = focal)
     scenario_id: list[str]
     track_id: list[str]
+
+    def to(self, device: torch.device | str) -> CacheBatch:
+        """The same batch with its tensors on ``device``."""
+        moved = {f.name: getattr(self, f.name).to(device, non_blocking=True)
+                 for f in fields(self) if isinstance(getattr(self, f.name), Tensor)}
+        return replace(self, inputs=self.inputs.to(device), **moved)

@@ -68,6 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the AV2 folder the shards came from (labels the report)")
     parser.add_argument("--out", type=Path, default=Path("reports"))
     parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--device", default="cpu",
+                        help="where the decoders run: cpu or cuda[:i] (auto: cuda if present)")
     parser.add_argument("--num-figures", type=int, default=4)
     parser.add_argument("--n-resamples", type=int, default=2000)
 
@@ -91,10 +93,12 @@ class Learned:
 
 @torch.inference_mode()
 def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
-            decoders: dict[str, Learned], batch_size: int) -> dict:
+            decoders: dict[str, Learned], batch_size: int, device: str = "cpu") -> dict:
     """Arrays over the focal samples: candidates, ground truth, frames, learned outputs and,
     for an ensemble of R > 1 bases, their latest-frame modes (``members/traj``
-    [S, R, K, H, 2], ``members/pi`` [S, R, K])."""
+    [S, R, K, H, 2], ``members/pi`` [S, R, K]). The decoders run on ``device``."""
+    for learned in decoders.values():
+        learned.decoder.to(device)
     ensemble = cache if isinstance(cache, EnsembleCache) else EnsembleCache(cache)
     parts: dict[str, list] = {}
     for start in tqdm(range(0, len(indices), batch_size), desc="eval-val", unit="batch"):
@@ -105,11 +109,11 @@ def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
         if ensemble.members:
             arrays["members/traj"], arrays["members/pi"] = both.traj[:, :, -1], both.pi[:, :, -1]
         for name, learned in decoders.items():
-            out = learned.decoder(both.input(learned.input))
+            out = learned.decoder(both.input(learned.input).to(device))
             arrays[f"{name}/traj"], arrays[f"{name}/pi"] = out["loc_refine"], out["pi"]
         for key, value in arrays.items():
             if value is not None:  # no ground truth on the test split
-                parts.setdefault(key, []).append(value.numpy())
+                parts.setdefault(key, []).append(value.cpu().numpy())
         parts.setdefault("scenario_id", []).extend(batch.scenario_id)
         parts.setdefault("track_id", []).extend(batch.track_id)
     return {k: v if k in ("scenario_id", "track_id") else np.concatenate(v)
@@ -193,7 +197,10 @@ def run(args: argparse.Namespace) -> int:
     decoders = load_decoders(args.agg_ckpts, sha256_file(args.base_ckpt), variant,
                              [m["base_sha256"] for m in members[1:]])
     indices = focal_indices(cache.primary, args.batch_size)
-    arrays = collect(cache, indices, decoders, args.batch_size)
+    device = args.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    arrays = collect(cache, indices, decoders, args.batch_size, device)
     synthetic = args.av2_root is not None and (args.av2_root / "synth.json").is_file()
     dataset = DatasetInfo(args.split, len(indices), synthetic,
                           source=str(args.av2_root or args.shards))
