@@ -29,7 +29,7 @@ TRAIN_AGG_ARGS ?=
 
 .PHONY: setup test lint synth synth-report shards train-base cache-queries train-agg \
 	train-aggs eval-val submit demo bench bench-shards bench-model bench-cache bench-agg \
-	bench-online replay clean
+	bench-online replay gpu-check clean
 
 setup: $(STAMP)
 
@@ -39,6 +39,12 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
+
+# The GPU path in one command (about 6 minutes on one GPU); GPU_CHECK_ARGS="--device cpu
+# --tiny" runs it here.
+GPU_CHECK_ARGS ?=
+gpu-check: $(STAMP)
+	$(TEMPENS) gpu-check --out $(BENCH)/gpu-check.json $(GPU_CHECK_ARGS)
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "submit": ("pipeline.evaluate.submit", "write the AV2 test submission (40_70)"),
     "replay": ("model.online.replay", "replay a scenario online and write a prediction GIF"),
     "bench-online": ("model.online.bench", "benchmark online single-frame vs TE latency"),
+    "gpu-check": ("pipeline.gpu_check", "measure the GPU path on the shared fixtures, one JSON"),
 }
 
 

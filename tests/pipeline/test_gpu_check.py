@@ -1,0 +1,48 @@
+"""``tempens gpu-check`` runs its whole path on the CPU at tiny sizes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from pipeline.cli import main
+from pipeline.gpu_check import AV2_FIXTURES, PARITY
+
+
+@pytest.mark.skipif(not (AV2_FIXTURES / "val").is_dir() or not PARITY.is_dir(),
+                    reason="shared fixtures not found")
+def test_tiny_cpu_run_measures_every_part(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "gpu-check.json"
+    assert main(["gpu-check", "--device", "cpu", "--tiny", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    printed = capsys.readouterr().out
+    assert json.loads(printed[printed.rindex('{\n "device"'):]) == report  # the JSON, last
+    assert report["device"] == "cpu" and report["card"] is None
+    model = report["bench_model"]
+    for part in ("eval_forward", "train_step"):
+        assert model[part]["median_ms"] > 0 and model[part]["peak_gpu_mib"] is None
+    cache = report["cache_queries"]
+    assert cache["cpu"]["windows"] == cache["device"]["windows"] > 0
+    assert cache["device"]["windows_per_s"] > 0
+    # Both caches ran on the CPU: the same floats, whatever the path's rounding.
+    assert cache["max_abs_diff_vs_cpu"]["mode_queries"] == 0.0 and cache["agrees"]
+    epoch = report["train_agg_epoch"]
+    assert epoch["samples"] == cache["device"]["samples"] > 0
+    online = report["bench_online"]
+    assert online["agents"] == 20 and online["paper_ms"] == {"single": 80.0, "te": 108.0,
+                                                             "card": "RTX 4090"}
+    for setting in ("single_full", "te_full", "te_incremental"):
+        assert online[f"{setting}_ms"] > 0
+    assert set(report["goals"]) == {"te_incremental_within_single", "single_within_80ms",
+                                    "caches_agree_1e-3"}
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
+def test_cuda_without_a_gpu_says_so(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "gpu-check.json"
+    assert main(["gpu-check", "--out", str(out)]) == 1
+    assert "no GPU present" in capsys.readouterr().err
+    assert not out.exists()
