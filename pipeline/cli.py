@@ -49,12 +49,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: The shard package's own errors (its reader, decoder and scenario checks), by module and
-#: name: they are ValueErrors that predate ``pipeline.errors``. Looked up only in modules
-#: already imported, since an error of a module that never loaded cannot have been raised.
-_SHARD_ERRORS = (("pipeline.shards.reader", "ShardFormatError"),
-                 ("pipeline.shards.codec", "CodecError"),
-                 ("pipeline.shards.errors", "ScenarioError"))
 #: Missing or unreadable inputs; any other OSError (a full disk, a lost connection) is a
 #: failure of the stage.
 _INPUT_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
@@ -70,10 +64,6 @@ def exit_code(err: BaseException) -> int | None:
         return InputError.exit_code
     if isinstance(err, OSError):
         return 1
-    for module, name in _SHARD_ERRORS:
-        cls = getattr(sys.modules.get(module), name, None)
-        if cls is not None and isinstance(err, cls):
-            return InputError.exit_code
     return None
 
 

@@ -14,6 +14,7 @@ from tqdm import tqdm
 
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.config import VARIANTS
+from pipeline.errors import InputError
 from pipeline.shards.layout import SCHEMA_VERSION, SPLITS, list_scenarios, present_splits
 from pipeline.shards.writer import ShardTask, atomic_write, process_shard
 
@@ -95,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     splits = present_splits(args.root, tuple(args.splits))
     if not splits:
-        raise SystemExit(f"shards: no split folder ({', '.join(args.splits)}) under {args.root}")
+        raise InputError(f"no split folder ({', '.join(args.splits)}) under {args.root}")
     tasks = plan(args.root, args.out, splits, args.batch_size, args.limit)
     for split in splits:
         split_dir = args.out / split

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pipeline.errors import InputError
 
-class ScenarioError(ValueError):
+
+class ScenarioError(InputError):
     """A scenario that cannot be converted, with the offending file and why.
 
     The pipeline catches it per scenario, so one bad file is reported and skipped

@@ -12,13 +12,14 @@ import numpy as np
 import torch.utils.data
 
 from pipeline.config import Variant
+from pipeline.errors import InputError
 from pipeline.shards import schema
 from pipeline.shards.layout import SCHEMA_VERSION
 from pipeline.shards.scenario import ScenarioRecord
 from pipeline.shards.windows import cut_window
 
 
-class ShardFormatError(ValueError):
+class ShardFormatError(InputError):
     """A shard folder that is missing, incomplete or written by another schema version."""
 
 

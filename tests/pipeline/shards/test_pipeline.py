@@ -19,6 +19,7 @@ from av2_testing import FIXTURES, REPO, copy_scenario, replicate_fixtures
 
 from pipeline.cli import main
 from pipeline.config import V40_70, V50_60
+from pipeline.errors import InputError
 from pipeline.shards import schema
 from pipeline.shards.reader import ShardFormatError, ShardStore, WindowDataset
 from pipeline.shards.scenario import MAP_FIELDS, load_scenario
@@ -215,5 +216,5 @@ def test_sigkill_halfway_then_rerun_gives_identical_shards(built, tmp_path):
 
 
 def test_missing_root_is_a_clear_error(tmp_path):
-    with pytest.raises(SystemExit, match="no split folder"):
+    with pytest.raises(InputError, match="no split folder"):
         main(["shards", "--root", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
