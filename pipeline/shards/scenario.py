@@ -101,18 +101,10 @@ class ScenarioRecord:
     def padded(self) -> _Padded:
         """Per-step arrays zero-padded to ``2 * TOTAL_STEPS`` steps, z = 0 added: any window
         (current step < TOTAL_STEPS, F <= TOTAL_STEPS) is then one slice, built once."""
-        num_tracks, steps = self.observed.shape
-        observed = np.zeros((num_tracks, 2 * steps), dtype=bool)
-        observed[:, :steps] = self.observed
-        position = np.zeros((num_tracks, 2 * steps, 3), dtype=np.float32)
-        position[:, :steps, :2] = self.position
-        velocity = np.zeros((num_tracks, 2 * steps, 3), dtype=np.float32)
-        velocity[:, :steps, :2] = self.velocity
-        heading = np.zeros((num_tracks, 2 * steps), dtype=np.float32)
-        heading[:, :steps] = self.heading
-        seen = np.zeros((num_tracks, steps + 1), dtype=np.int32)
-        np.cumsum(self.observed, axis=1, out=seen[:, 1:])
-        return _Padded(observed, position, velocity, heading, seen)
+        steps = ((0, 0), (0, TOTAL_STEPS))
+        seen = np.pad(np.cumsum(self.observed, axis=1, dtype=np.int32), ((0, 0), (1, 0)))
+        return _Padded(np.pad(self.observed, steps), np.pad(self.position, (*steps, (0, 1))),
+                       np.pad(self.velocity, (*steps, (0, 1))), np.pad(self.heading, steps), seen)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Every stored field as a flat dict of numpy arrays (scalars and strings 0-d)."""
@@ -123,25 +115,6 @@ class ScenarioRecord:
             value = getattr(self, f.name)
             out[f.name] = value if isinstance(value, np.ndarray) else np.asarray(value)
         return out
-
-    @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> ScenarioRecord:
-        """Inverse of ``to_arrays``."""
-        kwargs = {}
-        for f in fields(cls):
-            if f.name in _FILE_FIELDS:
-                continue
-            value = arrays[f.name]
-            if f.type in ("str", "int"):
-                value = value.item()
-            kwargs[f.name] = value
-        return cls(**kwargs)
-
-    def steps_observed(self, track: int, steps: np.ndarray | list[int]) -> np.ndarray:
-        """Whether ``track`` is observed at each of ``steps`` (steps past the file: False)."""
-        steps = np.asarray(steps)
-        inside = (steps >= 0) & (steps < TOTAL_STEPS)
-        return inside & self.observed[track, np.clip(steps, 0, TOTAL_STEPS - 1)]
 
 
 _FILE_FIELDS = ("source", "fingerprints")  # about the files read, not stored in shards
@@ -191,28 +164,6 @@ def _read_tracks(path: Path) -> tuple[dict, str]:
     return _tracks(path, _read_columns(path, data)), fingerprint(data)
 
 
-def _constants_from_statistics(meta: pq.FileMetaData, index: dict[str, int]) -> dict[str, object]:
-    """Per-scenario constant columns whose row-group statistics say min == max everywhere.
-
-    Reading those columns decodes a string per row for one value; AV2's own files carry
-    statistics (the pandas/pyarrow writer's default), files without them are read.
-    """
-    out = {}
-    groups = [meta.row_group(g) for g in range(meta.num_row_groups)]
-    for name in _CONSTANT_COLUMNS:
-        seen = set()
-        for group in groups:
-            stats = group.column(index[name]).statistics
-            if stats is None or not stats.has_min_max or stats.null_count or \
-                    stats.min != stats.max:
-                break
-            seen.add(stats.min)
-        else:
-            if len(seen) == 1:
-                out[name] = seen.pop()
-    return out
-
-
 def _read_columns(path: Path, data: bytes) -> dict[str, object]:
     """The columns a record needs, read by pyarrow from the bytes ``data`` of ``path``.
 
@@ -227,13 +178,11 @@ def _read_columns(path: Path, data: bytes) -> dict[str, object]:
         missing = [c for c in _COLUMNS if c not in index]
         if missing:
             raise ScenarioError(path, f"missing columns {missing}")
-        constants = _constants_from_statistics(meta, index)
-        wanted = [c for c in _COLUMNS if c not in constants]
-        table = parquet.read(columns=wanted, use_threads=False)
+        table = parquet.read(columns=list(_COLUMNS), use_threads=False)
     except (OSError, pa.ArrowException) as err:
         raise ScenarioError(path, f"not a readable parquet file ({err})") from err
-    columns: dict[str, object] = dict(constants)
-    for name in wanted:
+    columns: dict[str, object] = {}
+    for name in _COLUMNS:
         column = table.column(name)
         if column.null_count:
             raise ScenarioError(path, f"null values in column {name}")

@@ -17,8 +17,6 @@ are the record's own (shared by all windows of a record: do not modify them in p
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-
 import numpy as np
 from av2.datasets.motion_forecasting.data_schema import TrackCategory
 
@@ -26,7 +24,7 @@ from pipeline.config import TOTAL_STEPS, Variant
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.scenario import VOCABS, ScenarioRecord
 
-__all__ = ["VOCABS", "check_variant", "cut_window", "focal_observed"]
+__all__ = ["VOCABS", "check_variant", "cut_window"]
 
 _SCORED = (TrackCategory.SCORED_TRACK.value, TrackCategory.FOCAL_TRACK.value)
 
@@ -81,11 +79,6 @@ def cut_window(record: ScenarioRecord, num_historical_steps: int, num_future_ste
     }
     out.update(record.map_features)
     return out
-
-
-def focal_observed(record: ScenarioRecord, steps: Iterable[int]) -> bool:
-    """Whether the focal track is observed at every one of ``steps``."""
-    return bool(record.steps_observed(record.focal_index, list(steps)).all())
 
 
 def check_variant(record: ScenarioRecord, variant: Variant) -> None:

@@ -79,19 +79,6 @@ def test_record_against_av2_loaders(fixture_id, records, fixtures_dir):
     np.testing.assert_array_equal(rec.crosswalk_points, edges.astype(np.float32))
 
 
-def test_arrays_round_trip(records, austin):
-    rec = records(austin)
-    arrays = rec.to_arrays()
-    assert all(isinstance(v, np.ndarray) for v in arrays.values())
-    back = ScenarioRecord.from_arrays(arrays)
-    for key, value in back.to_arrays().items():
-        assert value.dtype == arrays[key].dtype
-        np.testing.assert_array_equal(value, arrays[key])
-    assert back.scenario_id == rec.scenario_id and isinstance(back.num_steps, int)
-    for key, value in back.map_features.items():
-        np.testing.assert_array_equal(value, rec.map_features[key])
-
-
 def test_loaded_twice_is_identical(fixtures_dir, fixture_id):
     """No state leaks between loads."""
     first = load_scenario(fixtures_dir / fixture_id)

@@ -13,7 +13,7 @@ import pytest
 from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS, V40_70, V50_60
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.scenario import VOCABS, ScenarioRecord, load_scenario
-from pipeline.shards.windows import check_variant, cut_window, focal_observed
+from pipeline.shards.windows import check_variant, cut_window
 
 WINDOWS = [(v.num_historical_steps, v.num_future_steps, c)
            for v in (V50_60, V40_70) for c in v.frame_steps]
@@ -160,12 +160,9 @@ def test_check_variant_needs_the_focal_track_at_every_frame(records, austin):
     rec = records(austin)
     check_variant(rec, V50_60)
     check_variant(rec, V40_70)
-    assert focal_observed(rec, V50_60.frame_steps)
     observed = rec.observed.copy()
     observed[rec.focal_index, 44] = False
     gap = dataclasses.replace(rec, observed=observed)
-    assert not focal_observed(gap, V40_70.frame_steps)
-    assert focal_observed(gap, V50_60.frame_steps)
     check_variant(gap, V50_60)
     with pytest.raises(ScenarioError) as err:
         check_variant(gap, V40_70)
