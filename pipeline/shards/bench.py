@@ -1,10 +1,10 @@
 """``tempens bench-shards``: per-scenario cost of shard preprocessing on one core.
 
 Per scenario, what ``tempens shards`` does: ``load_scenario`` + ``check_variant`` for both
-variants (the window index) + ``encode`` (the map hash and the scene and map rows, written
-as a one-scenario shard: the Parquet write of a real shard is shared by 256 scenarios and
-timed in the shard task below). Apart: cutting every window of both variants (10 frames
-each) from the record, which the readers do, and the reader's path (decoding that shard,
+variants (the window index) + ``encode`` (the map hash and the scene and map rows; the
+Parquet write, shared by a shard's 256 scenarios, is timed in the shard task below).
+Apart: cutting every window of both variants (10 frames each) from the record, which the
+readers do, and the reader's path (decoding the scenario written as a one-scenario shard,
 the record, its map features and the same windows). Against av2's own loaders
 (``load_argoverse_scenario_parquet`` + ``ArgoverseStaticMap.from_json``) timed in the same
 run. Also bytes per scenario (encoded) against the raw files, and the wall time projected for
@@ -288,8 +288,9 @@ def run(args: argparse.Namespace) -> int:
             t["load"].append(elapsed)
             t["check"].append(_timed(lambda record=record: [
                 check_variant(record, v) for v in _VARIANTS])[0])
-            elapsed, size = _timed(lambda record=record: _write(work, _rows(record)))
+            elapsed, rows = _timed(lambda record=record: _rows(record))
             t["encode"].append(elapsed)
+            size = _write(work, rows)
             t["windows"].append(_timed(lambda record=record: _windows(record))[0])
             elapsed, decoded = _timed(lambda: _read(work))
             t["decode"].append(elapsed)
@@ -338,7 +339,8 @@ def run(args: argparse.Namespace) -> int:
                    "statistic": "median per fixture, mean over fixtures",
                    "ours": "what tempens shards does per scenario: load_scenario + "
                            "check_variant for " + ", ".join(v.name for v in _VARIANTS)
-                           + " + the scene and map rows written as a one-scenario shard",
+                           + " + the map hash and the scene and map rows (the Parquet write is "
+                             "in the shard task)",
                    "windows": "cut_window for all frames of both variants (reader-side work; "
                               "ours_with_windows_ms adds it)",
                    "reader": "that shard decoded, the record and its map features + the same "

@@ -60,11 +60,27 @@ def _edges(points: np.ndarray, counts: np.ndarray, e1_left: np.ndarray
     return out
 
 
+def _midline(left: np.ndarray, right: np.ndarray, num: int) -> np.ndarray:
+    """av2's ``compute_midpoint_line(left, right, num)`` midline as float32.
+
+    On two-point edges (every AV2 crosswalk) av2's ``interp_arc`` takes one chord of unit
+    normalised length, so it is ``p0 + (p1 - p0) * linspace(0, 1, num)`` in float64, the same
+    operations here without its per-call overhead; other edges go to av2 itself.
+    """
+    if len(left) == 2 == len(right) and (left[0] != left[1]).any() and \
+            (right[0] != right[1]).any():
+        t = np.linspace(0, 1, num)[:, None]
+        left_points = left[0] + (left[1] - left[0]) * t
+        right_points = right[0] + (right[1] - right[0]) * t
+        return ((left_points + right_points) / 2.0).astype(np.float32)
+    return compute_midpoint_line(left, right, num)[0].astype(np.float32)
+
+
 def crosswalk_midlines(points: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each crosswalk's midline as the reference gets it from av2's ``compute_midpoint_line``:
     points [sum(M), 3] float32 and counts [C] int32, from edge points and counts [C, 2]."""
     _, _, e1_left, num_mid = _crosswalk_geometry(points, counts)
-    lines = [compute_midpoint_line(left, right, int(n))[0].astype(np.float32)
+    lines = [_midline(left, right, int(n))
              for (left, right), n in zip(_edges(points, counts, e1_left), num_mid, strict=True)]
     return (np.concatenate(lines) if lines else np.zeros((0, 3), np.float32)), num_mid
 

@@ -441,12 +441,11 @@ def _arrange_map(path: Path, lanes: list[_Lane], crossings: list[_Crossing]) -> 
         raise ScenarioError(path, "NaN or infinite map coordinates")
     midline_points, midline_counts = crosswalk_midlines(crosswalk_points, crosswalk_counts)
 
-    edges: list[tuple[int, int, int]] = []  # (neighbour, lane, type)
-    for i, lane in enumerate(lanes):
-        for kind, neighbours in ((_PRED, lane.predecessors), (_SUCC, lane.successors),
-                                 (_LEFT, [lane.left_neighbor_id]),
-                                 (_RIGHT, [lane.right_neighbor_id])):
-            edges.extend((polygon_of[n], i, kind) for n in neighbours if n in polygon_of)
+    edges = [(polygon_of[n], i, kind) for i, lane in enumerate(lanes)  # (neighbour, lane, type)
+             for kind, neighbours in ((_PRED, lane.predecessors), (_SUCC, lane.successors),
+                                      (_LEFT, (lane.left_neighbor_id,)),
+                                      (_RIGHT, (lane.right_neighbor_id,)))
+             for n in neighbours if n in polygon_of]
     topology = np.array(edges, dtype=np.int64).reshape(-1, 3)
     return {
         "lane_points": lane_points,
