@@ -101,10 +101,16 @@ class ScenarioRecord:
     def padded(self) -> _Padded:
         """Per-step arrays zero-padded to ``2 * TOTAL_STEPS`` steps, z = 0 added: any window
         (current step < TOTAL_STEPS, F <= TOTAL_STEPS) is then one slice, built once."""
-        steps = ((0, 0), (0, TOTAL_STEPS))
-        seen = np.pad(np.cumsum(self.observed, axis=1, dtype=np.int32), ((0, 0), (1, 0)))
-        return _Padded(np.pad(self.observed, steps), np.pad(self.position, (*steps, (0, 1))),
-                       np.pad(self.velocity, (*steps, (0, 1))), np.pad(self.heading, steps), seen)
+        num_tracks, steps = self.observed.shape
+        observed = np.zeros((num_tracks, 2 * steps), dtype=bool)
+        position = np.zeros((num_tracks, 2 * steps, 3), dtype=np.float32)
+        velocity = np.zeros((num_tracks, 2 * steps, 3), dtype=np.float32)
+        heading = np.zeros((num_tracks, 2 * steps), dtype=np.float32)
+        seen = np.zeros((num_tracks, steps + 1), dtype=np.int32)
+        observed[:, :steps], heading[:, :steps] = self.observed, self.heading
+        position[:, :steps, :2], velocity[:, :steps, :2] = self.position, self.velocity
+        np.cumsum(self.observed, axis=1, out=seen[:, 1:])
+        return _Padded(observed, position, velocity, heading, seen)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Every stored field as a flat dict of numpy arrays (scalars and strings 0-d)."""

@@ -161,7 +161,7 @@ class Columns:
 
 def read_table(path: Path, schema: pa.Schema, lists: dict) -> Columns:
     """Decode a shard table written by ``write_table``; raises ValueError if it is not one."""
-    table = pq.read_table(path, use_threads=False)
+    table = pq.ParquetFile(path).read(use_threads=False)
     if not table.schema.equals(schema, check_metadata=False):
         raise ValueError(f"{path}: not a shard table of this schema version")
     scalars, arrays = {}, {}
