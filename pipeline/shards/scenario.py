@@ -303,9 +303,9 @@ def _tracks(path: Path, columns: dict[str, object]) -> dict:
         "track_type": type_lut[type_codes[first_rows]],
         "track_category": categories[first_rows].astype(np.uint8),
         "observed": observed,
-        "position": per_step[..., 0:2].copy(),
-        "heading": per_step[..., 2].copy(),
-        "velocity": per_step[..., 3:5].copy(),
+        "position": per_step[..., 0:2],
+        "heading": per_step[..., 2],
+        "velocity": per_step[..., 3:5],
     }
 
 

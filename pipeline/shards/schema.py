@@ -188,16 +188,15 @@ def record_from_rows(scene: dict, map_arrays: dict[str, np.ndarray]) -> Scenario
     track, step = scene["obs_track"], scene["obs_step"]
     observed = np.zeros((num_tracks, TOTAL_STEPS), dtype=bool)
     observed[track, step] = True
-    states = np.zeros((5, num_tracks, TOTAL_STEPS), dtype=np.float32)
-    for k, name in enumerate(_STATES):
-        states[k, track, step] = scene[name]
+    states = np.zeros((num_tracks, TOTAL_STEPS, 5), dtype=np.float32)
+    states[track, step] = np.stack([scene[name] for name in _STATES], axis=1)
     return ScenarioRecord(
         scenario_id=scene["scenario_id"], city=scene["city"], num_steps=scene["num_steps"],
         focal_index=scene["focal_index"], av_index=scene["av_index"],
         track_id=scene["track_id"], track_type=scene["track_type"],
         track_category=scene["track_category"], observed=observed,
-        position=np.stack([states[0], states[1]], axis=-1), heading=states[2],
-        velocity=np.stack([states[3], states[4]], axis=-1), **map_arrays)
+        position=states[..., 0:2], heading=states[..., 2], velocity=states[..., 3:5],
+        **map_arrays)
 
 
 def map_arrays_from_row(row: dict) -> dict[str, np.ndarray]:
