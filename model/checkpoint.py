@@ -16,9 +16,9 @@ from typing import Any
 import torch
 
 from model.config import QCNetConfig
+from model.errors import InputError
 from model.qcnet import QCNet
-from pipeline.config import Variant
-from pipeline.errors import InputError
+from model.variant import Variant
 
 # How many offending names an error message lists.
 _SHOWN = 5

@@ -7,7 +7,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from pipeline.config import Variant
+from model.variant import Variant
 
 # Embedding-table sizes fixed by the preprocessing vocabularies (spec section 1); a
 # checkpoint only works with these index orders.

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from model.config import QCNetConfig
-from pipeline.config import TOTAL_STEPS
+from model.variant import TOTAL_STEPS
 
 # Scales are >= 0.1 by construction; the clamp only guards the log in value.
 _MIN_SCALE = 1e-6

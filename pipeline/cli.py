@@ -4,7 +4,7 @@ Each subcommand lives in its own module exposing ``add_arguments(parser)`` and
 ``run(args) -> int``; modules are imported only when their subcommand runs, so
 ``tempens --help`` stays fast and one stage's heavy imports never slow another.
 
-Errors: the project's own (``pipeline.errors``) and the usual user mistakes (missing or
+Errors: the project's own (``model.errors``) and the usual user mistakes (missing or
 unreadable files) print as ``tempens <command>: error: <message>`` and exit with 2 for input
 errors, 1 for failures; ``--debug`` (or ``TEMPENS_DEBUG=1``) shows their traceback instead.
 Any other exception is a bug and keeps its traceback.
@@ -17,26 +17,27 @@ import importlib
 import os
 import sys
 
-from pipeline.errors import InputError, TempensError
+from model.errors import InputError, TempensError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipeline.synth.command", "generate the synthetic AV2 world"),
     "synth-report": ("pipeline.synth.report", "statistics and gallery of the synthetic world"),
     "shards": ("pipeline.shards.command", "convert AV2 scenarios into streaming shards"),
     "bench-shards": ("pipeline.shards.bench", "benchmark shard preprocessing"),
-    "train-base": ("model.train.command", "train the QCNet base model"),
+    "train-base": ("pipeline.train.command", "train the QCNet base model"),
     "train-bases": ("pipeline.ensemble.train_bases", "train K base instances as Dask tasks"),
-    "base-outputs": ("model.export", "export base-model tensors in the parity layout"),
-    "bench-model": ("model.bench", "benchmark the base model"),
+    "base-outputs": ("pipeline.export", "export base-model tensors in the parity layout"),
+    "bench-model": ("pipeline.train.bench", "benchmark the base model"),
     "cache-queries": ("pipeline.cache.command", "run the frozen base and cache its mode queries"),
     "bench-cache": ("pipeline.cache.bench", "benchmark the query cache"),
     "cache-ensemble": ("pipeline.ensemble.cache_ensemble", "cache the queries of K bases"),
-    "train-agg": ("model.aggregation.command", "train the aggregation decoder from the cache"),
-    "bench-agg": ("model.aggregation.bench", "benchmark aggregation training vs on-the-fly base"),
+    "train-agg": ("pipeline.aggregation.command", "train the aggregation decoder from the cache"),
+    "bench-agg": ("pipeline.aggregation.bench",
+                  "benchmark aggregation training vs on-the-fly base"),
     "eval-val": ("pipeline.evaluate.command", "evaluate every method on val and write the report"),
     "submit": ("pipeline.evaluate.submit", "write the AV2 test submission (40_70)"),
-    "replay": ("model.online.replay", "replay a scenario online and write a prediction GIF"),
-    "bench-online": ("model.online.bench", "benchmark online single-frame vs TE latency"),
+    "replay": ("pipeline.online.replay", "replay a scenario online and write a prediction GIF"),
+    "bench-online": ("pipeline.online.bench", "benchmark online single-frame vs TE latency"),
     "gpu-check": ("pipeline.gpu_check", "measure the GPU path on the shared fixtures, one JSON"),
 }
 

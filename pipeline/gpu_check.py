@@ -33,16 +33,16 @@ import numpy as np
 import torch
 from distributed import Client, LocalCluster
 
-from model.aggregation.bench import time_epoch
-from model.bench import REFERENCE_SCENARIO, _measure
 from model.checkpoint import save_base
 from model.config import QCNetConfig
-from model.online import bench as online
-from model.online.scenes import synthetic_drive, synthetic_map
 from model.qcnet import QCNet
+from model.variant import get_variant
+from pipeline.aggregation.bench import time_epoch
 from pipeline.cache import command as cache_command
 from pipeline.cache.reader import QueryCache
-from pipeline.config import get_variant
+from pipeline.online import bench as online
+from pipeline.online.scenes import synthetic_drive, synthetic_map
+from pipeline.train.bench import REFERENCE_SCENARIO, _measure
 
 _SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 AV2_FIXTURES = _SHARED / "av2-fixtures"

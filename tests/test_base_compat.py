@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 from av2_testing import FIXTURES, tiny_base_config
+from shared_fixtures import require
 
 from model.aggregation.checkpoint import (
     check_aggregation,
@@ -26,8 +27,8 @@ from model.checkpoint import BaseMismatchError, check_base_variant, save_base, s
 from model.modules.decoder import QCNetDecoder
 from model.modules.encoder import QCNetEncoder
 from model.qcnet import QCNet
+from model.variant import V40_70, V50_60
 from pipeline.cli import main
-from pipeline.config import V40_70, V50_60
 
 MISMATCH = "base predicts 60 steps from 50; variant 40_70 needs 70 from 40"
 #: Nothing listens there: a command that got as far as its cluster would fail differently.
@@ -126,8 +127,7 @@ def test_submit(ckpts, tmp_path, no_forward) -> None:
 
 def test_replay(ckpts, tmp_path, no_forward, capsys) -> None:
     scenario = FIXTURES / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
-    if not scenario.is_dir():
-        pytest.skip(f"AV2 fixtures not found at {FIXTURES}")
+    require("av2-fixtures")
     out = tmp_path / "r.gif"
     start = time.perf_counter()
     assert main(["replay", "--scenario", str(scenario), "--variant", "40_70", "--base-ckpt",

@@ -14,11 +14,11 @@ import zarr
 from av2_testing import tiny_base_config
 
 from model.checkpoint import save_base, sha256_file
+from model.errors import InputError, StageError
 from model.qcnet import QCNet
+from model.variant import V50_60
 from pipeline.cache.store import KIND, provenance
 from pipeline.cli import exit_code
-from pipeline.config import V50_60
-from pipeline.errors import InputError, StageError
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,7 +1,6 @@
 """Learning-based aggregation: a QCNet-style decoder over the M frames' cached mode queries.
 
-``decoder`` (the model), ``losses`` (the base's loss on cached ground truth), ``module`` (the
-Lightning module and the cache's data module), ``checkpoint`` (trained decoders and their
-provenance), ``command`` (``tempens train-agg``), ``frames`` (the base run on the M frames on
-the fly) and ``bench`` (``tempens bench-agg``).
+``batch`` (``CacheBatch``, the decoder's batched inputs), ``decoder`` (the model), ``losses``
+(the base's loss on cached ground truth) and ``checkpoint`` (trained decoders and their
+provenance). Training, ``tempens train-agg`` and ``bench-agg`` are in ``pipeline.aggregation``.
 """

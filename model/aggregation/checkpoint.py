@@ -7,7 +7,7 @@ decoder only makes sense on the mode queries of the base it was trained with, so
 with ``expect_base_sha`` refuses any other base.
 
 A model- or dual-ensemble decoder (``input``: ``model``/``dual``, see
-``pipeline.cache.ensemble``) also records the other members of its ensemble (``ensemble``:
+``pipeline.ensemble.cache``) also records the other members of its ensemble (``ensemble``:
 each one's name, base sha256 and cache fingerprints); ``check_ensemble`` refuses it on another
 set of bases. The primary base is the one of ``base_sha256``.
 """
@@ -22,7 +22,6 @@ from typing import Any
 from torch import Tensor
 
 from model.aggregation.decoder import AggregationDecoder
-from model.aggregation.module import PROVENANCE_KEYS
 from model.checkpoint import (
     BaseMismatchError,
     CheckpointError,
@@ -33,10 +32,15 @@ from model.checkpoint import (
 )
 from model.config import QCNetConfig
 from model.modules.decoder import QCNetDecoder
-from pipeline.cache.ensemble import INPUTS
-from pipeline.config import Variant, get_variant
+from model.variant import Variant, get_variant
 
 _PREFIX = "decoder."
+#: Keys of a trained decoder's provenance (hyperparameters and ``agg.ckpt``).
+PROVENANCE_KEYS = ("variant", "base_sha256", "cache_fingerprint", "val_cache_fingerprint")
+#: What an aggregation decoder reads: the primary base's M frames (``temporal``), the R bases'
+#: mean at the latest frame (``model``) or at every frame (``dual``); ``pipeline.ensemble.cache``
+#: builds the last two.
+INPUTS: tuple[str, ...] = ("temporal", "model", "dual")
 #: Ensemble provenance; decoders saved before model ensembling existed read as temporal ones.
 ENSEMBLE_DEFAULTS: dict[str, Any] = {"input": "temporal", "ensemble": ()}
 

@@ -22,10 +22,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from model.aggregation.batch import CacheBatch
 from model.config import QCNetConfig
 from model.layers import AttentionLayer
 from model.modules.decoder import DecoderInputs, QCNetDecoder
-from pipeline.cache.batch import CacheBatch
 
 AGGREGATIONS: tuple[str, ...] = ("add", "cross_attn", "mean")
 

@@ -42,6 +42,7 @@ from torch import Tensor
 
 from model.aggregation.decoder import AggregationDecoder
 from model.config import NUM_AGENT_TYPES
+from model.errors import InputError
 from model.layers.attention_layer import SrcKV
 from model.modules.decoder import DecoderInputs
 from model.online.incremental import (
@@ -52,7 +53,6 @@ from model.online.incremental import (
     encode_step,
 )
 from model.qcnet import QCNet
-from pipeline.errors import InputError
 
 Encoding = Literal["incremental", "full"]
 

@@ -41,8 +41,8 @@ from model.batch import collate, to_device
 from model.budget import DEFAULT_BATCH_EDGES, window_edges
 from model.checkpoint import save_base
 from model.config import QCNetConfig
-from model.online.scenes import dense_windows
 from model.qcnet import QCNet
+from model.variant import VARIANTS, Variant, get_variant
 from pipeline.cache import writer
 from pipeline.cache.command import add_arguments as add_cache_arguments
 from pipeline.cache.command import finish_cache, plan_cache
@@ -56,7 +56,7 @@ from pipeline.cache.store import (
     cache_path,
 )
 from pipeline.cli import main as tempens
-from pipeline.config import VARIANTS, Variant, get_variant
+from pipeline.online.scenes import dense_windows
 from pipeline.shards.windows import cut_window
 
 FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "av2-fixtures" / "val"

@@ -25,6 +25,8 @@ from tqdm import tqdm
 
 from model.budget import DEFAULT_BATCH_EDGES
 from model.checkpoint import load_base, sha256_file
+from model.errors import InputError, StageError
+from model.variant import BENCHMARK_OBSERVED, Variant, get_variant
 from pipeline.cache.store import (
     EMBEDDING_DTYPES,
     KIND,
@@ -38,8 +40,6 @@ from pipeline.cache.store import (
 )
 from pipeline.cache.writer import TARGET_CATEGORIES, PartTask, build_part, field_shapes
 from pipeline.cluster import add_cluster_arguments, dask_client
-from pipeline.config import BENCHMARK_OBSERVED, Variant, get_variant
-from pipeline.errors import InputError, StageError
 from pipeline.shards.layout import SPLITS
 from pipeline.shards.reader import ShardStore
 

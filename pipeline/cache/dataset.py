@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch.utils.data
 
-from pipeline.cache.batch import CacheBatch
+from model.aggregation.batch import CacheBatch
 from pipeline.cache.reader import Block, QueryCache, assemble
 
 

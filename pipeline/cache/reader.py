@@ -25,9 +25,10 @@ import zarr
 from torch import Tensor
 from zarr.core.sync import sync
 
+from model.aggregation.batch import CacheBatch
 from model.checkpoint import load_base, sha256_file
 from model.modules.decoder import DecoderInputs, QCNetDecoder
-from pipeline.cache.batch import CacheBatch
+from model.variant import Variant
 from pipeline.cache.store import (
     GT_FIELDS,
     KIND,
@@ -43,7 +44,6 @@ from pipeline.cache.store import (
     part_name,
     provenance,
 )
-from pipeline.config import Variant
 from pipeline.shards.reader import ShardStore
 
 

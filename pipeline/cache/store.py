@@ -62,8 +62,8 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from model.config import QCNetConfig
-from pipeline.config import Variant
-from pipeline.errors import InputError
+from model.errors import InputError
+from model.variant import Variant
 
 #: Bumped whenever a field, a dtype or the meaning of an attribute changes.
 SCHEMA_VERSION = 1

@@ -38,6 +38,7 @@ from model.config import QCNetConfig
 from model.graph import MAX_NEIGHBORS, radius_search
 from model.modules.decoder import DecoderInputs
 from model.qcnet import QCNet
+from model.variant import Variant, get_variant
 from pipeline.cache.store import (
     GT_FIELDS,
     NBR_FIELDS,
@@ -49,7 +50,6 @@ from pipeline.cache.store import (
     row_chunk,
     write_array,
 )
-from pipeline.config import Variant, get_variant
 from pipeline.shards.reader import ShardStore
 from pipeline.shards.scenario import ScenarioRecord
 from pipeline.shards.windows import cut_window

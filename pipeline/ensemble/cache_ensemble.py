@@ -16,11 +16,11 @@ import time
 from pathlib import Path
 
 from model.checkpoint import check_base_variant, read_base_config
+from model.errors import InputError
+from model.variant import get_variant
 from pipeline.cache import command as cache_queries
 from pipeline.cluster import add_cluster_arguments, dask_client
-from pipeline.config import get_variant
 from pipeline.ensemble.members import forwarded, member_cache_root
-from pipeline.errors import InputError
 from pipeline.shards.layout import SPLITS
 
 #: Set per member and split here, or by this command's cluster options.

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from model.checkpoint import sha256_file
-from pipeline.errors import InputError
+from model.errors import InputError
 
 #: Hex digits of the checkpoint's sha256 in a member name.
 SHA_DIGITS = 8

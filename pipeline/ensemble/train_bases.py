@@ -22,11 +22,11 @@ from pathlib import Path
 import torch
 from distributed import as_completed
 
-from model.train import command as train_base
+from model.errors import InputError
+from model.variant import get_variant
 from pipeline.cluster import add_cluster_arguments, dask_client
-from pipeline.config import get_variant
 from pipeline.ensemble.members import forwarded
-from pipeline.errors import InputError
+from pipeline.train import command as train_base
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -26,10 +26,10 @@ from model.aggregation.checkpoint import check_aggregation, check_ensemble, load
 from model.aggregation.decoder import AggregationDecoder
 from model.checkpoint import check_base_variant, read_base_config, sha256_file
 from model.config import QCNetConfig
-from pipeline.cache.ensemble import EnsembleCache, open_ensemble
+from model.variant import Variant, get_variant
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
-from pipeline.config import Variant, get_variant
+from pipeline.ensemble.cache import EnsembleCache, open_ensemble
 from pipeline.ensemble.members import member_cache_root, member_name
 from pipeline.evaluate.errors import EvaluationError
 from pipeline.evaluate.figures import plot_case, plot_metric_bars, select_cases
@@ -86,7 +86,7 @@ def focal_indices(cache: QueryCache, batch_size: int) -> np.ndarray:
 
 @dataclass
 class Learned:
-    """A trained decoder and the input it reads (``pipeline.cache.ensemble.INPUTS``)."""
+    """A trained decoder and the input it reads (``model.aggregation.checkpoint.INPUTS``)."""
 
     decoder: AggregationDecoder
     input: str

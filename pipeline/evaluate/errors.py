@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.errors import InputError
+from model.errors import InputError
 
 
 class EvaluationError(InputError):

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.config import Variant
+from model.variant import Variant
 from pipeline.evaluate.aggregation import AGGREGATIONS, softmax
 from pipeline.evaluate.bootstrap import (
     LEVEL,
@@ -45,7 +45,7 @@ _LEARNED_PREFIX = {"temporal": "", "model": MODEL_ENS, "dual": DUAL_ENS}
 
 def learned_row(input: str, agg: str) -> str:
     """The row of a decoder trained with aggregation ``agg`` on ``input`` (temporal, model or
-    dual; see ``pipeline.cache.ensemble``), e.g. ``learned_add``, ``dual_ens_learned_add``."""
+    dual; see ``pipeline.ensemble.cache``), e.g. ``learned_add``, ``dual_ens_learned_add``."""
     return f"{_LEARNED_PREFIX[input]}learned_{agg}"
 
 

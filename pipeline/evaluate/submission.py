@@ -16,7 +16,7 @@ from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from pipeline.config import Variant
+from model.variant import Variant
 from pipeline.evaluate.errors import (
     EvaluationError,
     check_finite,

@@ -13,9 +13,9 @@ import time
 from pathlib import Path
 
 from model.checkpoint import sha256_file
+from model.variant import get_variant
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
-from pipeline.config import get_variant
 from pipeline.evaluate.aggregation import softmax
 from pipeline.evaluate.command import check_base, collect, focal_indices, load_decoders
 from pipeline.evaluate.errors import EvaluationError

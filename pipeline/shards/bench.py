@@ -53,7 +53,7 @@ from av2.datasets.motion_forecasting.scenario_serialization import (
 )
 from av2.map.map_api import ArgoverseStaticMap
 
-from pipeline.config import V40_70, V50_60
+from model.variant import V40_70, V50_60
 from pipeline.shards import schema
 from pipeline.shards.scenario import ScenarioRecord, load_scenario, scenario_paths
 from pipeline.shards.windows import check_variant, cut_window

@@ -12,9 +12,9 @@ import polars as pl
 from distributed import as_completed
 from tqdm import tqdm
 
+from model.errors import InputError
+from model.variant import VARIANTS
 from pipeline.cluster import add_cluster_arguments, dask_client
-from pipeline.config import VARIANTS
-from pipeline.errors import InputError
 from pipeline.shards.layout import SCHEMA_VERSION, SPLITS, list_scenarios, present_splits
 from pipeline.shards.writer import ShardTask, atomic_write, process_shard
 

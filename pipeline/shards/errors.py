@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.errors import InputError
+from model.errors import InputError
 
 
 class ScenarioError(InputError):

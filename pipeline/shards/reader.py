@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch.utils.data
 
-from pipeline.config import Variant
-from pipeline.errors import InputError
+from model.errors import InputError
+from model.variant import Variant
 from pipeline.shards import schema
 from pipeline.shards.layout import SCHEMA_VERSION
 from pipeline.shards.scenario import ScenarioRecord

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 from av2.datasets.motion_forecasting.data_schema import TrackCategory
 from av2.map.lane_segment import LaneMarkType
 
-from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
+from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.features import build_map_features, crosswalk_midlines
 from pipeline.shards.vocab import VOCABS

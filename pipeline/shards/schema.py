@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.config import TOTAL_STEPS
+from model.variant import TOTAL_STEPS
 from pipeline.shards.scenario import MAP_FIELDS, ScenarioRecord
 from pipeline.shards.vocab import VOCABS
 

@@ -22,7 +22,7 @@ from collections.abc import Iterable
 import numpy as np
 from av2.datasets.motion_forecasting.data_schema import TrackCategory
 
-from pipeline.config import TOTAL_STEPS, Variant
+from model.variant import TOTAL_STEPS, Variant
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.scenario import VOCABS, ScenarioRecord
 

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.config import get_variant
+from model.variant import get_variant
 from pipeline.shards import schema
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.layout import SCHEMA_VERSION, shard_name

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
+from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.synth.geometry import arc, wrap
 
 if TYPE_CHECKING:

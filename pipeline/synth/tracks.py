@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 from scipy.signal import lfilter
 
-from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
+from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.synth.traffic import World
 
 FRAGMENT, UNSCORED, SCORED, FOCAL = 0, 1, 2, 3

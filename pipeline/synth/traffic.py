@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
+from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.synth.geometry import chaikin, headings, resample, smoothstep, unit
 from pipeline.synth.roads import DENSE_SPACING as DS
 from pipeline.synth.roads import INBOUND, OUTBOUND, TURNS, Arm, Connector, RoadNetwork

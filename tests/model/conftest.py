@@ -7,17 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from qcnet_testing import CHECKPOINT, PARITY_DIR, load_expected, load_features, synthetic_scene
+from qcnet_testing import CHECKPOINT, load_expected, load_features, synthetic_scene
 
 from model.checkpoint import load_base
 from model.qcnet import QCNet
-
-
-@pytest.fixture(scope="session")
-def parity_dir() -> Path:
-    if not CHECKPOINT.exists():
-        pytest.skip(f"parity fixture not found at {PARITY_DIR}")
-    return PARITY_DIR
 
 
 @pytest.fixture(scope="session")

@@ -8,10 +8,10 @@ from av2_testing import tiny_base_config
 
 from model.budget import plan_batches, window_edges
 from model.config import QCNetConfig
-from model.online.scenes import dense_windows
 from model.qcnet import QCNet
+from model.variant import V50_60
 from pipeline.cache.writer import PartBuilder
-from pipeline.config import V50_60
+from pipeline.online.scenes import dense_windows
 
 
 def test_plan_is_greedy_in_order() -> None:

@@ -7,11 +7,12 @@ import hashlib
 import pytest
 import torch
 from qcnet_testing import CHECKPOINT, PARITY_DIR
+from shared_fixtures import require
 
 from model.checkpoint import CheckpointError, load_base, save_base, sha256_file
 from model.config import QCNetConfig
 from model.qcnet import QCNet
-from pipeline.config import V40_70, V50_60
+from model.variant import V40_70, V50_60
 
 ALIASED_LAYERS = (
     "encoder.map_encoder.pl2pl_layers.0",
@@ -26,8 +27,7 @@ ALIASED_LAYERS = (
 
 @pytest.fixture(scope="module")
 def reference_ckpt():
-    if not CHECKPOINT.exists():
-        pytest.skip(f"parity fixture not found at {PARITY_DIR}")
+    require("qcnet-parity")
     return torch.load(CHECKPOINT, weights_only=True)
 
 

@@ -14,9 +14,9 @@ from model.config import QCNetConfig
 from model.losses import qcnet_loss
 from model.modules.decoder import DecoderInputs
 from model.online.incremental import map_batch
-from model.online.scenes import synthetic_map
 from model.qcnet import QCNet
-from pipeline.config import V50_60
+from model.variant import V50_60
+from pipeline.online.scenes import synthetic_map
 
 
 def _model_and_batch() -> tuple[QCNet, dict]:

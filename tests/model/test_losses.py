@@ -10,7 +10,7 @@ import torch
 
 from model.config import QCNetConfig
 from model.losses import agent_frame_targets, qcnet_loss
-from pipeline.config import TOTAL_STEPS
+from model.variant import TOTAL_STEPS
 
 T, F, K = 5, 6, 3
 CONFIG = QCNetConfig(num_historical_steps=T, num_future_steps=F, num_modes=K,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from model.config import QCNetConfig
-from pipeline.config import V40_70, V50_60
+from model.variant import V40_70, V50_60
 
 REFERENCE_HPARAMS = {
     "dataset": "argoverse_v2", "input_dim": 2, "hidden_dim": 128, "output_dim": 2,

@@ -9,7 +9,7 @@ from model.batch import collate
 from model.config import QCNetConfig
 from model.losses import qcnet_loss
 from model.qcnet import QCNet
-from pipeline.config import V40_70, V50_60
+from model.variant import V40_70, V50_60
 
 
 def test_v40_70_full_builds_and_runs_on_a_fixture_window(features):

@@ -7,14 +7,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from shared_fixtures import require
 
 from pipeline.cli import main
-from pipeline.gpu_check import AV2_FIXTURES, PARITY
 
 
-@pytest.mark.skipif(not (AV2_FIXTURES / "val").is_dir() or not PARITY.is_dir(),
-                    reason="shared fixtures not found")
 def test_tiny_cpu_run_measures_every_part(tmp_path: Path, capsys) -> None:
+    require("av2-fixtures")
+    require("qcnet-parity")
     out = tmp_path / "gpu-check.json"
     assert main(["gpu-check", "--device", "cpu", "--tiny", "--out", str(out)]) == 0
     report = json.loads(out.read_text())

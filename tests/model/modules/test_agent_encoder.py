@@ -28,7 +28,7 @@ def test_skipping_steps_outside_the_receptive_field_changes_no_output(features, 
     from model.batch import collate
     from model.config import QCNetConfig
     from model.qcnet import QCNet
-    from pipeline.config import V50_60
+    from model.variant import V50_60
 
     config = QCNetConfig.for_variant(V50_60, "small")
     first = config.first_encoded_step

@@ -6,12 +6,12 @@ import numpy as np
 import torch
 
 from model.aggregation.decoder import AggregationDecoder
-from model.aggregation.frames import assemble, frame_batches
 from model.metrics import to_agent_frame
 from model.online.predictor import OnlinePredictor, Prediction
-from model.online.scenes import record_frames
 from model.qcnet import QCNet
-from pipeline.config import Variant
+from model.variant import Variant
+from pipeline.aggregation.frames import assemble, frame_batches
+from pipeline.online.scenes import record_frames
 from pipeline.shards.scenario import ScenarioRecord
 
 

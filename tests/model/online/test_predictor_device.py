@@ -9,9 +9,9 @@ from device_testing import DeviceAudit
 
 from model.aggregation.decoder import AggregationDecoder
 from model.online.predictor import OnlinePredictor
-from model.online.scenes import synthetic_drive, synthetic_map
 from model.qcnet import QCNet
-from pipeline.config import Variant
+from model.variant import Variant
+from pipeline.online.scenes import synthetic_drive, synthetic_map
 
 
 def _stream(base: QCNet, aggregator: AggregationDecoder, variant: Variant, encoding: str,

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from model.online.predictor import Frame, FrameError, OnlinePredictor
-from model.online.scenes import synthetic_drive, synthetic_map
 from model.qcnet import QCNet
+from pipeline.online.scenes import synthetic_drive, synthetic_map
 
 
 @pytest.fixture

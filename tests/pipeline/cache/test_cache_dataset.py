@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from pipeline.cache.batch import CacheBatch
+from model.aggregation.batch import CacheBatch
 from pipeline.cache.dataset import CacheDataset
 from pipeline.cache.reader import QueryCache
 

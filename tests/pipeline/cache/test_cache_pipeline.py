@@ -14,11 +14,11 @@ import pytest
 import zarr
 from cache_testing import REPO, cache_args, checksums, make_base
 
+from model.errors import InputError
 from pipeline.cache import writer
 from pipeline.cache.store import CacheMismatchError
 from pipeline.cache.writer import PartTask, build_part
 from pipeline.cli import main
-from pipeline.errors import InputError
 
 
 def complete_parts(store: Path) -> list[str]:

@@ -13,10 +13,10 @@ from cache_testing import make_base
 from model.batch import collate
 from model.checkpoint import load_base
 from model.metrics import displacement_metrics
+from model.variant import V40_70, V50_60
 from pipeline.cache.reader import QueryCache, base_outputs, expected_provenance
 from pipeline.cache.store import CacheFormatError, CacheMismatchError
 from pipeline.cache.writer import from_frame, to_frame
-from pipeline.config import V40_70, V50_60
 from pipeline.shards.reader import ShardStore
 from pipeline.shards.windows import cut_window
 

@@ -9,8 +9,8 @@ import pytest
 from cache_testing import PLAN, make_base
 from distributed import Client
 
+from model.errors import StageError
 from pipeline.cache import command as cache_queries
-from pipeline.errors import StageError
 
 
 def processing(client: Client) -> list[str]:

@@ -8,10 +8,10 @@ import pytest
 from av2_testing import replicate_fixtures
 
 from model.checkpoint import load_base, sha256_file
+from model.errors import InputError
 from pipeline.cli import main
 from pipeline.ensemble import train_bases
 from pipeline.ensemble.members import forwarded
-from pipeline.errors import InputError
 
 # One tiny epoch per member: enough to write a base.ckpt.
 TINY = ["--epochs", "1", "--max-train-windows", "4", "--max-val-windows", "2",

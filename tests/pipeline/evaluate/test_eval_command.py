@@ -15,9 +15,9 @@ from model.aggregation.checkpoint import init_from_base, read_base_decoder, save
 from model.aggregation.decoder import AggregationDecoder
 from model.checkpoint import save_base, sha256_file
 from model.qcnet import QCNet
+from model.variant import BENCHMARK_OBSERVED, V40_70, V50_60
 from pipeline.cache.store import CacheMismatchError
 from pipeline.cli import main
-from pipeline.config import BENCHMARK_OBSERVED, V40_70, V50_60
 from pipeline.evaluate.errors import EvaluationError
 
 

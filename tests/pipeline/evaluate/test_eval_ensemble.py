@@ -11,15 +11,15 @@ import torch
 from av2_testing import replicate_fixtures, tiny_base_config
 
 from model.aggregation.checkpoint import ProvenanceError, check_ensemble, load_aggregation
-from model.aggregation.command import cache_fingerprint
 from model.checkpoint import save_base, sha256_file
+from model.errors import InputError
 from model.qcnet import QCNet
+from model.variant import V50_60
+from pipeline.aggregation.command import cache_fingerprint
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.cli import main
-from pipeline.config import V50_60
 from pipeline.ensemble.members import member_cache_root, member_name
-from pipeline.errors import InputError
 from pipeline.evaluate import DatasetInfo, EvaluationError, evaluate, write_report
 from pipeline.evaluate.aggregation import kmeans, softmax
 from pipeline.evaluate.metrics import METRICS, agent_metrics

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.config import V40_70, V50_60
+from model.variant import V40_70, V50_60
 from pipeline.evaluate import DatasetInfo, EvaluationError, build_report, evaluate, write_report
 from pipeline.evaluate.aggregation import AGGREGATIONS, softmax
 from pipeline.evaluate.metrics import METRICS, agent_metrics

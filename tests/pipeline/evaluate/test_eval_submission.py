@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 
-from pipeline.config import V40_70, V50_60
+from model.variant import V40_70, V50_60
 from pipeline.evaluate.errors import EvaluationError
 from pipeline.evaluate.submission import agent_to_world, validate_submission, write_submission
 

@@ -9,20 +9,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_fixtures import AV2_FIXTURES, PARITY_DIR, require
 
 from pipeline.shards.scenario import ScenarioRecord, load_scenario
 
-SHARED = Path(__file__).resolve().parents[3] / ".." / "shared"
-FIXTURES = SHARED / "av2-fixtures" / "val"
-PARITY = SHARED / "qcnet-parity"
+FIXTURES = AV2_FIXTURES / "val"
 FIXTURE_IDS = sorted(p.name for p in FIXTURES.iterdir()) if FIXTURES.is_dir() else []
 AUSTIN = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"  # real AV2 forecasting scenario, the smallest
 
 
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
-    if not FIXTURE_IDS:
-        pytest.skip(f"AV2 fixtures not found at {FIXTURES}")
+    require("av2-fixtures")
     return FIXTURES
 
 
@@ -43,7 +41,7 @@ def records(fixtures_dir) -> Callable[[str], ScenarioRecord]:
 def parity_features() -> Callable[[str], dict[str, np.ndarray]]:
     """``parity_features(id)``: the reference preprocessing output for a fixture."""
     def get(scenario_id: str) -> dict[str, np.ndarray]:
-        with np.load(PARITY / f"features_{scenario_id}.npz") as data:
+        with np.load(PARITY_DIR / f"features_{scenario_id}.npz") as data:
             return {k: data[k] for k in data.files}
 
     return get

@@ -17,9 +17,9 @@ import pyarrow.parquet as pq
 import pytest
 from av2_testing import FIXTURES, REPO, copy_scenario, replicate_fixtures
 
+from model.errors import InputError
+from model.variant import V40_70, V50_60
 from pipeline.cli import main
-from pipeline.config import V40_70, V50_60
-from pipeline.errors import InputError
 from pipeline.shards import schema
 from pipeline.shards.reader import ShardFormatError, ShardStore, WindowDataset
 from pipeline.shards.scenario import MAP_FIELDS, load_scenario

@@ -12,7 +12,7 @@ from av2.datasets.motion_forecasting.scenario_serialization import (
 )
 from av2.map.map_api import ArgoverseStaticMap
 
-from pipeline.config import TOTAL_STEPS
+from model.variant import TOTAL_STEPS
 from pipeline.shards.scenario import VOCABS, ScenarioRecord, load_scenario
 from pipeline.shards.windows import cut_window
 

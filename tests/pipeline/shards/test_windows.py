@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS, V40_70, V50_60
+from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS, V40_70, V50_60
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.scenario import VOCABS, ScenarioRecord, load_scenario
 from pipeline.shards.windows import check_variant, cut_window, focal_observed

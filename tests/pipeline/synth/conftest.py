@@ -5,11 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from shared_fixtures import AV2_FIXTURES as FIXTURES
+from shared_fixtures import require
 
 from pipeline.cli import main
 
-#: The real AV2 scenarios, read in place (never copied into the repository).
-FIXTURES = Path(__file__).resolve().parents[3] / ".." / "shared" / "av2-fixtures"
 SEED = 7
 COUNTS = {"train": 12, "val": 3, "test": 4}
 
@@ -44,12 +44,13 @@ def synth_dirs(synth_root: Path) -> list[Path]:
 @pytest.fixture(scope="session")
 def fixtures_root() -> Path:
     """Where the real AV2 scenarios lie (``../shared/av2-fixtures``)."""
-    return FIXTURES
+    return require("av2-fixtures")
 
 
 @pytest.fixture(scope="session")
 def fixture_dirs() -> list[Path]:
     """The four real AV2 scenario folders."""
+    require("av2-fixtures")
     dirs = _scenario_dirs(FIXTURES)
     assert len(dirs) == 4, f"expected the four AV2 fixtures under {FIXTURES}"
     return dirs

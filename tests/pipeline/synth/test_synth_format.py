@@ -13,7 +13,7 @@ from av2.datasets.motion_forecasting.scenario_serialization import (
 )
 from av2.map.map_api import ArgoverseStaticMap
 
-from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
+from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 
 #: The av2-api repository's own fixture: the one file written by AV2's tooling unchanged.
 AUTHENTIC = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"

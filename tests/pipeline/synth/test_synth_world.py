@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 from matplotlib.path import Path as PolygonPath
 
-from pipeline.config import BENCHMARK_OBSERVED, TOTAL_STEPS
+from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.synth.report import classify_manoeuvre
 from pipeline.synth.roads import build_network
 from pipeline.synth.scenario import generate, sample_world

@@ -1,0 +1,212 @@
+"""``tempens train-agg``: train the aggregation decoder on the query cache with Lightning.
+
+Reads ``<cache>/<variant>/{train,val}.zarr`` and, for the initial weights, the decoder half of
+the base checkpoint the cache was built with; the base is never run. The run folder gets
+Lightning checkpoints (top 3 by val minFDE, and last), CSV logs, ``metrics.json`` and the final
+``agg.ckpt`` (the best epoch), which records the base checkpoint's sha256 and the caches'
+fingerprints.
+
+``--input model|dual`` trains on a model ensemble instead (``pipeline.ensemble.cache``): the
+``--base-ckpt`` and ``--cache`` are the primary's (its scene encoding, its decoder weights to
+start from, its ground truth), ``--ensemble-base-ckpts`` the other members, whose caches are
+found under ``--ensemble-cache`` as ``cache-ensemble`` wrote them. ``agg.ckpt`` then also
+records every member's base sha256 and cache fingerprints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import lightning as L
+from torch import Tensor
+
+from model.aggregation.checkpoint import (
+    ENSEMBLE_DEFAULTS,
+    INPUTS,
+    check_aggregation,
+    check_ensemble,
+    check_provenance,
+    init_from_base,
+    read_base_decoder,
+    save_aggregation,
+)
+from model.aggregation.decoder import AGGREGATIONS
+from model.checkpoint import check_base_variant, read_checkpoint, sha256_file
+from model.config import QCNetConfig
+from model.errors import InputError
+from model.variant import Variant, get_variant
+from pipeline.aggregation.module import AggregationModule, CacheDataModule, RankedCacheDataset
+from pipeline.cache.reader import QueryCache
+from pipeline.cache.store import cache_path
+from pipeline.ensemble.cache import open_ensemble
+from pipeline.ensemble.dataset import EnsembleCacheDataset
+from pipeline.ensemble.members import member_cache_root, member_name
+from pipeline.train.module import run_outputs
+
+# The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
+# base's weight decay and cosine annealing, batch 32.
+DEFAULTS = {"epochs": 8, "batch_size": 32, "lr": 2.5e-4, "weight_decay": 1e-4}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    parser.add_argument("--agg", default="add", choices=AGGREGATIONS)
+    parser.add_argument("--cache", type=Path, default=Path("data/cache"),
+                        help="query cache root (<cache>/<variant>/<split>.zarr)")
+    parser.add_argument("--base-ckpt", type=Path, default=None,
+                        help="the base the cache was built with "
+                             "(default data/checkpoints/base-<variant>-small-s2023/base.ckpt)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder (default data/checkpoints/agg-<variant>-<agg>, "
+                             "agg-<variant>-<input>-<agg> for an ensemble)")
+    parser.add_argument("--input", choices=INPUTS, default="temporal",
+                        help="temporal: the base's M frames; model: the mean over the ensemble's "
+                             "bases at the latest frame; dual: that mean at every frame")
+    parser.add_argument("--ensemble-base-ckpts", type=Path, nargs="*", default=[],
+                        help="the ensemble's other bases (--base-ckpt is the primary)")
+    parser.add_argument("--ensemble-cache", type=Path, default=None,
+                        help="root of their caches, as cache-ensemble --out (default "
+                             "<cache>/ens)")
+    parser.add_argument("--seed", type=int, default=2023)
+    parser.add_argument("--epochs", type=int, default=DEFAULTS["epochs"])
+    parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
+    parser.add_argument("--lr", type=float, default=DEFAULTS["lr"])
+    parser.add_argument("--weight-decay", type=float, default=DEFAULTS["weight_decay"])
+    parser.add_argument("--max-train-samples", type=int, default=None,
+                        help="train on at most about this many samples per epoch")
+    parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
+    parser.add_argument("--accelerator", default="auto")
+    parser.add_argument("--devices", default="auto",
+                        help="Lightning devices, e.g. 8 for 8 GPUs (DDP is used when > 1)")
+    parser.add_argument("--num-nodes", type=int, default=1)
+    parser.add_argument("--resume", action="store_true", help="continue from the run's last.ckpt")
+
+
+def cache_fingerprint(cache: QueryCache) -> str:
+    """SHA-256 of a complete cache's root attributes.
+
+    They are deterministic (provenance, build options, per-part sample counts, failures) and
+    identify the cache's content; the store has no fingerprint attribute of its own.
+    """
+    return hashlib.sha256(json.dumps(cache.attrs, sort_keys=True).encode()).hexdigest()
+
+
+def open_split(root: Path, variant: Variant, split: str, base_sha: str, batch_size: int,
+               num_workers: int, seed: int, max_samples: int | None = None, *,
+               input: str = "temporal", members: Sequence[Path] = (),
+               member_shas: Sequence[str] = ()) -> tuple[RankedCacheDataset, list[str]]:
+    """The split's batches and the fingerprints of its caches (the primary's first).
+
+    ``members`` are the other bases' cache roots (for ``input`` model or dual). Refuses a
+    cache of another base and member caches that do not align with the primary's.
+    """
+    path = cache_path(root, variant, split)
+    expect = {"variant": variant.name, "split": split, "base_sha256": base_sha}
+    paths = [cache_path(m, variant, split) for m in members]
+    ensemble = open_ensemble(path, expect, paths, member_shas)
+    fingerprints = [cache_fingerprint(c) for c in ensemble.caches]
+    train = split == "train"
+    options = dict(shuffle=train, seed=seed, expect=expect, num_workers=num_workers,
+                   equalize=train,
+                   max_batches=None if max_samples is None else math.ceil(max_samples / batch_size))
+    if input == "temporal":
+        return RankedCacheDataset(path, batch_size, **options), fingerprints
+    return EnsembleCacheDataset(path, batch_size, input=input, members=paths,
+                                member_shas=member_shas, **options), fingerprints
+
+
+def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, out: Path,
+        resume: bool = False, **trainer_args) -> dict[str, float]:
+    """Train from the base decoder weights (or resume ``out``), write ``out/agg.ckpt``.
+
+    ``trainer_args`` go to ``L.Trainer`` (accelerator, devices, max_steps, ...). Returns the
+    validation metrics of the last epoch and, as ``val_minFDE_best``, the best one's.
+    """
+    last = out / "checkpoints" / "last.ckpt"
+    resume = resume and last.exists()
+    if resume:
+        # Lightning would restore the weights silently; they must come from the same inputs.
+        previous = read_checkpoint(last, trusted=True)["hyper_parameters"]
+        ensemble = {**ENSEMBLE_DEFAULTS, **hparams}
+        check_provenance(previous, str(last), hparams["base_sha256"],
+                         hparams["cache_fingerprint"], ensemble["input"])
+        check_ensemble(previous, str(last), ensemble["ensemble"])
+        check_aggregation(previous, last, QCNetConfig.from_hparams(hparams["base_hparams"]),
+                          get_variant(hparams["variant"]))
+    checkpoints, loggers = run_outputs(out)
+    trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
+    trainer = L.Trainer(callbacks=[checkpoints], logger=loggers, deterministic=True,
+                        reload_dataloaders_every_n_epochs=1, **trainer_args)
+    module = AggregationModule(hparams)
+    init_from_base(module.net, base_state)
+    trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else None)
+    best = checkpoints.best_model_path or str(last)
+    best_module = AggregationModule.load_from_checkpoint(best, map_location="cpu",
+                                                         weights_only=False)
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val_")}
+    if checkpoints.best_model_score is not None:
+        metrics["val_minFDE_best"] = float(checkpoints.best_model_score)
+    if trainer.is_global_zero:
+        save_aggregation(best_module.net, out / "agg.ckpt", hparams)
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True))
+    return metrics
+
+
+def check_input(args: argparse.Namespace) -> None:
+    """An ensemble input needs other bases; the temporal one takes none."""
+    if args.input == "temporal" and args.ensemble_base_ckpts:
+        raise InputError("--ensemble-base-ckpts needs --input model or dual")
+    if args.input != "temporal" and not args.ensemble_base_ckpts:
+        raise InputError(f"--input {args.input} needs --ensemble-base-ckpts")
+
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    check_input(args)
+    variant = get_variant(args.variant)
+    kind = "" if args.input == "temporal" else f"{args.input}-"
+    out = args.out or Path("data/checkpoints") / f"agg-{variant.name}-{kind}{args.agg}"
+    final = out / "agg.ckpt"
+    if final.exists() and not args.resume:
+        print(f"train-agg: {final} exists, nothing to do (delete it or pass --resume)")
+        return 0
+    base_ckpt = args.base_ckpt or (
+        Path("data/checkpoints") / f"base-{variant.name}-small-s2023" / "base.ckpt")
+    L.seed_everything(args.seed, workers=True, verbose=False)  # keeps stderr for errors
+    base_sha = sha256_file(base_ckpt)
+    config, base_state = read_base_decoder(base_ckpt)
+    check_base_variant(config, variant, base_ckpt)
+    ensemble_root = args.ensemble_cache or args.cache / "ens"
+    member_shas = [sha256_file(c) for c in args.ensemble_base_ckpts]
+    common = (args.cache, variant)
+    ensemble = {"input": args.input, "member_shas": member_shas,
+                "members": [member_cache_root(ensemble_root, c) for c in args.ensemble_base_ckpts]}
+    train, train_fps = open_split(*common, "train", base_sha, args.batch_size, args.num_workers,
+                                  args.seed, args.max_train_samples, **ensemble)
+    val, val_fps = open_split(*common, "val", base_sha, args.batch_size, args.num_workers,
+                              args.seed, **ensemble)
+    hparams = {
+        "agg": args.agg, "variant": variant.name, "base_sha256": base_sha,
+        "cache_fingerprint": train_fps[0], "val_cache_fingerprint": val_fps[0],
+        "input": args.input,
+        "ensemble": [{"name": member_name(c), "base_sha256": sha, "cache_fingerprint": t,
+                      "val_cache_fingerprint": v} for c, sha, t, v in zip(
+                          args.ensemble_base_ckpts, member_shas, train_fps[1:], val_fps[1:],
+                          strict=True)],
+        "base_hparams": config.to_hparams(), "lr": args.lr, "weight_decay": args.weight_decay,
+        "T_max": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
+    }
+    metrics = fit(hparams, base_state, CacheDataModule(train, val, args.num_workers, args.seed),
+                  out, resume=args.resume, accelerator=args.accelerator, devices=args.devices,
+                  num_nodes=args.num_nodes)
+    print(f"train-agg: {variant.name}/{kind}{args.agg} {args.epochs} epochs in "
+          f"{time.perf_counter() - started:.0f} s; val minFDE "
+          f"{metrics.get('val_minFDE_best', float('nan')):.3f} (single frame "
+          f"{metrics.get('val_single_minFDE', float('nan')):.3f}) -> {final}")
+    return 0

@@ -1,0 +1,158 @@
+"""Training the aggregation decoder on the query cache with Lightning.
+
+Nothing here builds or runs the base encoder: a batch is a ``CacheBatch`` (the latest frame's
+decoder inputs, the M frames' cached mode queries, ground truth), the decoder reads only that.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Dataset, IterableDataset
+
+from model.aggregation.batch import CacheBatch
+from model.aggregation.decoder import AggregationDecoder
+from model.aggregation.losses import aggregation_loss
+from model.config import QCNetConfig
+from model.metrics import displacement_metrics
+from model.variant import get_variant
+from pipeline.cache.dataset import CacheDataset
+from pipeline.train.module import FOCAL, parameter_groups
+
+
+class AggregationModule(L.LightningModule):
+    """Trains an ``AggregationDecoder`` (held as ``self.net``) with the base's loss.
+
+    ``hparams``: agg, the ``PROVENANCE_KEYS``, ``base_hparams`` (the base's configuration,
+    whose optimiser fields are ignored) and this run's optimiser settings lr, weight_decay,
+    T_max (epochs of the cosine schedule).
+    """
+
+    def __init__(self, hparams: dict):
+        super().__init__()
+        self.save_hyperparameters(hparams)
+        variant = get_variant(hparams["variant"])
+        self.config = QCNetConfig.from_hparams(dict(hparams["base_hparams"]))
+        self.net = AggregationDecoder(self.config, hparams["agg"],
+                                      variant.horizon_slice(variant.latest_step))
+
+    def forward(self, batch: CacheBatch) -> dict[str, torch.Tensor]:
+        return self.net(batch)
+
+    def training_step(self, batch: CacheBatch, batch_idx: int) -> torch.Tensor:
+        losses = aggregation_loss(self.net(batch), batch.gt, batch.gt_mask)
+        if not torch.isfinite(losses["total"]):
+            raise FloatingPointError(
+                f"non-finite training loss {losses['total'].item()} in batch {batch_idx}; "
+                f"scenarios {sorted(set(batch.scenario_id))}")
+        n = len(batch.track_id)
+        for name, value in losses.items():
+            self.log(f"train_{name}", value, batch_size=n, prog_bar=name == "total")
+        return losses["total"]
+
+    def validation_step(self, batch: CacheBatch, batch_idx: int) -> None:
+        out = self.net(batch)
+        n = len(batch.track_id)
+        self.log("val_loss", aggregation_loss(out, batch.gt, batch.gt_mask)["total"],
+                 batch_size=n, sync_dist=True)
+        metrics = self.focal_metrics(out, batch)
+        if not metrics["minFDE"].numel():  # an empty mean would poison the epoch's average
+            return
+        for name, value in metrics.items():
+            self.log(f"val_{name}", value.mean(), batch_size=value.numel(), sync_dist=True,
+                     prog_bar=name in ("minFDE", "single_minFDE"))
+
+    def focal_metrics(self, out: dict, batch: CacheBatch) -> dict[str, torch.Tensor]:
+        """Per focal sample: the method's metrics and the single-frame baseline's (the base's
+        cached latest-frame trajectories and logits)."""
+        keep = (batch.category == FOCAL) & batch.gt_mask.any(dim=-1)
+        gt, mask = batch.gt[keep], batch.gt_mask[keep]
+        metrics = displacement_metrics(out["loc_refine"][keep], out["pi"][keep], gt, mask)
+        single = displacement_metrics(batch.traj[keep, -1], batch.pi[keep, -1], gt, mask)
+        metrics.update({f"single_{k}": v for k, v in single.items()})
+        return metrics
+
+    def configure_optimizers(self):
+        hp = self.hparams
+        optimizer = torch.optim.AdamW(parameter_groups(self.net, hp["weight_decay"]),
+                                      lr=hp["lr"])
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=hp["T_max"])
+        return [optimizer], [scheduler]
+
+
+class RankedCacheDataset(CacheDataset):
+    """``CacheDataset`` dealt over DDP ranks, with equal batch counts and a length in batches.
+
+    Blocks go round-robin to the ``world_size * num_workers`` (rank, worker) streams. Ranks
+    must run the same number of steps, so with ``equalize`` each worker stream stops at the
+    shortest rank's count (at most ``world_size - 1`` batches per stream are left out of an
+    epoch; validation keeps them). ``max_batches`` caps the batches of each rank per epoch.
+    """
+
+    def __init__(self, path: Path | str, batch_size: int, shuffle: bool, seed: int = 0,
+                 expect: dict | None = None, num_workers: int = 0, equalize: bool = True,
+                 max_batches: int | None = None):
+        super().__init__(path, batch_size, shuffle=shuffle, seed=seed, expect=expect)
+        self.num_workers, self.equalize, self.max_batches = num_workers, equalize, max_batches
+        self.rank, self.world_size = 0, 1
+
+    def worker_blocks(self, worker: int, num_workers: int) -> list[tuple[int, int, int]]:
+        return super().worker_blocks(self.rank * num_workers + worker,
+                                     self.world_size * num_workers)
+
+    def _stream_batches(self, rank: int, worker: int, num_workers: int) -> int:
+        stream = super().worker_blocks(rank * num_workers + worker, self.world_size * num_workers)
+        return math.ceil(sum(stop - start for _, start, stop in stream) / self.batch_size)
+
+    def worker_batches(self, worker: int, num_workers: int) -> int:
+        """Batches one worker of this rank yields in this epoch."""
+        ranks = range(self.world_size) if self.equalize else (self.rank,)
+        count = min(self._stream_batches(r, worker, num_workers) for r in ranks)
+        if self.max_batches is not None:
+            count = min(count, math.ceil(self.max_batches / num_workers))
+        return count
+
+    def __len__(self) -> int:
+        workers = max(1, self.num_workers)
+        return sum(self.worker_batches(w, workers) for w in range(workers))
+
+    def __iter__(self) -> Iterator[CacheBatch]:
+        info = torch.utils.data.get_worker_info()
+        worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
+        return itertools.islice(super().__iter__(), self.worker_batches(worker, workers))
+
+
+class CacheDataModule(L.LightningDataModule):
+    """Ready batches (``CacheBatch``) for training and validation.
+
+    Either dataset may be a ``RankedCacheDataset`` (the query cache; told its rank and epoch
+    here) or any dataset of ``CacheBatch`` objects, such as a list.
+    """
+
+    def __init__(self, train: Dataset | Sequence[CacheBatch],
+                 val: Dataset | Sequence[CacheBatch], num_workers: int = 0, seed: int = 0):
+        super().__init__()
+        self.train, self.val = train, val
+        self.num_workers, self.seed = num_workers, seed
+
+    def _loader(self, dataset, shuffle: bool) -> DataLoader:
+        if isinstance(dataset, RankedCacheDataset):
+            dataset.rank, dataset.world_size = self.trainer.global_rank, self.trainer.world_size
+            # The Trainer reloads the loaders every epoch, so the epoch is always current.
+            dataset.set_epoch(self.trainer.current_epoch)
+            shuffle = False  # the dataset shuffles itself
+        elif isinstance(dataset, IterableDataset):
+            shuffle = False
+        return DataLoader(dataset, batch_size=None, shuffle=shuffle, num_workers=self.num_workers,
+                          generator=torch.Generator().manual_seed(self.seed))
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train, shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val, shuffle=False)

@@ -1,0 +1,107 @@
+"""``tempens train-base``: train a QCNet base on the shards with Lightning."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import lightning as L
+
+from model.checkpoint import save_base
+from model.config import QCNetConfig
+from model.variant import get_variant
+from pipeline.train.data import WindowDataModule
+from pipeline.train.memory import MemoryMonitor
+from pipeline.train.module import TRAIN_AGENTS, BaseModule, run_outputs
+
+# Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
+# `small` fits the embedded default on two CPU processes (`--accelerator cpu --devices 2`)
+# in about 17 minutes. Its windows per epoch (the total over the processes) are the budget;
+# small batches won: with the same 1,600 windows, batches of 4 at lr 1e-3 reached val minFDE
+# 13.3 m against 15.7 m for batches of 16 at 2e-3. It trains on the scored agents only.
+RECIPES = {
+    "full": {"epochs": 64, "batch_size": 32, "lr": 5e-4, "max_train_windows": None,
+             "train_agents": "all"},
+    "small": {"epochs": 4, "batch_size": 4, "lr": 1e-3, "max_train_windows": 2600,
+              "train_agents": "scored"},
+}
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    parser.add_argument("--config", default="small", choices=sorted(RECIPES))
+    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder "
+                             "(default data/checkpoints/base-<variant>-<config>-s<seed>)")
+    parser.add_argument("--seed", type=int, default=2023)
+    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--lr", type=float, default=None)
+    parser.add_argument("--max-train-windows", type=int, default=None,
+                        help="train on a fixed random subset of this many windows per epoch")
+    parser.add_argument("--max-val-windows", type=int, default=None)
+    parser.add_argument("--train-agents", choices=sorted(TRAIN_AGENTS), default=None,
+                        help="agents the loss covers: all (the reference; full's default) or "
+                             "scored (AV2's scored and focal tracks; small's default)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="change an architecture hyperparameter of the configuration, e.g. "
+                             "--set pl2a_radius=30 (repeatable; saved in the checkpoint)")
+    parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
+    parser.add_argument("--accelerator", default="auto")
+    parser.add_argument("--devices", default="auto",
+                        help="Lightning devices, e.g. 8 for 8 GPUs (DDP is used when > 1)")
+    parser.add_argument("--num-nodes", type=int, default=1)
+    parser.add_argument("--resume", action="store_true", help="continue from the run's last.ckpt")
+
+def hparams_for(args: argparse.Namespace) -> dict:
+    variant = get_variant(args.variant)
+    recipe = RECIPES[args.config]
+    epochs = args.epochs or recipe["epochs"]
+    config = QCNetConfig.for_variant(variant, size=args.config).with_overrides(args.set)
+    config = dataclasses.replace(config, lr=args.lr or recipe["lr"], T_max=epochs)
+    return dataclasses.asdict(config)
+
+def run(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    variant = get_variant(args.variant)
+    recipe = RECIPES[args.config]
+    out = args.out or Path("data/checkpoints") / f"base-{variant.name}-{args.config}-s{args.seed}"
+    final = out / "base.ckpt"
+    if final.exists() and not args.resume:
+        print(f"train-base: {final} exists, nothing to do (delete it or pass --resume)")
+        return 0
+    L.seed_everything(args.seed, workers=True)
+    hparams = hparams_for(args)
+    data = WindowDataModule(
+        args.shards, variant, args.batch_size or recipe["batch_size"], args.num_workers,
+        args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed)
+    checkpoints, loggers = run_outputs(out)
+    memory = MemoryMonitor()
+    trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=args.accelerator,
+                        devices=args.devices, num_nodes=args.num_nodes,
+                        callbacks=[checkpoints, memory],
+                        logger=loggers, deterministic=True, gradient_clip_val=None,
+                        log_every_n_steps=10)
+    module = BaseModule(hparams, train_agents=args.train_agents or recipe["train_agents"])
+    last = out / "checkpoints" / "last.ckpt"
+    trainer.fit(module, datamodule=data, ckpt_path=str(last) if args.resume and last.exists()
+                else None)
+    if trainer.is_global_zero:  # the other DDP processes only trained
+        best = checkpoints.best_model_path or str(last)
+        best_module = BaseModule.load_from_checkpoint(best, map_location="cpu",
+                                                      weights_only=False)
+        save_base(best_module.net, final)
+        metrics = {k: float(v) for k, v in trainer.callback_metrics.items()
+                   if k.startswith("val_")}
+        elapsed = time.perf_counter() - started
+        best_score = checkpoints.best_model_score
+        summary = {**metrics, "best_val_minFDE": None if best_score is None else float(best_score),
+                   "memory_per_epoch": memory.history, "wall_s": elapsed}
+        (out / "metrics.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
+        print(f"train-base: {variant.name}/{args.config} {hparams['T_max']} epochs in "
+              f"{elapsed:.0f} s; last-epoch val minFDE {metrics.get('val_minFDE', 0):.3f} "
+              f"(constant velocity {metrics.get('val_cv_minFDE', 0):.3f}) -> {final}")
+    return 0

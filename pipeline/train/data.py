@@ -1,0 +1,133 @@
+"""Windows of the shards as training batches for the base model."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Sampler, Subset
+
+from model.batch import collate
+from model.variant import Variant
+from pipeline.shards.reader import WindowDataset
+
+# Keys the reader adds beside the model input; carried as python lists, not tensors.
+META_KEYS = ("scenario_id", "current_step")
+
+
+def collate_windows(scenes: Sequence[dict[str, np.ndarray]]) -> dict:
+    """``model.batch.collate`` plus the windows' scenario ids and current steps (lists), and
+    ``agent__current_step`` [A], each agent's window's current step (the loss's endpoint)."""
+    meta = {k: [s[k].item() for s in scenes] for k in META_KEYS}
+    batch = collate([{k: v for k, v in s.items() if k not in META_KEYS} for s in scenes])
+    batch.update(meta)
+    batch["agent__current_step"] = torch.tensor(meta["current_step"])[batch["agent__batch"]]
+    return batch
+
+
+def training_frames(variant: Variant) -> tuple[int, ...]:
+    """Current steps the base trains on: the standard one (T-1) and each of the M frames.
+
+    Every one of them is a window the frozen base is later run on, so training on all of them
+    matches train and test conditions and multiplies the windows per scenario.
+    """
+    return (variant.num_historical_steps - 1, *variant.frame_steps)
+
+
+class EpochSubsetSampler(Sampler[int]):
+    """``limit`` windows per epoch, shuffled, and other windows every epoch.
+
+    One seeded permutation of all ``size`` windows is cut into consecutive slices of
+    ``limit``; epoch ``e`` takes slice ``e`` (wrapping around), so a budget of a few thousand
+    windows per epoch sees new scenarios each epoch instead of the same ones again. Lightning
+    calls ``set_epoch`` before every epoch (also after ``--resume``); without it the sampler
+    counts its own passes.
+
+    With ``groups`` (the shard of each window), the permutation keeps each shard's windows
+    together (the shards in a random order, each one's windows shuffled) and so does each
+    epoch's reshuffle: the reader then decodes each shard once per pass instead of once per
+    window, and a batch draws its windows from one or two shards' scenarios.
+    """
+
+    def __init__(self, size: int, limit: int, seed: int = 0,
+                 groups: np.ndarray | None = None) -> None:
+        if not 0 < limit <= size:
+            raise ValueError(f"limit must be in 1..{size}, got {limit}")
+        if groups is not None and len(groups) != size:
+            raise ValueError(f"groups has {len(groups)} entries for {size} windows")
+        self.size, self.limit, self.seed = size, limit, seed
+        self.groups = None if groups is None else np.asarray(groups)
+        self.order = self._shuffled(np.arange(size), np.random.default_rng(seed))
+        self.epoch = 0
+
+    def _shuffled(self, indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``indices`` in a random order, shard by shard when there are groups."""
+        mixed = rng.permutation(indices)
+        if self.groups is None:
+            return mixed
+        groups = self.groups[mixed]
+        shards = np.unique(groups)
+        rank = dict(zip(shards.tolist(), rng.permutation(shards.size).tolist(), strict=True))
+        return mixed[np.argsort([rank[g] for g in groups.tolist()], kind="stable")]
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.limit
+
+    def __iter__(self):
+        start = (self.epoch * self.limit) % self.size
+        picked = np.take(self.order, np.arange(start, start + self.limit), mode="wrap")
+        shuffled = self._shuffled(picked, np.random.default_rng((self.seed, self.epoch)))
+        self.epoch += 1
+        return iter(shuffled.tolist())
+
+
+class WindowDataModule(L.LightningDataModule):
+    """Train on every training frame of each train scenario; validate at the latest frame.
+
+    ``max_train_windows`` caps the windows per epoch (other ones each epoch);
+    ``max_val_windows`` validates on a fixed random subset.
+    """
+
+    def __init__(self, shards: Path, variant: Variant, batch_size: int, num_workers: int = 0,
+                 max_train_windows: int | None = None, max_val_windows: int | None = None,
+                 seed: int = 0):
+        super().__init__()
+        self.shards, self.variant = Path(shards), variant
+        self.batch_size, self.num_workers = batch_size, num_workers
+        self.max_train_windows, self.max_val_windows = max_train_windows, max_val_windows
+        self.seed = seed
+
+    def setup(self, stage: str | None = None) -> None:
+        self.train_set = WindowDataset(self.shards, "train", self.variant,
+                                       training_frames(self.variant))
+        self.val_set = self._limited(
+            WindowDataset(self.shards, "val", self.variant, (self.variant.latest_step,)),
+            self.max_val_windows)
+
+    def _limited(self, dataset: WindowDataset, limit: int | None):
+        if limit is None or limit >= len(dataset):
+            return dataset
+        # A fixed random subset: deterministic, and spread over all scenarios.
+        keep = np.random.default_rng(self.seed).choice(len(dataset), limit, replace=False)
+        return Subset(dataset, np.sort(keep).tolist())
+
+    def _loader(self, dataset, shuffle: bool, sampler: Sampler | None = None) -> DataLoader:
+        return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle,
+                          sampler=sampler, num_workers=self.num_workers,
+                          collate_fn=collate_windows, persistent_workers=self.num_workers > 0,
+                          generator=torch.Generator().manual_seed(self.seed))
+
+    def train_dataloader(self) -> DataLoader:
+        size = len(self.train_set)
+        limit = size if self.max_train_windows is None else min(self.max_train_windows, size)
+        sampler = EpochSubsetSampler(size, limit, self.seed, groups=self.train_set.shard_of())
+        return self._loader(self.train_set, shuffle=False, sampler=sampler)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_set, shuffle=False)

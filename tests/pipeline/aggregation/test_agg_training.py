@@ -1,0 +1,114 @@
+"""Training from cached tensors only: no encoder, provenance, the loss goes down."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model.aggregation.checkpoint import ProvenanceError, load_aggregation, read_base_decoder
+from model.aggregation.losses import aggregation_loss
+from model.checkpoint import save_base, sha256_file
+from model.modules import encoder as encoder_module
+from pipeline.aggregation.command import fit
+from pipeline.aggregation.module import (
+    AggregationModule,
+    CacheDataModule,
+    RankedCacheDataset,
+)
+from pipeline.cache.reader import take
+from pipeline.train.module import parameter_groups
+
+TRAINER = {"accelerator": "cpu", "devices": 1, "enable_progress_bar": False,
+           "enable_model_summary": False, "num_sanity_val_steps": 0}
+
+
+def hparams_for(base, agg: str, sha: str) -> dict:
+    return {"agg": agg, "variant": "50_60", "base_sha256": sha, "cache_fingerprint": "c" * 64,
+            "val_cache_fingerprint": "v" * 64, "base_hparams": base.config.to_hparams(),
+            "lr": 2.5e-4, "weight_decay": 1e-4, "T_max": 8}
+
+
+def first_samples(batch, count: int):
+    """The first ``count`` samples of a cache batch (its scenes' rows stay: a valid batch)."""
+    return take(batch, list(range(count)))
+
+
+def forbid_encoder(monkeypatch) -> None:
+    def refuse(*args, **kwargs):
+        raise AssertionError("the base encoder must not be built or run while training")
+
+    monkeypatch.setattr(encoder_module.QCNetEncoder, "__init__", refuse)
+    monkeypatch.setattr(encoder_module.QCNetEncoder, "forward", refuse)
+
+
+@pytest.mark.parametrize("agg", ["add", "cross_attn"])
+def test_trains_without_the_encoder(agg, base, cache_batch, tmp_path, monkeypatch):
+    base_ckpt = save_base(base, tmp_path / "base.ckpt")
+    sha = sha256_file(base_ckpt)
+    forbid_encoder(monkeypatch)
+    _, state = read_base_decoder(base_ckpt)
+    data = CacheDataModule([cache_batch], [cache_batch])
+    out = tmp_path / "run"
+    metrics = fit(hparams_for(base, agg, sha), state, data, out, max_steps=2, **TRAINER)
+    assert {"val_minFDE", "val_single_minFDE", "val_loss"} <= set(metrics)
+    decoder, hparams = load_aggregation(out / "agg.ckpt", expect_base_sha=sha)
+    assert hparams["agg"] == agg and hparams["cache_fingerprint"] == "c" * 64
+    assert (out / "checkpoints" / "last.ckpt").exists()
+    assert list((out / "logs").glob("version_*/metrics.csv"))
+
+    # Resuming the run against another base is refused before anything is trained.
+    with pytest.raises(ProvenanceError, match="base_sha256"):
+        fit(hparams_for(base, agg, "b" * 64), state, data, out, resume=True, max_steps=4,
+            **TRAINER)
+
+
+def test_short_training_overfits_a_few_samples(base, cache_batch):
+    torch.manual_seed(0)
+    module = AggregationModule({**hparams_for(base, "add", "a" * 64), "lr": 2e-3})
+    module.net.load_state_dict(base.decoder.state_dict(), strict=False)
+    batch = first_samples(cache_batch, 12)
+    [optimizer], _ = module.configure_optimizers()
+
+    def loss() -> float:
+        module.eval()
+        with torch.no_grad():
+            return aggregation_loss(module(batch), batch.gt, batch.gt_mask)["total"].item()
+
+    before = loss()
+    for _ in range(25):
+        module.train()
+        optimizer.zero_grad()
+        aggregation_loss(module(batch), batch.gt, batch.gt_mask)["total"].backward()
+        optimizer.step()
+    assert loss() < 0.8 * before
+
+
+def test_ranked_dataset_deals_equal_disjoint_shares():
+    """Two ranks x two workers get disjoint blocks and the same number of batches."""
+    def dataset(rank: int) -> RankedCacheDataset:
+        ds = RankedCacheDataset.__new__(RankedCacheDataset)
+        blocks = [(0, s, min(s + 8, 50)) for s in range(0, 50, 8)] + [(1, 0, 5)]
+        vars(ds).update(_blocks=blocks, shuffle=True, seed=3, epoch=1, batch_size=4,
+                        num_workers=2, equalize=True, max_batches=None, rank=rank, world_size=2)
+        return ds
+
+    ranks = [dataset(0), dataset(1)]
+    streams = [set(d.worker_blocks(w, 2)) for d in ranks for w in range(2)]
+    assert sum(map(len, streams)) == len(set().union(*streams)) == 8
+    assert len(ranks[0]) == len(ranks[1]) > 0
+    for w in range(2):
+        assert ranks[0].worker_batches(w, 2) == ranks[1].worker_batches(w, 2)
+    ranks[0].max_batches = 3
+    assert len(ranks[0]) == 4  # ceil(3 / 2 workers) each
+
+
+def test_optimizer_groups_are_in_module_order(make_decoder):
+    """A resumed optimizer state is matched by position: the order must not depend on id()."""
+    decoder = make_decoder("cross_attn")
+    position = {id(p): i for i, p in enumerate(decoder.parameters())}
+    groups = parameter_groups(decoder, 1e-4)
+    assert [g["weight_decay"] for g in groups] == [1e-4, 0.0]
+    for group in groups:
+        indices = [position[id(p)] for p in group["params"]]
+        assert indices == sorted(indices)
+    assert sum(len(g["params"]) for g in groups) == len(position)

@@ -1,0 +1,158 @@
+"""Base training end to end on shards of the real fixtures: fit, checkpoint, resume, NaN."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from av2_testing import replicate_fixtures
+
+from model.checkpoint import load_base
+from model.config import QCNetConfig
+from model.variant import V50_60
+from pipeline.cli import main
+from pipeline.train import command
+from pipeline.train.data import WindowDataModule, training_frames
+from pipeline.train.module import BaseModule, parameter_groups
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    base = tmp_path_factory.mktemp("train")
+    replicate_fixtures(base / "av2" / "train", copies=1, tag="train")
+    replicate_fixtures(base / "av2" / "val", copies=1, tag="val")
+    assert main(["shards", "--root", str(base / "av2"), "--out", str(base / "shards"),
+                 "--workers", "1"]) == 0
+    return base / "shards"
+
+
+def train_args(shards, out, **over) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    args = parser.parse_args(["--shards", str(shards), "--out", str(out), "--epochs", "1",
+                              "--max-train-windows", "8", "--batch-size", "4",
+                              "--accelerator", "cpu", "--devices", "1"])
+    for key, value in over.items():
+        setattr(args, key, value)
+    return args
+
+
+def test_fit_writes_a_reference_layout_checkpoint(shards, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert command.run(train_args(shards, out)) == 0
+    model = load_base(out / "base.ckpt", expected=QCNetConfig.for_variant(V50_60, "small"))
+    assert not model.training
+    assert (out / "checkpoints" / "last.ckpt").is_file()
+    assert "constant velocity" in capsys.readouterr().out
+    # The Lightning checkpoint itself carries the reference's key names.
+    lightning_ckpt = torch.load(out / "checkpoints" / "last.ckpt", weights_only=False)
+    assert set(lightning_ckpt["state_dict"]) == set(model.state_dict())
+    # Resuming for one more epoch loads the optimiser state onto the right parameters.
+    assert command.run(train_args(shards, out, resume=True, epochs=2)) == 0
+
+
+def test_training_windows_cover_standard_and_streaming_frames(shards):
+    data = WindowDataModule(shards, V50_60, batch_size=2)
+    data.setup()
+    assert {c for _, c in data.train_set.index} == set(training_frames(V50_60))
+    assert {c for _, c in data.val_set.index} == {V50_60.latest_step}
+
+
+def test_parameter_groups_follow_the_reference_rules():
+    module = BaseModule(QCNetConfig.for_variant(V50_60, "small").to_hparams())
+    decay, no_decay = parameter_groups(module.net, 1e-4)
+    assert decay["weight_decay"] == 1e-4 and no_decay["weight_decay"] == 0.0
+    names = {id(p): n for n, p in module.net.named_parameters()}
+    decay_names = {names[id(p)] for p in decay["params"]}
+    assert "decoder.traj_emb.weight_ih_l0" in decay_names
+    assert "decoder.to_pi.mlp.0.weight" in decay_names
+    assert not any(n.endswith("bias") or "emb.weight" in n or "norm" in n
+                   for n in decay_names if "traj_emb.weight" not in n)
+    total = len(decay["params"]) + len(no_decay["params"])
+    assert total == len(list(module.net.parameters()))
+
+
+def test_nan_loss_names_the_scenarios(shards, monkeypatch):
+    data = WindowDataModule(shards, V50_60, batch_size=2)
+    data.setup()
+    batch = next(iter(data.train_dataloader()))
+    module = BaseModule(QCNetConfig.for_variant(V50_60, "small").to_hparams())
+    monkeypatch.setattr("pipeline.train.module.qcnet_loss",
+                        lambda *a: {"total": torch.tensor(float("nan"))})
+    with pytest.raises(FloatingPointError, match=batch["scenario_id"][0]):
+        module.training_step(batch, 0)
+
+
+def test_two_process_ddp_on_cpu(shards, tmp_path):
+    """``--devices 2``: Lightning's DDP launcher re-runs the command for rank 1 (so this runs
+    the console script, not pytest); the ranks split each epoch's windows and agree on the
+    monitored metric, so one set of checkpoints and one base come out."""
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [str(Path(sys.executable).with_name("tempens")), "train-base", "--shards", str(shards),
+         "--out", str(out), "--epochs", "1", "--max-train-windows", "8", "--batch-size", "2",
+         "--accelerator", "cpu", "--devices", "2"],
+        env=env, capture_output=True, text=True, timeout=600)
+    log = done.stdout + done.stderr
+    assert done.returncode == 0, log[-3000:]
+    assert "MEMBER: 2/2" in log and "Traceback" not in log
+    load_base(out / "base.ckpt", expected=QCNetConfig.for_variant(V50_60, "small"))
+    ranked = sorted(p.name for p in (out / "checkpoints").glob("epoch=*.ckpt"))
+    assert len(ranked) == 1, ranked
+    with (out / "logs" / "version_0" / "metrics.csv").open() as f:
+        steps = [int(row["step"]) for row in csv.DictReader(f)]
+    assert max(steps) == 1  # 8 windows / 2 ranks / batches of 2: 2 steps (0 and 1)
+
+
+def test_batches_carry_each_agents_current_step(shards):
+    data = WindowDataModule(shards, V50_60, batch_size=3)
+    data.setup()
+    batch = next(iter(data.train_dataloader()))
+    per_agent = batch["agent__current_step"]
+    assert per_agent.shape == batch["agent__batch"].shape
+    expected = torch.tensor(batch["current_step"])[batch["agent__batch"]]
+    assert torch.equal(per_agent, expected)
+
+
+def test_scored_training_predicts_only_scored_and_focal_agents(shards):
+    data = WindowDataModule(shards, V50_60, batch_size=2)
+    data.setup()
+    batch = next(iter(data.train_dataloader()))
+    hparams = QCNetConfig.for_variant(V50_60, "small").to_hparams()
+    module = BaseModule(hparams, train_agents="scored").eval()
+    scored = module.trained_agents(batch)
+    assert BaseModule(hparams).trained_agents(batch) is batch  # the reference: every agent
+    category = batch["agent__category"]
+    predicted = scored["agent__predict_mask"].any(-1)
+    assert predicted.any() and not predicted[category < 2].any()
+    keep = category >= 2
+    assert torch.equal(scored["agent__predict_mask"][keep], batch["agent__predict_mask"][keep])
+    assert batch["agent__predict_mask"][~keep].any()  # the fixtures have others to drop
+    # The loss then covers only those agents: changing another agent's future changes nothing.
+    other = (~keep & batch["agent__predict_mask"].any(-1)).nonzero()[0, 0]
+    moved = {**batch, "agent__position": batch["agent__position"].clone()}
+    moved["agent__position"][other, V50_60.num_historical_steps:] += 5.0
+    with torch.no_grad():
+        first = module.training_step(batch, 0)
+        second = module.training_step(moved, 0)
+    assert torch.equal(first, second)
+    with pytest.raises(ValueError, match="train_agents"):
+        BaseModule(hparams, train_agents="focal")
+
+
+def test_set_changes_the_trained_configuration():
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    args = parser.parse_args(["--set", "pl2a_radius=35", "--set", "num_freq_bands=12"])
+    config = QCNetConfig.from_hparams(command.hparams_for(args))
+    small = QCNetConfig.for_variant(V50_60, "small")
+    assert config.differences(small) == ["num_freq_bands", "pl2a_radius"]
+    with pytest.raises(ValueError, match="cannot set"):
+        command.hparams_for(parser.parse_args(["--set", "num_modes=3"]))
