@@ -169,9 +169,8 @@ class QCNetConfig:
         if size == "small":
             # Widths, depths and especially the edge counts (radii, spans) shrink: the
             # per-edge Fourier embeddings and attention dominate the cost. The map radii and
-            # frequencies are what the base needs to follow lanes through a junction: with
-            # pl2a 20 m, pl2m 50 m and 8 bands it reached val minFDE6 12.1 m on the demo
-            # world, with these 8.0 m, in the same time.
+            # frequencies are kept large enough for the base to follow lanes through a
+            # junction (the README's demo section compares smaller ones).
             return cls(
                 **timing,
                 hidden_dim=64,

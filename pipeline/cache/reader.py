@@ -112,7 +112,7 @@ class _Part:
 
     def _read(self, ranges: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
         """Row ranges of several arrays, read concurrently in one trip to Zarr's event loop
-        (one blocking read per array costs ~0.5-1 ms of thread hand-offs, which dominated)."""
+        (one blocking read per array spends more in thread hand-offs than in the read)."""
 
         async def gather() -> list:
             return await asyncio.gather(*(self.arrays[k].async_array.getitem(slice(a, b))

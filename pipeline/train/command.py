@@ -18,10 +18,10 @@ from pipeline.train.memory import MemoryMonitor
 from pipeline.train.module import TRAIN_AGENTS, BaseModule, run_outputs
 
 # Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
-# `small` fits the embedded default on two CPU processes (`--accelerator cpu --devices 2`)
-# in about 17 minutes. Its windows per epoch (the total over the processes) are the budget;
-# small batches won: with the same 1,600 windows, batches of 4 at lr 1e-3 reached val minFDE
-# 13.3 m against 15.7 m for batches of 16 at 2e-3. It trains on the scored agents only.
+# `small` is sized for the demo's budget on two CPU processes (`--accelerator cpu --devices
+# 2`). Its windows per epoch (the total over the processes) are the budget; its small batches
+# beat larger ones on the same windows (the README's "Measured figures" has the runs). It
+# trains on the scored agents only.
 RECIPES = {
     "full": {"epochs": 64, "batch_size": 32, "lr": 5e-4, "max_train_windows": None,
              "train_agents": "all"},
