@@ -25,9 +25,10 @@ import zarr
 from torch import Tensor
 from zarr.core.sync import sync
 
+from model.aggregation.batch import CacheBatch
 from model.checkpoint import load_base, sha256_file
 from model.modules.decoder import DecoderInputs, QCNetDecoder
-from pipeline.cache.batch import CacheBatch
+from model.variant import Variant
 from pipeline.cache.store import (
     GT_FIELDS,
     KIND,
@@ -43,7 +44,6 @@ from pipeline.cache.store import (
     part_name,
     provenance,
 )
-from pipeline.config import Variant
 from pipeline.shards.reader import ShardStore
 
 
@@ -112,7 +112,7 @@ class _Part:
 
     def _read(self, ranges: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
         """Row ranges of several arrays, read concurrently in one trip to Zarr's event loop
-        (one blocking read per array costs ~0.5-1 ms of thread hand-offs, which dominated)."""
+        (one blocking read per array spends more in thread hand-offs than in the read)."""
 
         async def gather() -> list:
             return await asyncio.gather(*(self.arrays[k].async_array.getitem(slice(a, b))
