@@ -52,20 +52,19 @@ class _Shard:
                                    f"({err})") from None
         self._map_rows = {key: i for i, key in enumerate(maps.scalars["map_id"])}
         self._maps = maps
-        self._built: dict[str, tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]] = {}
+        self._built: dict[str, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]] = {}
 
     def record(self, row: int) -> ScenarioRecord:
         scene = self.scenes.row(row)
         key = scene["map_id"]
-        if key not in self._built:
-            self._built[key] = (schema.map_arrays_from_row(
-                self._maps.row(self._map_rows[key])), None)
-        arrays, features = self._built[key]
-        record = schema.record_from_rows(scene, arrays)
-        if features is None:
-            self._built[key] = (arrays, record.map_features)
-        else:
+        if key in self._built:
+            arrays, features = self._built[key]
+            record = schema.record_from_rows(scene, arrays)
             record.__dict__["map_features"] = features  # the cached_property, already built
+        else:
+            arrays = schema.map_arrays_from_row(self._maps.row(self._map_rows[key]))
+            record = schema.record_from_rows(scene, arrays)
+            self._built[key] = (arrays, record.map_features)
         return record
 
 

@@ -29,15 +29,17 @@ from pipeline.shards.errors import ScenarioError
 from pipeline.shards.features import build_map_features, crosswalk_midlines
 from pipeline.shards.vocab import VOCABS
 
-__all__ = ["MAP_FIELDS", "VOCABS", "ScenarioRecord", "load_scenario", "scenario_paths"]
+__all__ = ["MAP_FIELDS", "STATE_COLUMNS", "VOCABS", "ScenarioRecord", "load_scenario",
+           "per_step_states", "scenario_paths"]
 
 _AV_ID = "AV"
 
 _DICTIONARY_COLUMNS = ("track_id", "object_type", "focal_track_id", "city", "scenario_id")
-_FLOAT_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+#: The agent state columns, in AV2's names (its parquet's, and the shards').
+STATE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 # Per-scenario constants: the reference reads row 0.
 _CONSTANT_COLUMNS = ("focal_track_id", "city", "scenario_id", "num_timestamps")
-_COLUMNS = ("track_id", "object_type", "object_category", "timestep", *_FLOAT_COLUMNS,
+_COLUMNS = ("track_id", "object_type", "object_category", "timestep", *STATE_COLUMNS,
             *_CONSTANT_COLUMNS)
 
 
@@ -130,6 +132,19 @@ MAP_FIELDS: tuple[str, ...] = tuple(
     if f.name.startswith(("lane_", "crosswalk_", "topology_", "midline_")))
 
 
+def per_step_states(num_tracks: int, track: np.ndarray, step: np.ndarray, values: np.ndarray
+                    ) -> dict[str, np.ndarray]:
+    """A record's ``observed`` [N, S] and its ``position``, ``heading``, ``velocity`` (views of
+    one [N, S, 5] array) from observations at (``track``, ``step``) [K] with ``values`` [K, 5]
+    (``STATE_COLUMNS``)."""
+    observed = np.zeros((num_tracks, TOTAL_STEPS), dtype=bool)
+    observed[track, step] = True
+    states = np.zeros((num_tracks, TOTAL_STEPS, 5), dtype=np.float32)
+    states[track, step] = values
+    return {"observed": observed, "position": states[..., 0:2], "heading": states[..., 2],
+            "velocity": states[..., 3:5]}
+
+
 def fingerprint(data: bytes) -> str:
     """``<size>-<crc32>`` of a source file's bytes: cheap, and changes whenever they do."""
     return f"{len(data)}-{zlib.crc32(data):08x}"
@@ -193,7 +208,7 @@ def _read_columns(path: Path, data: bytes) -> dict[str, object]:
         if column.null_count:
             raise ScenarioError(path, f"null values in column {name}")
         numeric = pa.types.is_integer(column.type) or pa.types.is_floating(column.type)
-        if (name in _FLOAT_COLUMNS and not numeric) or (
+        if (name in STATE_COLUMNS and not numeric) or (
                 name in ("timestep", "object_category", "num_timestamps")
                 and not pa.types.is_integer(column.type)):
             raise ScenarioError(path, f"column {name} has type {column.type}")
@@ -208,7 +223,7 @@ def _read_columns(path: Path, data: bytes) -> dict[str, object]:
                 names = strings.dictionary.to_pylist()
             columns[name] = (strings.indices.to_numpy().astype(np.int64), names)
         else:
-            dtype = np.float64 if name in _FLOAT_COLUMNS else np.int64
+            dtype = np.float64 if name in STATE_COLUMNS else np.int64
             columns[name] = np.ascontiguousarray(column.to_numpy(), dtype=dtype)
     return columns
 
@@ -235,7 +250,7 @@ def _first_bad_row(path: Path, names: list[str], codes: np.ndarray, timestep: np
     what = f"track {names[codes[row]]} at timestep {timestep[row]}"
     if duplicate[row]:
         raise ScenarioError(path, f"duplicate rows for {what}")
-    column = _FLOAT_COLUMNS[int(np.argmax(~np.isfinite(values[:, row])))]
+    column = STATE_COLUMNS[int(np.argmax(~np.isfinite(values[:, row])))]
     raise ScenarioError(path, f"NaN or infinite {column} for {what}")
 
 
@@ -260,14 +275,9 @@ def _tracks(path: Path, columns: dict[str, object]) -> dict:
     track = rank[codes]
     timestep = columns["timestep"]
     with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is reported below
-        values = np.stack([columns[name] for name in _FLOAT_COLUMNS]).astype(np.float32)
+        values = np.stack([columns[name] for name in STATE_COLUMNS]).astype(np.float32)
     _first_bad_row(path, names, codes, timestep, track, values)
 
-    num_tracks = first_rows.size
-    observed = np.zeros((num_tracks, TOTAL_STEPS), dtype=bool)
-    observed[track, timestep] = True
-    per_step = np.zeros((num_tracks, TOTAL_STEPS, 5), dtype=np.float32)
-    per_step[track, timestep] = values.T
     present = np.zeros(TOTAL_STEPS, dtype=bool)
     present[timestep] = True
 
@@ -302,10 +312,7 @@ def _tracks(path: Path, columns: dict[str, object]) -> dict:
         # Type and category of a track are those of its first row, as in the reference.
         "track_type": type_lut[type_codes[first_rows]],
         "track_category": categories[first_rows].astype(np.uint8),
-        "observed": observed,
-        "position": per_step[..., 0:2],
-        "heading": per_step[..., 2],
-        "velocity": per_step[..., 3:5],
+        **per_step_states(first_rows.size, track, timestep, values.T),
     }
 
 

@@ -22,8 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from model.variant import TOTAL_STEPS
-from pipeline.shards.scenario import MAP_FIELDS, ScenarioRecord
+from pipeline.shards.scenario import MAP_FIELDS, STATE_COLUMNS, ScenarioRecord, per_step_states
 from pipeline.shards.vocab import VOCABS
 
 SCENE_SCALARS = {"scenario_id": pa.string(), "city": pa.string(), "num_steps": pa.int16(),
@@ -55,7 +54,6 @@ MAP_LISTS = {
     "midline_counts": (np.int32, ()),
 }
 assert tuple(MAP_LISTS) == MAP_FIELDS
-_STATES = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 
 
 def _arrow_type(dtype, shape: tuple[int, ...]) -> pa.DataType:
@@ -101,7 +99,7 @@ def scene_row(record: ScenarioRecord, record_map_id: str) -> dict:
     row = {name: getattr(record, name) for name in SCENE_SCALARS if name != "map_id"}
     row.update(map_id=record_map_id, track_id=record.track_id, track_type=record.track_type,
                track_category=record.track_category, obs_track=track, obs_step=step)
-    row.update({name: values[track, step] for name, values in zip(_STATES, states,
+    row.update({name: values[track, step] for name, values in zip(STATE_COLUMNS, states,
                                                                    strict=True)})
     return row
 
@@ -149,9 +147,6 @@ class Columns:
     scalars: dict[str, list]
     lists: dict[str, tuple[np.ndarray, np.ndarray]]
 
-    def __len__(self) -> int:
-        return len(next(iter(self.scalars.values())))
-
     def row(self, i: int) -> dict[str, object]:
         out: dict[str, object] = {k: v[i] for k, v in self.scalars.items()}
         for name, (offsets, values) in self.lists.items():
@@ -184,18 +179,13 @@ def read_table(path: Path, schema: pa.Schema, lists: dict) -> Columns:
 
 def record_from_rows(scene: dict, map_arrays: dict[str, np.ndarray]) -> ScenarioRecord:
     """A record from its scene row and its map's arrays (``map_arrays_from_row``)."""
-    num_tracks = len(scene["track_id"])
-    track, step = scene["obs_track"], scene["obs_step"]
-    observed = np.zeros((num_tracks, TOTAL_STEPS), dtype=bool)
-    observed[track, step] = True
-    states = np.zeros((num_tracks, TOTAL_STEPS, 5), dtype=np.float32)
-    states[track, step] = np.stack([scene[name] for name in _STATES], axis=1)
+    values = np.stack([scene[name] for name in STATE_COLUMNS], axis=1)
     return ScenarioRecord(
         scenario_id=scene["scenario_id"], city=scene["city"], num_steps=scene["num_steps"],
         focal_index=scene["focal_index"], av_index=scene["av_index"],
         track_id=scene["track_id"], track_type=scene["track_type"],
-        track_category=scene["track_category"], observed=observed,
-        position=states[..., 0:2], heading=states[..., 2], velocity=states[..., 3:5],
+        track_category=scene["track_category"],
+        **per_step_states(len(scene["track_id"]), scene["obs_track"], scene["obs_step"], values),
         **map_arrays)
 
 
