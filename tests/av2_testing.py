@@ -37,6 +37,17 @@ def replicate_fixtures(split_dir: Path, copies: int, tag: str = "") -> list[str]
     return ids
 
 
+def train_val_shards(base: Path) -> Path:
+    """Shards under ``base`` of a train and a val split, one replica of each fixture each."""
+    from pipeline.cli import main
+
+    replicate_fixtures(base / "av2" / "train", copies=1, tag="train")
+    replicate_fixtures(base / "av2" / "val", copies=1, tag="val")
+    assert main(["shards", "--root", str(base / "av2"), "--out", str(base / "shards"),
+                 "--workers", "1"]) == 0
+    return base / "shards"
+
+
 def tiny_base_config(variant):
     """The ``small`` base with narrower layers and shorter radii, for tests that run many windows.
 

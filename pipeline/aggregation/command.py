@@ -46,8 +46,8 @@ from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import open_ensemble
 from pipeline.ensemble.dataset import EnsembleCacheDataset
-from pipeline.ensemble.members import member_cache_root, member_name
-from pipeline.train.module import run_outputs
+from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
+from pipeline.train.module import add_trainer_arguments, run_outputs
 
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
 # base's weight decay and cosine annealing, batch 32.
@@ -68,11 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--input", choices=INPUTS, default="temporal",
                         help="temporal: the base's M frames; model: the mean over the ensemble's "
                              "bases at the latest frame; dual: that mean at every frame")
-    parser.add_argument("--ensemble-base-ckpts", type=Path, nargs="*", default=[],
-                        help="the ensemble's other bases (--base-ckpt is the primary)")
-    parser.add_argument("--ensemble-cache", type=Path, default=None,
-                        help="root of their caches, as cache-ensemble --out (default "
-                             "<cache>/ens)")
+    add_ensemble_arguments(parser)
     parser.add_argument("--seed", type=int, default=2023)
     parser.add_argument("--epochs", type=int, default=DEFAULTS["epochs"])
     parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
@@ -80,12 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weight-decay", type=float, default=DEFAULTS["weight_decay"])
     parser.add_argument("--max-train-samples", type=int, default=None,
                         help="train on at most about this many samples per epoch")
-    parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
-    parser.add_argument("--accelerator", default="auto")
-    parser.add_argument("--devices", default="auto",
-                        help="Lightning devices, e.g. 8 for 8 GPUs (DDP is used when > 1)")
-    parser.add_argument("--num-nodes", type=int, default=1)
-    parser.add_argument("--resume", action="store_true", help="continue from the run's last.ckpt")
+    add_trainer_arguments(parser)
 
 
 def cache_fingerprint(cache: QueryCache) -> str:

@@ -7,6 +7,7 @@ that ``cache-ensemble``, ``train-agg`` and ``eval-val`` find the same caches.
 
 from __future__ import annotations
 
+import argparse
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,6 +17,16 @@ from model.errors import InputError
 
 #: Hex digits of the checkpoint's sha256 in a member name.
 SHA_DIGITS = 8
+
+
+def add_ensemble_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options naming a model ensemble's other bases and their caches (train-agg,
+    eval-val)."""
+    parser.add_argument("--ensemble-base-ckpts", type=Path, nargs="*", default=[],
+                        help="the ensemble's other bases (--base-ckpt is the primary)")
+    parser.add_argument("--ensemble-cache", type=Path, default=None,
+                        help="root of their caches, as cache-ensemble --out (default "
+                             "<cache>/ens)")
 
 
 def member_name(base_ckpt: str | os.PathLike) -> str:

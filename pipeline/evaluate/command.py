@@ -30,7 +30,7 @@ from model.variant import Variant, get_variant
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import EnsembleCache, open_ensemble
-from pipeline.ensemble.members import member_cache_root, member_name
+from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
 from pipeline.evaluate.errors import EvaluationError
 from pipeline.evaluate.figures import plot_case, plot_metric_bars, select_cases
 from pipeline.evaluate.report import (
@@ -57,11 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agg-ckpts", type=Path, nargs="*", default=[],
                         help="trained aggregation decoders (agg.ckpt), one row each; model- "
                              "and dual-ensemble ones need --ensemble-base-ckpts")
-    parser.add_argument("--ensemble-base-ckpts", type=Path, nargs="*", default=[],
-                        help="the model ensemble's other bases (--base-ckpt is the primary)")
-    parser.add_argument("--ensemble-cache", type=Path, default=None,
-                        help="root of their caches, as cache-ensemble --out (default "
-                             "<cache>/ens)")
+    add_ensemble_arguments(parser)
     parser.add_argument("--name", default=None,
                         help="report file stem (default <variant>-<split>); also prefixes "
                              "its figures")

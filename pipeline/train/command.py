@@ -15,7 +15,12 @@ from model.config import QCNetConfig
 from model.variant import get_variant
 from pipeline.train.data import WindowDataModule
 from pipeline.train.memory import MemoryMonitor
-from pipeline.train.module import TRAIN_AGENTS, BaseModule, run_outputs
+from pipeline.train.module import (
+    TRAIN_AGENTS,
+    BaseModule,
+    add_trainer_arguments,
+    run_outputs,
+)
 
 # Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
 # `small` is sized for the demo's budget on two CPU processes (`--accelerator cpu --devices
@@ -49,12 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="change an architecture hyperparameter of the configuration, e.g. "
                              "--set pl2a_radius=30 (repeatable; saved in the checkpoint)")
-    parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
-    parser.add_argument("--accelerator", default="auto")
-    parser.add_argument("--devices", default="auto",
-                        help="Lightning devices, e.g. 8 for 8 GPUs (DDP is used when > 1)")
-    parser.add_argument("--num-nodes", type=int, default=1)
-    parser.add_argument("--resume", action="store_true", help="continue from the run's last.ckpt")
+    add_trainer_arguments(parser)
 
 def hparams_for(args: argparse.Namespace) -> dict:
     variant = get_variant(args.variant)

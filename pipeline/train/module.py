@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import lightning as L
@@ -126,6 +127,16 @@ class BaseModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["state_dict"] = {f"net.{k}": v for k, v in checkpoint["state_dict"].items()}
+
+
+def add_trainer_arguments(parser: argparse.ArgumentParser) -> None:
+    """The Lightning options every training command takes (workers, devices, resume)."""
+    parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
+    parser.add_argument("--accelerator", default="auto")
+    parser.add_argument("--devices", default="auto",
+                        help="Lightning devices, e.g. 8 for 8 GPUs (DDP is used when > 1)")
+    parser.add_argument("--num-nodes", type=int, default=1)
+    parser.add_argument("--resume", action="store_true", help="continue from the run's last.ckpt")
 
 
 def run_outputs(out: Path) -> tuple[ModelCheckpoint, list[Logger]]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 import pytest
-from av2_testing import replicate_fixtures
+from av2_testing import train_val_shards
 
 from model.checkpoint import load_base, sha256_file
 from model.errors import InputError
@@ -21,11 +21,7 @@ TINY = ["--epochs", "1", "--max-train-windows", "4", "--max-val-windows", "2",
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     base = tmp_path_factory.mktemp("bases")
-    replicate_fixtures(base / "av2" / "train", copies=1, tag="train")
-    replicate_fixtures(base / "av2" / "val", copies=1, tag="val")
-    assert main(["shards", "--root", str(base / "av2"), "--out", str(base / "shards"),
-                 "--workers", "1"]) == 0
-    return base / "shards"
+    return train_val_shards(base)
 
 
 def parsed(*argv: str) -> argparse.Namespace:

@@ -11,12 +11,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from av2_testing import replicate_fixtures
+from av2_testing import train_val_shards
 
 from model.checkpoint import load_base
 from model.config import QCNetConfig
 from model.variant import V50_60
-from pipeline.cli import main
 from pipeline.train import command
 from pipeline.train.data import WindowDataModule, training_frames
 from pipeline.train.module import BaseModule, parameter_groups
@@ -25,11 +24,7 @@ from pipeline.train.module import BaseModule, parameter_groups
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     base = tmp_path_factory.mktemp("train")
-    replicate_fixtures(base / "av2" / "train", copies=1, tag="train")
-    replicate_fixtures(base / "av2" / "val", copies=1, tag="val")
-    assert main(["shards", "--root", str(base / "av2"), "--out", str(base / "shards"),
-                 "--workers", "1"]) == 0
-    return base / "shards"
+    return train_val_shards(base)
 
 
 def train_args(shards, out, **over) -> argparse.Namespace:
