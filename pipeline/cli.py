@@ -39,6 +39,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("pipeline.online.replay", "replay a scenario online and write a prediction GIF"),
     "bench-online": ("pipeline.online.bench", "benchmark online single-frame vs TE latency"),
     "gpu-check": ("pipeline.gpu_check", "measure the GPU path on the shared fixtures, one JSON"),
+    "repro": ("pipeline.repro.command", "the reproduction study end to end (docs/repro.md)"),
 }
 
 

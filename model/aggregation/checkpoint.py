@@ -88,6 +88,8 @@ def save_aggregation(decoder: AggregationDecoder, path: str | os.PathLike,
     hparams = {"agg": decoder.agg, "base_hparams": decoder.config.to_hparams(),
                **{k: provenance[k] for k in PROVENANCE_KEYS},
                "input": provenance.get("input", ENSEMBLE_DEFAULTS["input"]),
+               # The split whose minFDE chose the checkpoint (val for older checkpoints).
+               "select_split": provenance.get("select_split", "val"),
                "ensemble": [dict(m) for m in provenance.get("ensemble", ())]}
     return write_checkpoint(decoder, hparams, path)
 

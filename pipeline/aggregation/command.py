@@ -47,7 +47,7 @@ from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import open_ensemble
 from pipeline.ensemble.dataset import EnsembleCacheDataset
 from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
-from pipeline.train.module import add_trainer_arguments, run_outputs
+from pipeline.train.module import add_select_argument, add_trainer_arguments, run_outputs
 
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
 # base's weight decay and cosine annealing, batch 32.
@@ -76,6 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weight-decay", type=float, default=DEFAULTS["weight_decay"])
     parser.add_argument("--max-train-samples", type=int, default=None,
                         help="train on at most about this many samples per epoch")
+    add_select_argument(parser)
     add_trainer_arguments(parser)
 
 
@@ -180,12 +181,12 @@ def run(args: argparse.Namespace) -> int:
                 "members": [member_cache_root(ensemble_root, c) for c in args.ensemble_base_ckpts]}
     train, train_fps = open_split(*common, "train", base_sha, args.batch_size, args.num_workers,
                                   args.seed, args.max_train_samples, **ensemble)
-    val, val_fps = open_split(*common, "val", base_sha, args.batch_size, args.num_workers,
-                              args.seed, **ensemble)
+    val, val_fps = open_split(*common, args.select_split, base_sha, args.batch_size,
+                              args.num_workers, args.seed, **ensemble)
     hparams = {
         "agg": args.agg, "variant": variant.name, "base_sha256": base_sha,
         "cache_fingerprint": train_fps[0], "val_cache_fingerprint": val_fps[0],
-        "input": args.input,
+        "input": args.input, "select_split": args.select_split,
         "ensemble": [{"name": member_name(c), "base_sha256": sha, "cache_fingerprint": t,
                       "val_cache_fingerprint": v} for c, sha, t, v in zip(
                           args.ensemble_base_ckpts, member_shas, train_fps[1:], val_fps[1:],
@@ -197,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
                   out, resume=args.resume, accelerator=args.accelerator, devices=args.devices,
                   num_nodes=args.num_nodes)
     print(f"train-agg: {variant.name}/{kind}{args.agg} {args.epochs} epochs in "
-          f"{time.perf_counter() - started:.0f} s; val minFDE "
+          f"{time.perf_counter() - started:.0f} s; {args.select_split} minFDE "
           f"{metrics.get('val_minFDE_best', float('nan')):.3f} (single frame "
           f"{metrics.get('val_single_minFDE', float('nan')):.3f}) -> {final}")
     return 0

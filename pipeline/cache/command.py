@@ -40,7 +40,7 @@ from pipeline.cache.store import (
 )
 from pipeline.cache.writer import TARGET_CATEGORIES, PartTask, build_part, field_shapes
 from pipeline.cluster import add_cluster_arguments, dask_client
-from pipeline.shards.layout import SPLITS
+from pipeline.shards.layout import SHARD_SPLITS
 from pipeline.shards.reader import ShardStore
 
 #: Resubmissions of a part whose worker was lost (the scheduler's own reschedules of a dead
@@ -53,7 +53,7 @@ LOST_WORKER = (KilledWorker, CommClosedError)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variant", required=True, help="50_60 or 40_70")
-    parser.add_argument("--split", required=True, choices=SPLITS)
+    parser.add_argument("--split", required=True, choices=SHARD_SPLITS)
     parser.add_argument("--base-ckpt", type=Path, required=True, help="frozen base checkpoint")
     parser.add_argument("--shards", type=Path, default=Path("data/shards"),
                         help="shard root (holding <split>/manifest.json)")

@@ -21,7 +21,7 @@ from model.variant import get_variant
 from pipeline.cache import command as cache_queries
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.ensemble.members import forwarded, member_cache_root
-from pipeline.shards.layout import SPLITS
+from pipeline.shards.layout import SHARD_SPLITS
 
 #: Set per member and split here, or by this command's cluster options.
 OWNED = ("--base-ckpt", "--split", "--out", "--scheduler", "--workers", "--threads-per-worker")
@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the members' base checkpoints")
     parser.add_argument("--out", type=Path, default=Path("data/cache/ens"),
                         help="ensemble cache root: a member's caches go to <out>/<member name>/")
-    parser.add_argument("--splits", nargs="+", choices=SPLITS, default=["train", "val"])
+    parser.add_argument("--splits", nargs="+", choices=SHARD_SPLITS, default=["train", "val"])
     add_cluster_arguments(parser)
     parser.add_argument("cache_args", nargs=argparse.REMAINDER,
                         help="after --: cache-queries options shared by every member "

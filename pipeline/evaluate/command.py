@@ -14,6 +14,7 @@ and the model- and dual-ensemble decoders among ``--agg-ckpts`` (the paper's Tab
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,8 +32,9 @@ from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import EnsembleCache, open_ensemble
 from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
+from pipeline.evaluate.diagnostics import diagnose
 from pipeline.evaluate.errors import EvaluationError
-from pipeline.evaluate.figures import plot_case, plot_metric_bars, select_cases
+from pipeline.evaluate.figures import plot_case, plot_metric_bars, plot_per_frame, select_cases
 from pipeline.evaluate.report import (
     BASELINE,
     DatasetInfo,
@@ -86,6 +88,7 @@ class Learned:
 
     decoder: AggregationDecoder
     input: str
+    select_split: str = "val"  # where its checkpoint was chosen
 
 
 @torch.inference_mode()
@@ -101,8 +104,11 @@ def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
     for start in tqdm(range(0, len(indices), batch_size), desc="eval-val", unit="batch"):
         both = ensemble.read(indices[start:start + batch_size])
         batch = both.primary
+        inputs = batch.inputs
         arrays = {"traj": batch.traj, "pi": batch.pi, "gt": batch.gt, "gt_mask": batch.gt_mask,
-                  "origin": batch.inputs.pos_hist[:, -1], "heading": batch.inputs.head_hist[:, -1]}
+                  "origin": inputs.pos_hist[:, -1], "heading": inputs.head_hist[:, -1],
+                  "previous": inputs.pos_hist[:, -2],
+                  "previous_valid": inputs.mask_hist[:, -2] & inputs.mask_hist[:, -1]}
         if ensemble.members:
             arrays["members/traj"], arrays["members/pi"] = both.traj[:, :, -1], both.pi[:, :, -1]
         for name, learned in decoders.items():
@@ -139,7 +145,7 @@ def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
         name = learned_row(hparams["input"], hparams["agg"])
         if name in decoders:
             raise EvaluationError(f"{path}: a second decoder for the row {name}")
-        decoders[name] = Learned(decoder, hparams["input"])
+        decoders[name] = Learned(decoder, hparams["input"], hparams.get("select_split", "val"))
     return decoders
 
 
@@ -195,6 +201,16 @@ def check_base(path: Path, variant: Variant) -> QCNetConfig:
     return config
 
 
+def selection(base_ckpt: Path, decoders: dict[str, Learned], scored: str) -> dict:
+    """Which split chose each checkpoint (the base's from the ``metrics.json`` train-base
+    writes beside it; unknown for a base trained elsewhere), and the split scored."""
+    metrics = base_ckpt.parent / "metrics.json"
+    base = json.loads(metrics.read_text()).get("select_split", "val") if metrics.is_file() \
+        else None
+    return {"scored": scored, "base": base,
+            "decoders": {name: d.select_split for name, d in decoders.items()}}
+
+
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     variant = get_variant(args.variant)
@@ -227,7 +243,11 @@ def run(args: argparse.Namespace) -> int:
                              variant, method, args.num_figures, prefix)
     means = {name: row["means"] for name, row in evaluation.report["methods"].items()}
     figures.append(plot_metric_bars(means, args.out / "figures" / f"{prefix}-bars.png"))
-    report = {**evaluation.report, "figures": [str(f) for f in figures]}
+    diagnostics = diagnose(variant, arrays, {n: d.decoder for n, d in decoders.items()})
+    figures.append(plot_per_frame(diagnostics, args.out / "figures" / f"{prefix}-frames.png"))
+    report = {**evaluation.report, "figures": [str(f) for f in figures],
+              "selection": selection(args.base_ckpt, decoders, args.split),
+              "diagnostics": diagnostics}
     md, js = write_report(report, args.out, args.name)
     print(to_markdown(report, link_base=args.out))
     print(f"eval-val: {variant.name}/{args.split}: {len(indices)} focal agents, "

@@ -119,3 +119,24 @@ def plot_metric_bars(means: Mapping[str, Mapping[str, float]], path: str | Path,
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_per_frame(diagnostics: Mapping, path: str | Path) -> Path:
+    """minFDE6 of each frame alone and the frames' endpoint distance to the latest frame's,
+    with the latest frame's 6 and the oracle over all candidates as lines. Saves a PNG."""
+    frames = diagnostics["per_frame"]
+    labels = [f["frame"] for f in frames]
+    fig = _new_figure((8.0, 3.2))
+    left, right = fig.subplots(1, 2)
+    left.plot(labels, [f["minFDE6"] for f in frames], "o-", color="C0", label="frame alone")
+    oracle = diagnostics["oracle"]
+    left.axhline(oracle[f"minFDE{oracle['pool']}"], color="C2", ls="--",
+                 label=f"oracle over all {oracle['pool']}")
+    left.set_title("minFDE6 of each frame (same evaluated steps)", fontsize=9)
+    left.legend(fontsize=7)
+    right.bar(labels, diagnostics["diversity_m"], color="C1")
+    right.set_title("mode endpoints' distance to the latest frame's (m)", fontsize=9)
+    for ax in (left, right):
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    return _save(fig, path)

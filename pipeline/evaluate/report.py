@@ -407,6 +407,8 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
              "dropped (no valid ground-truth step)." + (f" {d['notes']}" if d["notes"] else ""),
              f"- Baseline: `{report['baseline']}`. Intervals: {100 * b['level']:g}% bootstrap "
              f"over scenarios, {b['n_resamples']} resamples, seed {b['seed']}."]
+    if "selection" in report:
+        lines.append(_selection_line(report["selection"]))
     if report["ensemble_members"]:
         names = ", ".join(f"`{m['name']}` ({m['base_sha256'][:12]})"
                           for m in report["ensemble_members"])
@@ -437,6 +439,8 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
                      f"{c['baseline_hit_method_miss']} | {c['both_miss']} | "
                      f"{c['num_scenarios']} |")
     lines.append("")
+    if "diagnostics" in report:
+        lines += diagnostics_markdown(report["diagnostics"])
     if report["paper_context"]:
         lines += ["## More of the paper's figures (for context)", ""]
         for block in report["paper_context"]:
@@ -448,6 +452,51 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
         lines.append("")
     lines += ["## Conventions", ""] + [f"- {c}" for c in report["conventions"]]
     return "\n".join(lines) + "\n"
+
+
+def _selection_line(sel: Mapping[str, Any]) -> str:
+    chosen = [("the base", sel["base"])] + [(f"`{n}`", s) for n, s in sel["decoders"].items()]
+    same = [who for who, split in chosen if split == sel["scored"]]
+    text = ("- Selection: checkpoints chosen on " + "; ".join(
+        f"{who}: `{split}`" if split else f"{who}: unknown (trained elsewhere)"
+        for who, split in chosen) + f"; scored on `{sel['scored']}`.")
+    if same:
+        text += (f" **{', '.join(same)} chosen on the scored split itself: its rows are "
+                 "optimistic.**")
+    return text
+
+
+def diagnostics_markdown(diag: Mapping[str, Any]) -> list[str]:
+    """The headroom and diagnostics section (``pipeline.evaluate.diagnostics.diagnose``)."""
+    o, base, cv = diag["oracle"], diag["latest_frame"], diag["constant_velocity"]
+    n = o["pool"]
+    lines = ["## Headroom and diagnostics", "",
+             "| Predictions | minADE | minFDE | MR |", "|---|---|---|---|",
+             f"| constant velocity (1 mode) | {cv['minADE6']:.3f} | {cv['minFDE6']:.3f} | "
+             f"{100 * cv['MR6']:.2f}% |",
+             f"| latest frame's 6 modes (`single_frame`) | {base['minADE6']:.3f} | "
+             f"{base['minFDE6']:.3f} | {100 * base['MR6']:.2f}% |",
+             f"| oracle: best of all {n} frame candidates | {o[f'minADE{n}']:.3f} | "
+             f"{o[f'minFDE{n}']:.3f} | {100 * o[f'MR{n}']:.2f}% |", "",
+             f"The oracle bounds any aggregation that picks among the candidates: at most "
+             f"{base['minFDE6'] - o[f'minFDE{n}']:.3f} m of minFDE and "
+             f"{100 * (base['MR6'] - o[f'MR{n}']):.2f} points of MR below the latest frame.", "",
+             "Each frame alone (its 6 modes, the same evaluated steps), and how far its mode "
+             "endpoints lie from the latest frame's (mean distance to the nearest one):", "",
+             "| Frame | step | minFDE6 | MR6 | distance to latest (m) |", "|---|---|---|---|---|"]
+    for f, gap in zip(diag["per_frame"], diag["diversity_m"], strict=True):
+        lines.append(f"| {f['frame']} | {f['step']} | {f['minFDE6']:.3f} | "
+                     f"{100 * f['MR6']:.2f}% | {gap:.3f} |")
+    if diag["gains"]:
+        lines += ["", "Zero-initialised post-norm gains of the cross-attention aggregation "
+                  "layer after training (RMS; 0 means the branch is shut):", "",
+                  "| Decoder | attn weight | attn bias | ff weight | ff bias |",
+                  "|---|---|---|---|---|"]
+        for name, g in diag["gains"].items():
+            lines.append(f"| `{name}` | {g['attn_postnorm.weight']:.4f} | "
+                         f"{g['attn_postnorm.bias']:.4f} | {g['ff_postnorm.weight']:.4f} | "
+                         f"{g['ff_postnorm.bias']:.4f} |")
+    return lines + [""]
 
 
 def write_report(report: Mapping[str, Any], out_dir: str | Path, stem: str | None = None

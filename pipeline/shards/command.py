@@ -15,7 +15,14 @@ from tqdm import tqdm
 from model.errors import InputError
 from model.variant import VARIANTS
 from pipeline.cluster import add_cluster_arguments, dask_client
-from pipeline.shards.layout import SCHEMA_VERSION, SPLITS, list_scenarios, present_splits
+from pipeline.shards.layout import (
+    SCHEMA_VERSION,
+    SELECT_SPLIT,
+    SPLITS,
+    carve,
+    list_scenarios,
+    present_splits,
+)
 from pipeline.shards.writer import ShardTask, atomic_write, process_shard
 
 _LISTED = 10  # failures printed one by one
@@ -31,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scenarios per shard (one Dask task each)")
     parser.add_argument("--limit", type=int, default=None,
                         help="convert only the first N scenarios of each split (sorted by id)")
+    parser.add_argument("--select-fraction", type=float, default=0.0,
+                        help=f"carve this share of train (by a hash of the scenario id) into "
+                             f"a '{SELECT_SPLIT}' split for checkpoint selection, apart from "
+                             "val (default 0: none)")
     parser.add_argument("--strict", action="store_true",
                         help="exit non-zero if any scenario was skipped")
     add_cluster_arguments(parser)
@@ -42,16 +53,21 @@ def variants_for(split: str) -> tuple[str, ...]:
 
 
 def plan(root: Path, out: Path, splits: list[str], batch_size: int,
-         limit: int | None = None) -> list[ShardTask]:
-    """Deterministic shard plan: each split's scenarios sorted by id, cut into batches."""
+         limit: int | None = None, select_fraction: float = 0.0) -> list[ShardTask]:
+    """Deterministic shard plan: each split's scenarios sorted by id, cut into batches. With
+    ``select_fraction`` train's first ``limit`` scenarios are divided into the train and
+    select splits (``layout.carve``)."""
     if batch_size < 1:
         raise ValueError(f"--batch-size must be positive, got {batch_size}")
     tasks = []
     for split in splits:
-        dirs = [str(p) for p in list_scenarios(root / split)][:limit]
-        for index, start in enumerate(range(0, len(dirs), batch_size)):
-            tasks.append(ShardTask(split, index, tuple(dirs[start:start + batch_size]),
-                                   str(out / split), variants_for(split)))
+        groups = {split: list_scenarios(root / split)[:limit]}
+        if split == "train" and select_fraction:
+            groups["train"], groups[SELECT_SPLIT] = carve(groups["train"], select_fraction)
+        for name, dirs in groups.items():
+            for index, start in enumerate(range(0, len(dirs), batch_size)):
+                tasks.append(ShardTask(name, index, tuple(map(str, dirs[start:start + batch_size])),
+                                       str(out / name), variants_for(name)))
     return tasks
 
 
@@ -64,12 +80,15 @@ def manifest_fingerprint(entries: list[dict]) -> str:
     return digest.hexdigest()
 
 
-def write_manifest(split_dir: Path, split: str, entries: list[dict]) -> dict:
-    """Gather the shards' sidecars into ``<split>/manifest.json`` (atomically)."""
+def write_manifest(split_dir: Path, split: str, entries: list[dict],
+                   carved: dict | None = None) -> dict:
+    """Gather the shards' sidecars into ``<split>/manifest.json`` (atomically). ``carved``
+    records a select split's origin (on both it and train)."""
     entries = sorted(entries, key=lambda e: e["name"])
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "split": split,
+        "carved": carved,
         "fingerprint": manifest_fingerprint(entries),
         "num_scenarios": sum(len(e["scenarios"]) for e in entries),
         "windows": {v: sum(len(e["windows"].get(v, [])) for e in entries)
@@ -97,7 +116,11 @@ def run(args: argparse.Namespace) -> int:
     splits = present_splits(args.root, tuple(args.splits))
     if not splits:
         raise InputError(f"no split folder ({', '.join(args.splits)}) under {args.root}")
-    tasks = plan(args.root, args.out, splits, args.batch_size, args.limit)
+    if not 0.0 <= args.select_fraction < 1.0:
+        raise InputError(f"--select-fraction must be in [0, 1), got {args.select_fraction}")
+    tasks = plan(args.root, args.out, splits, args.batch_size, args.limit, args.select_fraction)
+    if args.select_fraction and "train" in splits:
+        splits.insert(splits.index("train") + 1, SELECT_SPLIT)
     for split in splits:
         split_dir = args.out / split
         split_dir.mkdir(parents=True, exist_ok=True)
@@ -112,7 +135,11 @@ def run(args: argparse.Namespace) -> int:
             entries[entry["split"]].append(entry)
             bar.update(len(entry["planned"]))
             future.release()
-    manifests = [write_manifest(args.out / s, s, entries[s]) for s in splits]
+    carved = ({"from": "train", "into": SELECT_SPLIT, "fraction": args.select_fraction}
+              if SELECT_SPLIT in splits else None)
+    manifests = [write_manifest(args.out / s, s, entries[s],
+                                carved if s in ("train", SELECT_SPLIT) else None)
+                 for s in splits]
     n_ok = sum(m["num_scenarios"] for m in manifests)
     failures = [f for m in manifests for f in m["failures"]]
     n_skipped = sum(1 for f in failures if f["variant"] is None)

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
+#: The split `shards --select-fraction` carves out of train, for checkpoint selection and
+#: early stopping apart from the reported val split.
+SELECT_SPLIT = "select"
+#: Every split a shard root may hold.
+SHARD_SPLITS: tuple[str, ...] = ("train", SELECT_SPLIT, "val", "test")
 SCHEMA_VERSION = 3  # 3: Parquet scene and map tables (pipeline.shards.schema)
 
 
@@ -16,6 +22,19 @@ def list_scenarios(split_dir: Path) -> list[Path]:
 def present_splits(root: Path, wanted: tuple[str, ...] = SPLITS) -> list[str]:
     """The splits of ``wanted`` that exist under ``root`` (a user may have only val)."""
     return [s for s in wanted if (root / s).is_dir()]
+
+
+def carve(scenario_dirs: list[Path], fraction: float) -> tuple[list[Path], list[Path]]:
+    """Split scenarios into (kept, carved): the ``round(fraction * n)`` with the smallest
+    blake2b hash of their id are carved. A scenario's side depends only on its id and the
+    fraction's cut, not on the folder's other contents' order; both lists stay sorted by id."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"--select-fraction must be in [0, 1), got {fraction}")
+    n = round(fraction * len(scenario_dirs))
+    ranked = sorted(scenario_dirs, key=lambda p: hashlib.blake2b(p.name.encode()).hexdigest())
+    carved = set(ranked[:n])
+    return ([p for p in scenario_dirs if p not in carved],
+            [p for p in scenario_dirs if p in carved])
 
 
 def shard_name(index: int) -> str:

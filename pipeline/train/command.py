@@ -18,6 +18,7 @@ from pipeline.train.memory import MemoryMonitor
 from pipeline.train.module import (
     TRAIN_AGENTS,
     BaseModule,
+    add_select_argument,
     add_trainer_arguments,
     run_outputs,
 )
@@ -54,6 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="change an architecture hyperparameter of the configuration, e.g. "
                              "--set pl2a_radius=30 (repeatable; saved in the checkpoint)")
+    add_select_argument(parser)
     add_trainer_arguments(parser)
 
 def hparams_for(args: argparse.Namespace) -> dict:
@@ -77,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
     hparams = hparams_for(args)
     data = WindowDataModule(
         args.shards, variant, args.batch_size or recipe["batch_size"], args.num_workers,
-        args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed)
+        args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed,
+        args.select_split)
     checkpoints, loggers = run_outputs(out)
     memory = MemoryMonitor()
     trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=args.accelerator,
@@ -99,9 +102,11 @@ def run(args: argparse.Namespace) -> int:
         elapsed = time.perf_counter() - started
         best_score = checkpoints.best_model_score
         summary = {**metrics, "best_val_minFDE": None if best_score is None else float(best_score),
-                   "memory_per_epoch": memory.history, "wall_s": elapsed}
+                   "memory_per_epoch": memory.history, "wall_s": elapsed,
+                   "select_split": args.select_split}
         (out / "metrics.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
         print(f"train-base: {variant.name}/{args.config} {hparams['T_max']} epochs in "
-              f"{elapsed:.0f} s; last-epoch val minFDE {metrics.get('val_minFDE', 0):.3f} "
+              f"{elapsed:.0f} s; last-epoch {args.select_split} minFDE "
+              f"{metrics.get('val_minFDE', 0):.3f} "
               f"(constant velocity {metrics.get('val_cv_minFDE', 0):.3f}) -> {final}")
     return 0

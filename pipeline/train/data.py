@@ -88,7 +88,8 @@ class EpochSubsetSampler(Sampler[int]):
 
 
 class WindowDataModule(L.LightningDataModule):
-    """Train on every training frame of each train scenario; validate at the latest frame.
+    """Train on every training frame of each train scenario; validate at the latest frame of
+    the ``select_split`` scenarios (the checkpoint choice).
 
     ``max_train_windows`` caps the windows per epoch (other ones each epoch);
     ``max_val_windows`` validates on a fixed random subset.
@@ -96,18 +97,19 @@ class WindowDataModule(L.LightningDataModule):
 
     def __init__(self, shards: Path, variant: Variant, batch_size: int, num_workers: int = 0,
                  max_train_windows: int | None = None, max_val_windows: int | None = None,
-                 seed: int = 0):
+                 seed: int = 0, select_split: str = "val"):
         super().__init__()
         self.shards, self.variant = Path(shards), variant
         self.batch_size, self.num_workers = batch_size, num_workers
         self.max_train_windows, self.max_val_windows = max_train_windows, max_val_windows
-        self.seed = seed
+        self.seed, self.select_split = seed, select_split
 
     def setup(self, stage: str | None = None) -> None:
         self.train_set = WindowDataset(self.shards, "train", self.variant,
                                        training_frames(self.variant))
         self.val_set = self._limited(
-            WindowDataset(self.shards, "val", self.variant, (self.variant.latest_step,)),
+            WindowDataset(self.shards, self.select_split, self.variant,
+                          (self.variant.latest_step,)),
             self.max_val_windows)
 
     def _limited(self, dataset: WindowDataset, limit: int | None):

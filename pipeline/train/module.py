@@ -139,6 +139,14 @@ def add_trainer_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from the run's last.ckpt")
 
 
+def add_select_argument(parser: argparse.ArgumentParser) -> None:
+    """Where checkpoints are chosen: a split apart from the reported one (see ``shards
+    --select-fraction``); the default, val, is what a user without a carved split has."""
+    parser.add_argument("--select-split", default="val",
+                        help="split whose latest-frame minFDE6 chooses the best epoch "
+                             "(e.g. select, carved from train by `shards --select-fraction`)")
+
+
 def run_outputs(out: Path) -> tuple[ModelCheckpoint, list[Logger]]:
     """What a training run writes under ``out``: top-3 and last checkpoints by val minFDE, CSV
     logs, and TensorBoard logs when tensorboard is installed."""

@@ -126,3 +126,18 @@ def test_evaluate_rejects_bad_inputs():
     with pytest.raises(EvaluationError, match="clashes"):
         evaluate(V50_60, cand, logits, gt, None,
                  **{**args, "learned": {"nms": learned[LEARNED_ADD]}})
+
+
+def test_markdown_names_the_selection_split_and_flags_selection_on_the_scored_one():
+    from pipeline.evaluate.report import to_markdown
+    cand, logits, gt, learned, ids = streaming_case(V50_60)
+    report = evaluate(V50_60, cand, logits, gt, None, learned, ids, DATASET,
+                      n_resamples=50).report
+    apart = {"scored": "val", "base": "select", "decoders": {LEARNED_ADD: "select"}}
+    md = to_markdown({**report, "selection": apart})
+    assert f"the base: `select`; `{LEARNED_ADD}`: `select`; scored on `val`." in md
+    assert "optimistic" not in md
+    same = {"scored": "val", "base": None, "decoders": {LEARNED_ADD: "val"}}
+    md = to_markdown({**report, "selection": same})
+    assert "the base: unknown (trained elsewhere)" in md
+    assert f"`{LEARNED_ADD}` chosen on the scored split itself" in md

@@ -218,3 +218,35 @@ def test_sigkill_halfway_then_rerun_gives_identical_shards(built, tmp_path):
 def test_missing_root_is_a_clear_error(tmp_path):
     with pytest.raises(InputError, match="no split folder"):
         main(["shards", "--root", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
+
+
+def test_select_fraction_carves_train_deterministically(tmp_path):
+    ids = replicate_fixtures(tmp_path / "av2" / "train", 3)
+    out = tmp_path / "shards"
+    args = ["shards", "--root", str(tmp_path / "av2"), "--out", str(out), "--workers", "1",
+            "--batch-size", "4", "--select-fraction", "0.25"]
+    assert main(args) == 0
+    train, select = ShardStore(out, "train"), ShardStore(out, "select")
+    assert len(select.scenario_ids) == 3  # round(0.25 * 12)
+    assert sorted(train.scenario_ids + select.scenario_ids) == sorted(ids)
+    assert not set(train.scenario_ids) & set(select.scenario_ids)
+    manifest = json.loads((out / "select" / "manifest.json").read_text())
+    assert manifest["carved"] == {"from": "train", "into": "select", "fraction": 0.25}
+    assert manifest["windows"]["50_60"] == 3  # both variants' windows, as on train
+    # The same ids land on the same side in another run, and a scenario's side does not
+    # depend on the other scenarios present.
+    first = set(select.scenario_ids)
+    assert main(args[:4] + [str(tmp_path / "again")] + args[5:]) == 0
+    assert set(ShardStore(tmp_path / "again", "select").scenario_ids) == first
+    from pipeline.shards.layout import carve
+    kept, carved = carve([tmp_path / "av2" / "train" / i for i in ids], 0.25)
+    assert {p.name for p in carved} == first and len(kept) == 9
+
+
+@pytest.mark.parametrize("fraction", ["-0.1", "1.0"])
+def test_select_fraction_out_of_range_is_refused(tmp_path, fraction):
+    replicate_fixtures(tmp_path / "av2" / "train", 1)
+    with pytest.raises(InputError, match="--select-fraction must be in"):
+        main(["shards", "--root", str(tmp_path / "av2"), "--out", str(tmp_path / "o"),
+              "--select-fraction", fraction])
+    assert not (tmp_path / "o").exists()

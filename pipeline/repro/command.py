@@ -1,0 +1,171 @@
+"""``tempens repro``: the reproduction study end to end (``docs/repro.md``), then its report.
+
+Each stage is one ``tempens`` command run as a child process with one intra-op thread (torch's
+default of one per core oversubscribes a 2-core machine). A stage that finished is recorded
+in ``<work>/stages.json`` with its wall time and is not run again while its output exists;
+a stage that was interrupted runs again and the command resumes its own partial work. So a
+second ``make repro`` only rebuilds the report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from model.errors import InputError, StageError
+from pipeline.repro.profiles import PROFILES, Profile, VariantRun
+from pipeline.shards.layout import SELECT_SPLIT
+
+SCORED_SPLIT = "val"
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    argv: tuple[str, ...]  # the tempens command line
+    output: Path  # exists once the stage is done
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--profile", default="cpu", choices=sorted(PROFILES),
+                        help="the study's sizes: cpu (this protocol on 2 cores), gpu, tiny (tests)")
+    parser.add_argument("--work", type=Path, default=None,
+                        help="world, shards, caches, checkpoints (default data/repro/<profile>)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="report folder (default reports/repro, reports/repro-<profile>)")
+    parser.add_argument("--variants", nargs="+", default=None,
+                        help="run only these variants' parts (default: the profile's all)")
+    parser.add_argument("--until", default=None,
+                        help="stop after the stage of this name (see --list)")
+    parser.add_argument("--list", action="store_true", help="print the stages and exit")
+
+
+def paths(work: Path, run: VariantRun) -> dict[str, Path]:
+    v = run.variant
+    return {"base": work / "checkpoints" / f"base-{v}" / "base.ckpt",
+            **{f"agg-{a}": work / "checkpoints" / f"agg-{v}-{a}" / "agg.ckpt" for a in run.aggs}}
+
+
+def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list[Stage]:
+    """Every stage of the study in order, for the runs whose variant is in ``variants``."""
+    root, shards, cache = work / "av2-synth", work / "shards", work / "cache"
+    plan = [
+        Stage("synth", ("synth", "--out", str(root), "--seed", str(profile.world_seed),
+                        "--train", str(profile.train), "--val", str(profile.val),
+                        "--test", "0"), root / "synth.json"),
+        Stage("shards", ("shards", "--root", str(root), "--out", str(shards),
+                         "--select-fraction", str(profile.select_fraction)),
+              shards / SCORED_SPLIT / "manifest.json"),
+    ]
+    for run in (r for r in profile.runs if r.variant in variants):
+        v, p = run.variant, paths(work, run)
+        windows = ("--max-train-windows", str(run.base_windows)) if run.base_windows else ()
+        plan.append(Stage(f"train-base-{v}", (
+            "train-base", "--variant", v, "--config", profile.base_config, "--shards",
+            str(shards), "--out", str(p["base"].parent), "--seed", str(profile.base_seed),
+            "--epochs", str(run.base_epochs), "--batch-size", str(profile.base_batch_size),
+            *windows, "--select-split", SELECT_SPLIT, *profile.devices, *profile.base_extra),
+            p["base"]))
+        for split in ("train", SELECT_SPLIT, SCORED_SPLIT):
+            limit = (("--limit", str(run.train_cache_limit))
+                     if split == "train" and run.train_cache_limit else ())
+            plan.append(Stage(f"cache-{v}-{split}", (
+                "cache-queries", "--variant", v, "--split", split, "--base-ckpt", str(p["base"]),
+                "--shards", str(shards), "--out", str(cache), "--device", profile.cache_device,
+                *limit), cache / v / f"{split}.zarr"))
+        for agg in run.aggs:
+            plan.append(Stage(f"train-agg-{v}-{agg}", (
+                "train-agg", "--variant", v, "--agg", agg, "--cache", str(cache),
+                "--base-ckpt", str(p["base"]), "--out", str(p[f"agg-{agg}"].parent),
+                "--seed", str(profile.agg_seed), "--epochs", str(profile.agg_epochs),
+                "--select-split", SELECT_SPLIT, *profile.devices[:2], "--devices", "1"),
+                p[f"agg-{agg}"]))
+        plan.append(Stage(f"eval-{v}", (
+            "eval-val", "--variant", v, "--split", SCORED_SPLIT, "--cache", str(cache),
+            "--shards", str(shards), "--base-ckpt", str(p["base"]), "--agg-ckpts",
+            *(str(p[f"agg-{a}"]) for a in run.aggs), "--av2-root", str(root), "--out",
+            str(out), "--name", f"{v}-{SCORED_SPLIT}", "--n-resamples",
+            str(profile.n_resamples), "--device", profile.cache_device),
+            out / f"{v}-{SCORED_SPLIT}.json"))
+    return plan
+
+
+def read_record(work: Path) -> dict:
+    path = work / "stages.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def write_record(work: Path, record: dict) -> None:
+    path = work / "stages.json"
+    tmp = path.with_name(".stages.json.tmp")
+    tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def run_stage(stage: Stage, log: Path) -> float:
+    """Run one stage's command, its output teed to ``log``; -> wall seconds."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"repro: {stage.name}: tempens {' '.join(stage.argv)}", flush=True)
+    started = time.perf_counter()
+    with log.open("w", buffering=1) as sink:  # line-buffered: the log follows the run
+        child = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *stage.argv], env=env,
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for line in child.stdout:
+            sink.write(line)
+            sys.stdout.write(line)
+            sys.stdout.flush()
+        rc = child.wait()
+    wall = time.perf_counter() - started
+    if rc != 0:
+        raise StageError(f"stage {stage.name} exited with {rc} after {wall:.0f} s; see {log}")
+    return wall
+
+
+def run(args: argparse.Namespace) -> int:
+    profile = PROFILES[args.profile]
+    work = args.work or Path("data/repro") / profile.name
+    out = args.out or Path("reports") / ("repro" if profile.name == "cpu"
+                                         else f"repro-{profile.name}")
+    known = [r.variant for r in profile.runs]
+    variants = args.variants or known
+    unknown = sorted(set(variants) - set(known))
+    if unknown:
+        raise InputError(f"--variants {unknown}: the {profile.name} profile runs {known}")
+    plan = stages(profile, work, out, variants)
+    if args.until is not None and args.until not in [s.name for s in plan]:
+        raise InputError(f"--until {args.until}: no such stage ({', '.join(s.name for s in plan)})")
+    if args.list:
+        for stage in plan:
+            print(f"{stage.name}: tempens {' '.join(stage.argv)}")
+        return 0
+    started = time.perf_counter()
+    record = read_record(work)
+    for stage in plan:
+        done = record.get(stage.name)
+        if done is not None and stage.output.exists():
+            print(f"repro: {stage.name}: done in an earlier run ({done['wall_s']:.0f} s)")
+        else:
+            wall = run_stage(stage, work / "logs" / f"{stage.name}.log")
+            record[stage.name] = {"wall_s": wall, "argv": list(stage.argv),
+                                  "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+            write_record(work, record)
+        if stage.name == args.until:
+            print(f"repro: stopped after {stage.name} ({time.perf_counter() - started:.0f} s)")
+            return 0
+    from pipeline.repro.report import write_study
+
+    # The summary covers every variant already run, in the full plan's order.
+    everything = stages(profile, work, out, known)
+    md = write_study(profile, work, out, list(profile.runs),
+                     {s.name: record[s.name] for s in everything if s.name in record})
+    total = sum(r["wall_s"] for r in record.values())
+    print(f"repro: {profile.name}: {len(plan)} stages, {total / 60:.0f} min of stage time in "
+          f"all ({time.perf_counter() - started:.0f} s in this run) -> {md}")
+    return 0

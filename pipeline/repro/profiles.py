@@ -1,0 +1,61 @@
+"""The study's sizes and recipes, one frozen profile per machine (``docs/repro.md``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class VariantRun:
+    """One variant's part of the study: its base, caches and decoders."""
+
+    variant: str
+    base_epochs: int
+    base_windows: int | None  # train windows per epoch (None: all)
+    train_cache_limit: int | None  # first N train scenarios cached (None: all)
+    aggs: tuple[str, ...]
+    label: str = ""  # e.g. "smaller run" when it is sized below the protocol's main run
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    train: int  # train scenarios generated, before the select split is carved out
+    val: int
+    select_fraction: float
+    runs: tuple[VariantRun, ...]
+    world_seed: int = 2024
+    base_seed: int = 2023
+    agg_seed: int = 2023
+    agg_epochs: int = 8
+    base_config: str = "small"
+    base_batch_size: int = 4
+    devices: tuple[str, ...] = ("--accelerator", "cpu", "--devices", "2")
+    cache_device: str = "cpu"
+    n_resamples: int = 2000
+    base_extra: tuple[str, ...] = field(default=())
+
+
+CPU = Profile(
+    name="cpu", train=2240, val=1000, select_fraction=0.1,
+    runs=(VariantRun("50_60", base_epochs=3, base_windows=3000, train_cache_limit=None,
+                     aggs=("add", "mean", "cross_attn")),
+          VariantRun("40_70", base_epochs=3, base_windows=3000, train_cache_limit=1000,
+                     aggs=("add",), label="smaller run")))
+
+GPU = Profile(
+    name="gpu", train=22400, val=10000, select_fraction=0.1,
+    runs=(VariantRun("50_60", base_epochs=30, base_windows=None, train_cache_limit=None,
+                     aggs=("add", "mean", "cross_attn")),
+          VariantRun("40_70", base_epochs=30, base_windows=None, train_cache_limit=None,
+                     aggs=("add", "cross_attn"))),
+    base_batch_size=32, devices=("--accelerator", "gpu", "--devices", "1"), cache_device="cuda")
+
+#: For the test suite only: every stage on a handful of scenarios; its numbers mean nothing.
+TINY = Profile(
+    name="tiny", train=10, val=4, select_fraction=0.2,
+    runs=(VariantRun("50_60", base_epochs=1, base_windows=8, train_cache_limit=None,
+                     aggs=("add", "cross_attn")),),
+    agg_epochs=1, devices=("--accelerator", "cpu", "--devices", "1"), n_resamples=50)
+
+PROFILES = {p.name: p for p in (CPU, GPU, TINY)}

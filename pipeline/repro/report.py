@@ -1,0 +1,143 @@
+"""The study's summary (``<out>/README.md`` and ``study.json``) from its stages' outputs:
+each variant's eval-val report, its base's training metrics and the stage record."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown
+from pipeline.repro.profiles import Profile, VariantRun
+
+PRIMARY = ("learned_add", "minFDE6")
+SECONDARY = ("minADE6", "MR6", "brier_minFDE6", "minFDE1")
+#: docs/repro.md's rule: below this RMS the cross-attention branch counts as switched off.
+CLOSED_GAIN_RMS = 0.05
+PROTOCOL = Path("docs/repro.md")
+
+
+def decision(diff: dict[str, float]) -> str:
+    """The protocol's reading of a paired interval (negative is better)."""
+    if diff["high"] < 0:
+        return "improvement (the whole 95% interval is below 0)"
+    if diff["low"] > 0:
+        return "degradation (the whole 95% interval is above 0)"
+    half = (diff["high"] - diff["low"]) / 2
+    return (f"no resolved difference (the interval includes 0; half-width {half:.3f}, the "
+            "smallest effect this size could have seen)")
+
+
+def _diff(d: dict[str, float], metric: str) -> str:
+    if metric == "MR6":
+        return (f"{100 * d['difference']:+.2f} pp [{100 * d['low']:+.2f}, "
+                f"{100 * d['high']:+.2f}]")
+    return (f"{d['difference']:+.3f} m ({100 * d['relative']:+.1f}%) "
+            f"[{d['low']:+.3f}, {d['high']:+.3f}]")
+
+
+def protocol_commit() -> str | None:
+    """The commit that last changed the protocol (None outside a git checkout)."""
+    try:
+        out = subprocess.run(["git", "log", "-1", "--format=%h %cs", "--", str(PROTOCOL)],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out or None
+
+
+def summarise_run(run: VariantRun, work: Path, out: Path) -> dict[str, Any] | None:
+    """One variant's figures for the summary, or None when its report does not exist yet."""
+    path = out / f"{run.variant}-val.json"
+    if not path.is_file():
+        return None
+    report = json.loads(path.read_text())
+    base_metrics = work / "checkpoints" / f"base-{run.variant}" / "metrics.json"
+    diffs = report["paired_differences"]
+    primary = diffs.get(PRIMARY[0], {}).get(PRIMARY[1])
+    gains = report["diagnostics"]["gains"]
+    return {
+        "variant": run.variant, "label": run.label, "report": str(path.with_suffix(".md")),
+        "num_scored": report["num_scenarios_scored"], "selection": report["selection"],
+        "primary": None if primary is None else {**primary, "decision": decision(primary)},
+        "secondary": {m: diffs[PRIMARY[0]][m] for m in SECONDARY} if primary else {},
+        "methods": {n: m["means"] for n, m in report["methods"].items()},
+        "minFDE6_vs_baseline": {n: d["minFDE6"] for n, d in diffs.items()},
+        "diagnostics": report["diagnostics"],
+        "cross_attn_open": {n: g["attn_postnorm.weight"] >= CLOSED_GAIN_RMS
+                            for n, g in gains.items()},
+        "base_training": json.loads(base_metrics.read_text()) if base_metrics.is_file()
+        else None,
+        "figures": report["figures"],
+    }
+
+
+def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
+    title = f"## Variant {s['variant']}" + (f" ({s['label']})" if s["label"] else "")
+    sel = s["selection"]
+    lines = [title, "", f"Full report with Tables I-III beside the paper's: "
+             f"[{Path(s['report']).name}]({Path(s['report']).name}). {s['num_scored']} val "
+             f"focal agents scored. Selection: the base on `{sel['base']}`, the decoders on "
+             + ", ".join(f"`{v}`" for v in sorted(set(sel["decoders"].values())))
+             + f"; scored on `{sel['scored']}`.", ""]
+    p = s["primary"]
+    if p is not None:
+        lines += ["**Primary endpoint** (minFDE6 of `learned_add` minus `single_frame`, paired "
+                  f"bootstrap 95% interval): {_diff(p, 'minFDE6')}: {p['decision']}.", "",
+                  "Secondary endpoints of `learned_add` against `single_frame`:", "",
+                  "| Metric | difference [95% CI] |", "|---|---|"]
+        lines += [f"| {METRIC_LABELS[m]} | {_diff(d, m)} |" for m, d in s["secondary"].items()]
+        lines.append("")
+    lines += ["| Method | minADE6 | minFDE6 | MR6 | b-minFDE6 | minFDE1 | minFDE6 vs "
+              "single frame [95% CI] |", "|---|---|---|---|---|---|---|"]
+    for name, m in s["methods"].items():
+        d = s["minFDE6_vs_baseline"].get(name)
+        lines.append(f"| `{name}` | {m['minADE6']:.3f} | {m['minFDE6']:.3f} | "
+                     f"{100 * m['MR6']:.2f}% | {m['brier_minFDE6']:.3f} | {m['minFDE1']:.3f} | "
+                     + (_diff(d, "minFDE6") if d else "-") + " |")
+    lines.append("")
+    base = s["base_training"]
+    if base is not None:
+        lines += [f"Base training: {base['wall_s'] / 60:.0f} min; on `{sel['base']}` (all 60 "
+                  f"predicted steps) the chosen epoch's minFDE6 is "
+                  f"{base.get('best_val_minFDE', float('nan')):.3f} m, the last epoch's "
+                  f"{base.get('val_minFDE', float('nan')):.3f} m against "
+                  f"{base.get('val_cv_minFDE', float('nan')):.3f} m for constant velocity.", ""]
+    lines += [line.replace("## ", "### ") for line in diagnostics_markdown(s["diagnostics"])]
+    for name, is_open in s["cross_attn_open"].items():
+        lines.append(f"- `{name}`: the attention branch is "
+                     + ("open" if is_open else "**switched off**")
+                     + f" by the protocol's rule (attention post-norm gain RMS >= "
+                     f"{CLOSED_GAIN_RMS}).")
+    lines.append("")
+    lines += [f"![{Path(f).stem}]({Path(f).relative_to(out).as_posix()})"
+              for f in s["figures"] if Path(f).is_relative_to(out)]
+    return lines + [""]
+
+
+def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
+                record: dict[str, dict]) -> Path:
+    """Write ``<out>/README.md`` and ``<out>/study.json``; -> the Markdown's path."""
+    summaries = [s for run in runs if (s := summarise_run(run, work, out)) is not None]
+    commit = protocol_commit()
+    study = {"profile": profile.name, "protocol": str(PROTOCOL), "protocol_commit": commit,
+             "world": {"seed": profile.world_seed, "train": profile.train, "val": profile.val,
+                       "select_fraction": profile.select_fraction},
+             "runs": summaries, "stages": record}
+    lines = [f"# Reproduction study ({profile.name} profile)", "",
+             f"Protocol: [{PROTOCOL}](../../{PROTOCOL})"
+             + (f" (last changed in {commit})" if commit else "") + ". World: synthetic, "
+             f"seed {profile.world_seed}, {profile.train} train scenarios of which "
+             f"{profile.select_fraction:.0%} carved into `select` (checkpoint selection), "
+             f"{profile.val} val (scored). Distances in metres.", ""]
+    for s in summaries:
+        lines += run_markdown(s, out)
+    lines += ["## Wall time per stage", "", "| Stage | minutes |", "|---|---|"]
+    lines += [f"| {name} | {r['wall_s'] / 60:.1f} |" for name, r in record.items()]
+    lines += [f"| total | {sum(r['wall_s'] for r in record.values()) / 60:.1f} |", ""]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study.json").write_text(json.dumps(study, indent=2) + "\n")
+    md = out / "README.md"
+    md.write_text("\n".join(lines))
+    return md

@@ -1,0 +1,99 @@
+"""Headroom and diagnostics of eval-val: the oracle, each frame alone, diversity, constant
+velocity and the cross-attention gains."""
+
+import numpy as np
+import pytest
+import torch
+
+from model.aggregation.decoder import AggregationDecoder
+from model.config import QCNetConfig
+from model.variant import V50_60
+from pipeline.evaluate.diagnostics import (
+    constant_velocity,
+    diagnose,
+    diversity,
+    gains,
+    oracle,
+    per_frame,
+)
+from pipeline.evaluate.report import diagnostics_markdown
+
+M, K, H = V50_60.num_frames, V50_60.num_modes, V50_60.eval_steps
+
+
+def case(s=12, seed=0):
+    """Frame m's modes lie 1 + m metres (at every step) off a straight-line ground truth,
+    except that one mode of the oldest frame is exact."""
+    rng = np.random.default_rng(seed)
+    gt = np.cumsum(np.ones((s, H, 2)), axis=1)
+    offset = np.zeros((s, M, K, 1, 2))
+    offset[..., 0] = 1.0 + np.arange(M)[None, :, None, None]
+    offset[:, 0, 0] = 0.0
+    traj = gt[:, None, None] + offset
+    return traj, rng.normal(size=(s, M, K)), gt, np.ones((s, H), dtype=bool)
+
+
+def test_oracle_is_the_best_of_all_candidates_and_bounds_the_latest_frame():
+    traj, logits, gt, mask = case()
+    got = oracle(traj, gt, mask)
+    assert got["pool"] == M * K
+    assert got[f"minFDE{M * K}"] == pytest.approx(0.0)
+    assert got[f"MR{M * K}"] == 0.0
+    frames = per_frame(V50_60, traj, logits, gt, mask)
+    assert [f["frame"] for f in frames] == [f"t-{i}" for i in range(M - 1, 0, -1)] + ["t"]
+    assert [f["step"] for f in frames] == list(V50_60.frame_steps)
+    assert frames[0]["minFDE6"] == pytest.approx(0.0)
+    np.testing.assert_allclose([f["minFDE6"] for f in frames[1:]], 1.0 + np.arange(1, M))
+    assert frames[-1]["MR6"] == 1.0
+
+
+def test_diversity_measures_endpoint_distance_to_the_latest_frame():
+    traj, _, _, _ = case()
+    got = diversity(traj, np.ones(len(traj), dtype=bool))
+    assert got[-1] == pytest.approx(0.0)
+    # Frame m's endpoints are (M - 1 - m) metres from the latest frame's (mode 0 of frame 0:
+    # M metres), averaged over its K modes.
+    expected = [float(M - 1 - m) for m in range(M)]
+    expected[0] = ((K - 1) * (M - 1) + M) / K
+    np.testing.assert_allclose(got, expected)
+
+
+def test_constant_velocity_rotates_into_the_agent_frame():
+    s = 3
+    heading = np.array([0.0, np.pi / 2, np.pi])
+    step = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])  # 1 m per step along each heading
+    last = np.array([[5.0, 5.0], [2.0, 3.0], [0.0, 0.0]])
+    ahead = np.arange(V50_60.num_future_steps)[V50_60.horizon_slice(V50_60.latest_step)] + 1
+    gt = np.stack([ahead, np.zeros(H)], axis=-1)[None].repeat(s, 0)  # straight ahead, local
+    got = constant_velocity(V50_60, last, last - step, heading, np.ones(s, dtype=bool), gt,
+                            np.ones((s, H), dtype=bool))
+    assert got["minFDE6"] == pytest.approx(0.0, abs=1e-9) and got["MR6"] == 0.0
+    standing = constant_velocity(V50_60, last, last - step, heading, np.zeros(s, dtype=bool),
+                                 gt, np.ones((s, H), dtype=bool))
+    assert standing["minFDE6"] == pytest.approx(ahead[-1])
+
+
+def test_gains_read_the_cross_attention_post_norms():
+    config = QCNetConfig.for_variant(V50_60, "small")
+    horizon = V50_60.horizon_slice(V50_60.latest_step)
+    assert gains(AggregationDecoder(config, "add", horizon)) is None
+    decoder = AggregationDecoder(config, "cross_attn", horizon)
+    assert set(gains(decoder).values()) == {0.0}  # zero-initialised
+    with torch.no_grad():
+        decoder.agg_attn_layer.attn_postnorm.weight.fill_(0.5)
+    assert gains(decoder)["attn_postnorm.weight"] == pytest.approx(0.5)
+
+
+def test_diagnose_and_its_markdown():
+    traj, logits, gt, mask = case()
+    s = len(gt)
+    arrays = {"traj": traj, "pi": logits, "gt": gt, "gt_mask": mask,
+              "origin": np.zeros((s, 2)), "previous": np.zeros((s, 2)),
+              "previous_valid": np.ones(s, dtype=bool), "heading": np.zeros(s)}
+    got = diagnose(V50_60, arrays, {})
+    assert got["latest_frame"]["minFDE6"] == pytest.approx(float(M))
+    assert got["oracle"][f"minFDE{M * K}"] == pytest.approx(0.0)
+    assert got["gains"] == {}
+    md = "\n".join(diagnostics_markdown(got))
+    assert "oracle: best of all 60 frame candidates" in md
+    assert f"at most {float(M):.3f} m of minFDE" in md

@@ -1,0 +1,74 @@
+"""``tempens repro`` end to end on the tiny profile: every stage, the report, the resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from model.errors import InputError
+from pipeline.cli import main
+from pipeline.repro.command import stages
+from pipeline.repro.profiles import CPU, PROFILES, TINY
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    base = tmp_path_factory.mktemp("repro")
+    work, out = base / "work", base / "reports"
+    assert main(["repro", "--profile", "tiny", "--work", str(work), "--out", str(out)]) == 0
+    return work, out
+
+
+def test_the_study_runs_every_stage_and_reports(study):
+    work, out = study
+    record = json.loads((work / "stages.json").read_text())
+    assert list(record) == sorted(s.name for s in stages(TINY, work, out, ["50_60"]))
+    assert all(r["wall_s"] > 0 for r in record.values())
+    summary = json.loads((out / "study.json").read_text())
+    run = summary["runs"][0]
+    assert run["variant"] == "50_60" and run["num_scored"] == TINY.val
+    # Checkpoints chosen on the carved split, the report scored on val.
+    assert run["selection"] == {"scored": "val", "base": "select",
+                                "decoders": {"learned_add": "select",
+                                             "learned_cross_attn": "select"}}
+    assert run["primary"]["decision"]
+    assert set(run["secondary"]) == {"minADE6", "MR6", "brier_minFDE6", "minFDE1"}
+    assert set(run["cross_attn_open"]) == {"learned_cross_attn"}
+    diagnostics = run["diagnostics"]
+    assert len(diagnostics["per_frame"]) == 10 and diagnostics["oracle"]["pool"] == 60
+    assert diagnostics["oracle"]["minFDE60"] <= diagnostics["latest_frame"]["minFDE6"]
+    md = (out / "README.md").read_text()
+    for text in ("**Primary endpoint**", "Headroom and diagnostics", "Wall time per stage",
+                 "train-base-50_60", "50_60-val.md"):
+        assert text in md
+    shards = json.loads((work / "shards" / "select" / "manifest.json").read_text())
+    assert shards["num_scenarios"] == round(TINY.select_fraction * TINY.train)
+
+
+def test_a_second_run_only_rebuilds_the_report(study, capsys):
+    work, out = study
+    before = (work / "stages.json").read_text()
+    assert main(["repro", "--profile", "tiny", "--work", str(work), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("done in an earlier run") == len(stages(TINY, work, out, ["50_60"]))
+    assert (work / "stages.json").read_text() == before
+
+
+def test_list_and_bad_options(tmp_path, capsys):
+    assert main(["repro", "--profile", "cpu", "--work", str(tmp_path), "--list"]) == 0
+    listed = capsys.readouterr().out
+    assert "--select-fraction 0.1" in listed and "train-agg-40_70-add" in listed
+    assert not (tmp_path / "stages.json").exists()
+    with pytest.raises(InputError, match="--variants"):
+        main(["repro", "--profile", "tiny", "--work", str(tmp_path), "--variants", "40_70"])
+    with pytest.raises(InputError, match="no such stage"):
+        main(["repro", "--profile", "tiny", "--work", str(tmp_path), "--until", "nope"])
+
+
+def test_profiles_follow_the_protocol():
+    assert set(PROFILES) == {"cpu", "gpu", "tiny"}
+    assert CPU.val >= 1000 and round(CPU.train * (1 - CPU.select_fraction)) >= 2000
+    main_run = CPU.runs[0]
+    assert main_run.variant == "50_60" and main_run.train_cache_limit is None
+    assert set(main_run.aggs) == {"add", "mean", "cross_attn"} and CPU.agg_epochs == 8
