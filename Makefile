@@ -147,6 +147,15 @@ demo-ensemble: demo
 	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory train-bases cache-ensemble \
 		train-agg-ensemble eval-ensemble $(DEMO)
 
+# The reproduction study (docs/repro.md): its own world, a base chosen on a split carved from
+# train, caches of every scenario, the decoders, and reports/repro/. Resumable: a second run
+# only rebuilds the report. REPRO_PROFILE=gpu is the larger study for a machine with a GPU.
+REPRO_PROFILE ?= cpu
+REPRO_ARGS ?=
+.PHONY: repro
+repro: $(STAMP)
+	$(TEMPENS) repro --profile $(REPRO_PROFILE) $(REPRO_ARGS)
+
 # Online replay of one scenario folder as a GIF (single-frame and aggregated predictions).
 SCENARIO ?=
 replay: $(STAMP)

@@ -106,6 +106,7 @@ def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
         batch = both.primary
         inputs = batch.inputs
         arrays = {"traj": batch.traj, "pi": batch.pi, "gt": batch.gt, "gt_mask": batch.gt_mask,
+                  "frame_mask": batch.frame_mask,
                   "origin": inputs.pos_hist[:, -1], "heading": inputs.head_hist[:, -1],
                   "previous": inputs.pos_hist[:, -2],
                   "previous_valid": inputs.mask_hist[:, -2] & inputs.mask_hist[:, -1]}

@@ -483,9 +483,10 @@ def diagnostics_markdown(diag: Mapping[str, Any]) -> list[str]:
              f"{100 * (base['MR6'] - o[f'MR{n}']):.2f} points of MR below the latest frame.", "",
              "Each frame alone (its 6 modes, the same evaluated steps), and how far its mode "
              "endpoints lie from the latest frame's (mean distance to the nearest one):", "",
-             "| Frame | step | minFDE6 | MR6 | distance to latest (m) |", "|---|---|---|---|---|"]
+             "| Frame | step | agents | minFDE6 | MR6 | distance to latest (m) |",
+             "|---|---|---|---|---|---|"]
     for f, gap in zip(diag["per_frame"], diag["diversity_m"], strict=True):
-        lines.append(f"| {f['frame']} | {f['step']} | {f['minFDE6']:.3f} | "
+        lines.append(f"| {f['frame']} | {f['step']} | {f['agents']} | {f['minFDE6']:.3f} | "
                      f"{100 * f['MR6']:.2f}% | {gap:.3f} |")
     if diag["gains"]:
         lines += ["", "Zero-initialised post-norm gains of the cross-attention aggregation "

@@ -15,6 +15,7 @@ import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +31,8 @@ class Stage:
     name: str
     argv: tuple[str, ...]  # the tempens command line
     output: Path  # exists once the stage is done
+    # One single-threaded process: consecutive such stages run side by side (--jobs).
+    single_process: bool = False
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run only these variants' parts (default: the profile's all)")
     parser.add_argument("--until", default=None,
                         help="stop after the stage of this name (see --list)")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                        help="single-process stages (the decoders) run this many at a time "
+                             "(default: one per core)")
     parser.add_argument("--list", action="store_true", help="print the stages and exit")
 
 
@@ -85,7 +91,7 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list
                 "--base-ckpt", str(p["base"]), "--out", str(p[f"agg-{agg}"].parent),
                 "--seed", str(profile.agg_seed), "--epochs", str(profile.agg_epochs),
                 "--select-split", SELECT_SPLIT, *profile.devices[:2], "--devices", "1"),
-                p[f"agg-{agg}"]))
+                p[f"agg-{agg}"], single_process=True))
         plan.append(Stage(f"eval-{v}", (
             "eval-val", "--variant", v, "--split", SCORED_SPLIT, "--cache", str(cache),
             "--shards", str(shards), "--base-ckpt", str(p["base"]), "--agg-ckpts",
@@ -94,6 +100,31 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list
             str(profile.n_resamples), "--device", profile.cache_device),
             out / f"{v}-{SCORED_SPLIT}.json"))
     return plan
+
+
+def side_by_side(plan: list[Stage]) -> list[list[Stage]]:
+    """The plan cut into groups: each run of consecutive single-process stages is one group
+    (run concurrently), every other stage a group of its own."""
+    groups: list[list[Stage]] = []
+    for stage in plan:
+        if stage.single_process and groups and groups[-1][-1].single_process:
+            groups[-1].append(stage)
+        else:
+            groups.append([stage])
+    return groups
+
+
+def elapsed(record: dict[str, dict]) -> float:
+    """Wall seconds the recorded stages took, stages that ran side by side counted once
+    (a stage recorded without its start time counts whole)."""
+    spans = sorted((r["started"], r["started"] + r["wall_s"]) for r in record.values()
+                   if "started" in r)
+    total = sum(r["wall_s"] for r in record.values() if "started" not in r)
+    end = float("-inf")
+    for lo, hi in spans:
+        total += max(0.0, hi - max(lo, end))
+        end = max(end, hi)
+    return total
 
 
 def read_record(work: Path) -> dict:
@@ -108,12 +139,13 @@ def write_record(work: Path, record: dict) -> None:
     os.replace(tmp, path)
 
 
-def run_stage(stage: Stage, log: Path) -> float:
-    """Run one stage's command, its output teed to ``log``; -> wall seconds."""
+def run_stage(stage: Stage, log: Path) -> dict:
+    """Run one stage's command, its output teed to ``log``; -> its record (start time as
+    seconds since the epoch, wall seconds)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     log.parent.mkdir(parents=True, exist_ok=True)
     print(f"repro: {stage.name}: tempens {' '.join(stage.argv)}", flush=True)
-    started = time.perf_counter()
+    started, epoch = time.perf_counter(), time.time()
     with log.open("w", buffering=1) as sink:  # line-buffered: the log follows the run
         child = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *stage.argv], env=env,
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -125,7 +157,8 @@ def run_stage(stage: Stage, log: Path) -> float:
     wall = time.perf_counter() - started
     if rc != 0:
         raise StageError(f"stage {stage.name} exited with {rc} after {wall:.0f} s; see {log}")
-    return wall
+    return {"wall_s": wall, "started": epoch, "argv": list(stage.argv),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -147,25 +180,29 @@ def run(args: argparse.Namespace) -> int:
         return 0
     started = time.perf_counter()
     record = read_record(work)
-    for stage in plan:
-        done = record.get(stage.name)
-        if done is not None and stage.output.exists():
-            print(f"repro: {stage.name}: done in an earlier run ({done['wall_s']:.0f} s)")
-        else:
-            wall = run_stage(stage, work / "logs" / f"{stage.name}.log")
-            record[stage.name] = {"wall_s": wall, "argv": list(stage.argv),
-                                  "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-            write_record(work, record)
-        if stage.name == args.until:
-            print(f"repro: stopped after {stage.name} ({time.perf_counter() - started:.0f} s)")
-            return 0
+    last = len(plan) if args.until is None else [s.name for s in plan].index(args.until) + 1
+    for group in side_by_side(plan[:last]):
+        todo = []
+        for stage in group:
+            done = record.get(stage.name)
+            if done is not None and stage.output.exists():
+                print(f"repro: {stage.name}: done in an earlier run ({done['wall_s']:.0f} s)")
+            else:
+                todo.append(stage)
+        with ThreadPoolExecutor(max(1, min(args.jobs, len(todo) or 1))) as pool:
+            done_now = pool.map(lambda s: run_stage(s, work / "logs" / f"{s.name}.log"), todo)
+            for stage, entry in zip(todo, done_now, strict=True):  # in order; raises the first
+                record[stage.name] = entry
+                write_record(work, record)
+    if args.until is not None:
+        print(f"repro: stopped after {args.until} ({time.perf_counter() - started:.0f} s)")
+        return 0
     from pipeline.repro.report import write_study
 
     # The summary covers every variant already run, in the full plan's order.
     everything = stages(profile, work, out, known)
     md = write_study(profile, work, out, list(profile.runs),
                      {s.name: record[s.name] for s in everything if s.name in record})
-    total = sum(r["wall_s"] for r in record.values())
-    print(f"repro: {profile.name}: {len(plan)} stages, {total / 60:.0f} min of stage time in "
-          f"all ({time.perf_counter() - started:.0f} s in this run) -> {md}")
+    print(f"repro: {profile.name}: {len(plan)} stages, {elapsed(record) / 60:.0f} min of wall "
+          f"time in all ({time.perf_counter() - started:.0f} s in this run) -> {md}")
     return 0

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown
+from pipeline.repro.command import elapsed
 from pipeline.repro.profiles import Profile, VariantRun
 
 PRIMARY = ("learned_add", "minFDE6")
@@ -135,7 +136,8 @@ def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
         lines += run_markdown(s, out)
     lines += ["## Wall time per stage", "", "| Stage | minutes |", "|---|---|"]
     lines += [f"| {name} | {r['wall_s'] / 60:.1f} |" for name, r in record.items()]
-    lines += [f"| total | {sum(r['wall_s'] for r in record.values()) / 60:.1f} |", ""]
+    lines += [f"| total (stages run side by side counted once) | {elapsed(record) / 60:.1f} |",
+              ""]
     out.mkdir(parents=True, exist_ok=True)
     (out / "study.json").write_text(json.dumps(study, indent=2) + "\n")
     md = out / "README.md"

@@ -72,3 +72,19 @@ def test_profiles_follow_the_protocol():
     main_run = CPU.runs[0]
     assert main_run.variant == "50_60" and main_run.train_cache_limit is None
     assert set(main_run.aggs) == {"add", "mean", "cross_attn"} and CPU.agg_epochs == 8
+
+
+def test_decoder_stages_are_grouped_to_run_side_by_side(tmp_path):
+    from pipeline.repro.command import side_by_side
+    plan = stages(CPU, tmp_path, tmp_path / "out", ["50_60"])
+    groups = [[s.name for s in g] for g in side_by_side(plan)]
+    assert ["train-agg-50_60-add", "train-agg-50_60-mean", "train-agg-50_60-cross_attn"] in groups
+    assert all(len(g) == 1 for g in groups if not g[0].startswith("train-agg"))
+
+
+def test_elapsed_counts_side_by_side_stages_once():
+    from pipeline.repro.command import elapsed
+    record = {"synth": {"wall_s": 10.0},  # recorded without a start: counted whole
+              "a": {"started": 100.0, "wall_s": 50.0}, "b": {"started": 120.0, "wall_s": 50.0},
+              "c": {"started": 200.0, "wall_s": 5.0}}
+    assert elapsed(record) == 10.0 + 70.0 + 5.0

@@ -97,3 +97,16 @@ def test_diagnose_and_its_markdown():
     md = "\n".join(diagnostics_markdown(got))
     assert "oracle: best of all 60 frame candidates" in md
     assert f"at most {float(M):.3f} m of minFDE" in md
+
+
+def test_missing_frames_are_not_candidates():
+    traj, logits, gt, mask = case()
+    frame_mask = np.ones(traj.shape[:2], dtype=bool)
+    frame_mask[:, 0] = False  # the exact mode's frame is missing (the cache holds zeros)
+    traj[:, 0] = 0.0
+    assert oracle(traj, gt, mask, frame_mask)[f"minFDE{M * K}"] == pytest.approx(2.0)
+    frames = per_frame(V50_60, traj, logits, gt, mask, frame_mask)
+    assert frames[0]["agents"] == 0 and np.isnan(frames[0]["minFDE6"])
+    assert frames[1]["agents"] == len(gt) and frames[1]["minFDE6"] == pytest.approx(2.0)
+    gaps = diversity(traj, np.ones(len(gt), dtype=bool), frame_mask)
+    assert np.isnan(gaps[0]) and gaps[1] == pytest.approx(M - 2.0)
