@@ -40,7 +40,9 @@ PROVENANCE_KEYS = ("variant", "base_sha256", "cache_fingerprint", "val_cache_fin
 #: What an aggregation decoder reads: the primary base's M frames (``temporal``), the R bases'
 #: mean at the latest frame (``model``) or at every frame (``dual``); ``pipeline.ensemble.cache``
 #: builds the last two.
-INPUTS: tuple[str, ...] = ("temporal", "model", "dual")
+INPUTS: tuple[str, ...] = ("temporal", "model", "dual", "latest")
+#: The inputs that read other bases' caches (``--ensemble-base-ckpts``).
+ENSEMBLE_INPUTS: tuple[str, ...] = ("model", "dual")
 #: Ensemble provenance; decoders saved before model ensembling existed read as temporal ones.
 ENSEMBLE_DEFAULTS: dict[str, Any] = {"input": "temporal", "ensemble": ()}
 

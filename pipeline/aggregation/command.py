@@ -28,6 +28,7 @@ from torch import Tensor
 
 from model.aggregation.checkpoint import (
     ENSEMBLE_DEFAULTS,
+    ENSEMBLE_INPUTS,
     INPUTS,
     check_aggregation,
     check_ensemble,
@@ -67,7 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "agg-<variant>-<input>-<agg> for an ensemble)")
     parser.add_argument("--input", choices=INPUTS, default="temporal",
                         help="temporal: the base's M frames; model: the mean over the ensemble's "
-                             "bases at the latest frame; dual: that mean at every frame")
+                             "bases at the latest frame; dual: that mean at every frame; "
+                             "latest: the latest frame alone (a control for temporal)")
     add_ensemble_arguments(parser)
     parser.add_argument("--seed", type=int, default=2023)
     parser.add_argument("--epochs", type=int, default=DEFAULTS["epochs"])
@@ -152,9 +154,9 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
 
 def check_input(args: argparse.Namespace) -> None:
     """An ensemble input needs other bases; the temporal one takes none."""
-    if args.input == "temporal" and args.ensemble_base_ckpts:
+    if args.input not in ENSEMBLE_INPUTS and args.ensemble_base_ckpts:
         raise InputError("--ensemble-base-ckpts needs --input model or dual")
-    if args.input != "temporal" and not args.ensemble_base_ckpts:
+    if args.input in ENSEMBLE_INPUTS and not args.ensemble_base_ckpts:
         raise InputError(f"--input {args.input} needs --ensemble-base-ckpts")
 
 

@@ -135,6 +135,10 @@ class EnsembleBatch:
             raise ValueError(f"unknown input {kind!r}; choose one of {INPUTS}")
         if kind == "temporal":
             return self.primary
+        if kind == "latest":  # the control: the same decoder fed the latest frame alone
+            mask = self.primary.frame_mask.clone()
+            mask[:, :-1] = False
+            return dataclasses.replace(self.primary, frame_mask=mask)
         queries, mask = model_mean(self.mode_queries, self.frame_mask)
         if kind == "model":
             mask = mask.clone()

@@ -23,7 +23,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.aggregation.checkpoint import check_aggregation, check_ensemble, load_aggregation
+from model.aggregation.checkpoint import (
+    ENSEMBLE_INPUTS,
+    check_aggregation,
+    check_ensemble,
+    load_aggregation,
+)
 from model.aggregation.decoder import AggregationDecoder
 from model.checkpoint import check_base_variant, read_base_config, sha256_file
 from model.config import QCNetConfig
@@ -138,7 +143,7 @@ def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
                                   f"not {variant.name}")
         if base is not None:
             check_aggregation(hparams, path, base, variant)
-        if hparams["input"] != "temporal":
+        if hparams["input"] in ENSEMBLE_INPUTS:
             if not member_shas:
                 raise EvaluationError(f"{path}: a {hparams['input']}-ensemble decoder; pass "
                                       "its other bases with --ensemble-base-ckpts")

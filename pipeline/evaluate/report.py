@@ -40,7 +40,9 @@ from pipeline.evaluate.metrics import (
 #: Row-name prefixes of the model-ensemble rows (R bases, the latest frame) and the dual ones.
 MODEL_ENS = "model_ens_"
 DUAL_ENS = "dual_ens_"
-_LEARNED_PREFIX = {"temporal": "", "model": MODEL_ENS, "dual": DUAL_ENS}
+#: ``latest``: the control, the decoder recipe fed only the latest frame's queries.
+LATEST_ONLY = "latest_only_"
+_LEARNED_PREFIX = {"temporal": "", "model": MODEL_ENS, "dual": DUAL_ENS, "latest": LATEST_ONLY}
 
 
 def learned_row(input: str, agg: str) -> str:
@@ -70,7 +72,9 @@ METHOD_LABELS = {BASELINE: "Single frame (latest frame's 6 modes)",
                  MODEL_ENS + "kmeans": "ModelEns w/ TrajAgg (K-means)",
                  MODEL_ENS + "weighted_kmeans": "ModelEns w/ TrajAgg (weighted K-means)",
                  **{learned_row(i, a): f"{text} w/ LearnAgg ({op})"
-                    for i, text in _INPUT_LABELS.items() for a, op in _OPERATIONS.items()}}
+                    for i, text in _INPUT_LABELS.items() for a, op in _OPERATIONS.items()},
+                 **{learned_row("latest", a): "Control: the same decoder recipe on the latest "
+                    f"frame alone ({op})" for a, op in _OPERATIONS.items()}}
 
 # The paper's own figures, copied from its tables as data: K.-Y. Hong, C.-C. Wang, W.-C. Lin,
 # "Multi-modal Motion Prediction using Temporal Ensembling with Learning-based Aggregation"
@@ -293,6 +297,15 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
         raise EvaluationError(f"learned rows {unknown} have no metrics")
     others = {name: r for name, r in rows.items() if name != baseline}
     diffs = paired_differences(rows[baseline], others, n_resamples, seed, level)
+    # Each temporal row against its latest-frame-only control: what the earlier frames add.
+    contrasts = {}
+    for name in rows:
+        if name.startswith(LATEST_ONLY) and name.removeprefix(LATEST_ONLY) in rows:
+            temporal = name.removeprefix(LATEST_ONLY)
+            contrasts[temporal] = {"control": name, **{m: {**asdict(d), "relative": d.relative}
+                                   for m, d in paired_differences(
+                                       rows[name], {temporal: rows[temporal]}, n_resamples,
+                                       seed, level)[temporal].items()}}
     traj_rows = [baseline] + [n for n in TRAJECTORY_METHODS if n in rows]
     # The paper's main comparison is its element-wise-add row; without one, the first learned.
     main = [baseline] + ([LEARNED_ADD] if LEARNED_ADD in learned else learned[:1])
@@ -321,6 +334,7 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
         "bootstrap": {"n_resamples": n_resamples, "seed": seed, "level": level},
         "paired_differences": {name: {m: {**asdict(d), "relative": d.relative}
                                       for m, d in per.items()} for name, per in diffs.items()},
+        "contrasts": contrasts,
         "miss_counts": {name: asdict(miss_counts(rows[baseline]["minFDE6"], r["minFDE6"]))
                         for name, r in others.items()},
         "tables": {name: {"rows": names, "paper": _paper_block(beside[name])
@@ -430,6 +444,16 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
               "|---" * (len(METRICS) + 1) + "|"]
     for name, per in report["paired_differences"].items():
         lines.append(f"| `{name}` | " + " | ".join(_fmt_diff(m, per[m]) for m in METRICS) + " |")
+    if report.get("contrasts"):
+        lines += ["", "## The frames against the decoder's extra training", "",
+                  "Each temporal decoder minus its control (the same recipe fed the latest "
+                  "frame alone), paired per scenario [95% interval]: what the 9 earlier "
+                  "frames add beyond training the decoder on the cache.", "",
+                  "| Method - control | " + " | ".join(METRIC_LABELS[m] for m in METRICS)
+                  + " |", "|---" * (len(METRICS) + 1) + "|"]
+        for name, c in report["contrasts"].items():
+            lines.append(f"| `{name}` - `{c['control']}` | "
+                         + " | ".join(_fmt_diff(m, c[m]) for m in METRICS) + " |")
     lines += ["", "## Missing behaviours", "",
               f"Scenarios by miss (minFDE6 > {MISS_THRESHOLD_M:g} m), baseline vs method.", "",
               "| Method | baseline misses, method hits | baseline hits, method misses | "

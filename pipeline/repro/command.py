@@ -54,8 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def paths(work: Path, run: VariantRun) -> dict[str, Path]:
     v = run.variant
+    control = {} if run.control_agg is None else {
+        "control": work / "checkpoints" / f"agg-{v}-latest-{run.control_agg}" / "agg.ckpt"}
     return {"base": work / "checkpoints" / f"base-{v}" / "base.ckpt",
-            **{f"agg-{a}": work / "checkpoints" / f"agg-{v}-{a}" / "agg.ckpt" for a in run.aggs}}
+            **{f"agg-{a}": work / "checkpoints" / f"agg-{v}-{a}" / "agg.ckpt" for a in run.aggs},
+            **control}
 
 
 def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list[Stage]:
@@ -85,17 +88,21 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list
                 "cache-queries", "--variant", v, "--split", split, "--base-ckpt", str(p["base"]),
                 "--shards", str(shards), "--out", str(cache), "--device", profile.cache_device,
                 *limit), cache / v / f"{split}.zarr"))
-        for agg in run.aggs:
-            plan.append(Stage(f"train-agg-{v}-{agg}", (
+        decoders = [(f"train-agg-{v}-{a}", a, p[f"agg-{a}"], ()) for a in run.aggs]
+        if run.control_agg is not None:
+            decoders.append((f"train-agg-{v}-latest-{run.control_agg}", run.control_agg,
+                             p["control"], ("--input", "latest")))
+        for name, agg, ckpt, extra in decoders:
+            plan.append(Stage(name, (
                 "train-agg", "--variant", v, "--agg", agg, "--cache", str(cache),
-                "--base-ckpt", str(p["base"]), "--out", str(p[f"agg-{agg}"].parent),
+                "--base-ckpt", str(p["base"]), "--out", str(ckpt.parent),
                 "--seed", str(profile.agg_seed), "--epochs", str(profile.agg_epochs),
-                "--select-split", SELECT_SPLIT, *profile.devices[:2], "--devices", "1"),
-                p[f"agg-{agg}"], single_process=True))
+                "--select-split", SELECT_SPLIT, *extra, *profile.devices[:2], "--devices", "1"),
+                ckpt, single_process=True))
         plan.append(Stage(f"eval-{v}", (
             "eval-val", "--variant", v, "--split", SCORED_SPLIT, "--cache", str(cache),
             "--shards", str(shards), "--base-ckpt", str(p["base"]), "--agg-ckpts",
-            *(str(p[f"agg-{a}"]) for a in run.aggs), "--av2-root", str(root), "--out",
+            *(str(ckpt) for _, _, ckpt, _ in decoders), "--av2-root", str(root), "--out",
             str(out), "--name", f"{v}-{SCORED_SPLIT}", "--n-resamples",
             str(profile.n_resamples), "--device", profile.cache_device),
             out / f"{v}-{SCORED_SPLIT}.json"))

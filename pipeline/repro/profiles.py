@@ -15,6 +15,9 @@ class VariantRun:
     train_cache_limit: int | None  # first N train scenarios cached (None: all)
     aggs: tuple[str, ...]
     label: str = ""  # e.g. "smaller run" when it is sized below the protocol's main run
+    # The control decoder: this aggregation's recipe fed only the latest frame (--input
+    # latest), which separates the frames' contribution from the decoder's extra training.
+    control_agg: str | None = "add"
 
 
 @dataclass(frozen=True)
@@ -41,7 +44,7 @@ CPU = Profile(
     runs=(VariantRun("50_60", base_epochs=3, base_windows=3000, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn")),
           VariantRun("40_70", base_epochs=3, base_windows=3000, train_cache_limit=1000,
-                     aggs=("add",), label="smaller run")))
+                     aggs=("add",), label="smaller run", control_agg=None)))
 
 GPU = Profile(
     name="gpu", train=22400, val=10000, select_fraction=0.1,

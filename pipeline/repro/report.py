@@ -65,6 +65,7 @@ def summarise_run(run: VariantRun, work: Path, out: Path) -> dict[str, Any] | No
         "secondary": {m: diffs[PRIMARY[0]][m] for m in SECONDARY} if primary else {},
         "methods": {n: m["means"] for n, m in report["methods"].items()},
         "minFDE6_vs_baseline": {n: d["minFDE6"] for n, d in diffs.items()},
+        "contrasts": report.get("contrasts", {}),
         "diagnostics": report["diagnostics"],
         "cross_attn_open": {n: g["attn_postnorm.weight"] >= CLOSED_GAIN_RMS
                             for n, g in gains.items()},
@@ -98,6 +99,11 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
                      f"{100 * m['MR6']:.2f}% | {m['brier_minFDE6']:.3f} | {m['minFDE1']:.3f} | "
                      + (_diff(d, "minFDE6") if d else "-") + " |")
     lines.append("")
+    for name, c in s["contrasts"].items():
+        lines += [f"The frames against the decoder's extra training (exploratory, "
+                  f"`docs/repro.md` amendment): `{name}` minus `{c['control']}` (the same "
+                  f"recipe fed the latest frame alone), minFDE6 {_diff(c['minFDE6'], 'minFDE6')}, "
+                  f"MR6 {_diff(c['MR6'], 'MR6')}.", ""]
     base = s["base_training"]
     if base is not None:
         lines += [f"Base training: {base['wall_s'] / 60:.0f} min; on `{sel['base']}` (all 60 "

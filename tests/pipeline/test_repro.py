@@ -31,7 +31,8 @@ def test_the_study_runs_every_stage_and_reports(study):
     # Checkpoints chosen on the carved split, the report scored on val.
     assert run["selection"] == {"scored": "val", "base": "select",
                                 "decoders": {"learned_add": "select",
-                                             "learned_cross_attn": "select"}}
+                                             "learned_cross_attn": "select",
+                                             "latest_only_learned_add": "select"}}
     assert run["primary"]["decision"]
     assert set(run["secondary"]) == {"minADE6", "MR6", "brier_minFDE6", "minFDE1"}
     assert set(run["cross_attn_open"]) == {"learned_cross_attn"}
@@ -78,7 +79,8 @@ def test_decoder_stages_are_grouped_to_run_side_by_side(tmp_path):
     from pipeline.repro.command import side_by_side
     plan = stages(CPU, tmp_path, tmp_path / "out", ["50_60"])
     groups = [[s.name for s in g] for g in side_by_side(plan)]
-    assert ["train-agg-50_60-add", "train-agg-50_60-mean", "train-agg-50_60-cross_attn"] in groups
+    assert ["train-agg-50_60-add", "train-agg-50_60-mean", "train-agg-50_60-cross_attn",
+            "train-agg-50_60-latest-add"] in groups
     assert all(len(g) == 1 for g in groups if not g[0].startswith("train-agg"))
 
 
@@ -88,3 +90,12 @@ def test_elapsed_counts_side_by_side_stages_once():
               "a": {"started": 100.0, "wall_s": 50.0}, "b": {"started": 120.0, "wall_s": 50.0},
               "c": {"started": 200.0, "wall_s": 5.0}}
     assert elapsed(record) == 10.0 + 70.0 + 5.0
+
+
+def test_the_gpu_profile_runs_every_stage_on_the_gpu(tmp_path):
+    from pipeline.repro.profiles import GPU
+    plan = stages(GPU, tmp_path, tmp_path / "out", ["50_60", "40_70"])
+    by_name = {s.name: s.argv for s in plan}
+    assert "gpu" in by_name["train-base-50_60"] and "gpu" in by_name["train-agg-40_70-add"]
+    assert by_name["cache-40_70-val"][-2:] == ("--device", "cuda")
+    assert "--max-train-windows" not in by_name["train-base-50_60"]

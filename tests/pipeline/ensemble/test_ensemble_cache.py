@@ -62,9 +62,15 @@ def test_reader_averages_the_models_per_frame(ensemble):
     model = both.input("model")
     assert not model.frame_mask[:, :-1].any() and model.frame_mask[:, -1].all()
     assert torch.equal(model.mode_queries[:, -1], dual.mode_queries[:, -1])
+    # The control reads the primary's own latest-frame queries and no other base.
+    primary_mask = both.primary.frame_mask.clone()
+    latest = both.input("latest")
+    assert torch.equal(latest.frame_mask, model.frame_mask)
+    assert torch.equal(latest.mode_queries, a.mode_queries)
+    assert torch.equal(both.primary.frame_mask, primary_mask)  # left alone
     # Everything else is the primary's batch: its scene, ground truth and baseline.
     assert both.input("temporal") is both.primary
-    for batch in (dual, model):
+    for batch in (dual, model, latest):
         assert torch.equal(batch.gt, a.gt) and torch.equal(batch.traj, a.traj)
         assert torch.equal(batch.inputs.x_pl, a.inputs.x_pl)
         assert batch.track_id == a.track_id

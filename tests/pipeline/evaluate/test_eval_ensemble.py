@@ -191,3 +191,5 @@ def test_train_agg_checks_the_input_against_the_members(world):
         main(["train-agg", *world["primary"], "--input", "model", *TRAIN])
     with pytest.raises(InputError, match="needs --input model or dual"):
         main(["train-agg", *world["primary"], *world["members"], *TRAIN])
+    with pytest.raises(InputError, match="needs --input model or dual"):
+        main(["train-agg", *world["primary"], *world["members"], "--input", "latest", *TRAIN])

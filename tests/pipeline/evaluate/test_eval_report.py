@@ -141,3 +141,20 @@ def test_markdown_names_the_selection_split_and_flags_selection_on_the_scored_on
     md = to_markdown({**report, "selection": same})
     assert "the base: unknown (trained elsewhere)" in md
     assert f"`{LEARNED_ADD}` chosen on the scored split itself" in md
+
+
+def test_a_latest_frame_control_gets_its_paired_contrast():
+    from pipeline.evaluate.report import LATEST_ONLY, to_markdown
+    cand, logits, gt, learned, ids = streaming_case(V50_60)
+    control = LATEST_ONLY + LEARNED_ADD
+    learned[control] = (cand[:, -1], logits[:, -1])  # the latest frame's own modes
+    ev = evaluate(V50_60, cand, logits, gt, None, learned, ids, DATASET, n_resamples=200)
+    contrast = ev.report["contrasts"][LEARNED_ADD]
+    assert contrast["control"] == control and set(ev.report["contrasts"]) == {LEARNED_ADD}
+    # The control equals the baseline here, so the contrast is the baseline difference.
+    expected = ev.report["paired_differences"][LEARNED_ADD]["minFDE6"]
+    assert contrast["minFDE6"]["difference"] == pytest.approx(expected["difference"])
+    assert contrast["minFDE6"]["low"] == pytest.approx(expected["low"])
+    assert control in ev.report["tables"]["learned_aggregation"]["rows"]
+    md = to_markdown(ev.report)
+    assert f"| `{LEARNED_ADD}` - `{control}` |" in md
