@@ -92,6 +92,8 @@ def save_aggregation(decoder: AggregationDecoder, path: str | os.PathLike,
                "input": provenance.get("input", ENSEMBLE_DEFAULTS["input"]),
                # The split whose minFDE chose the checkpoint (val for older checkpoints).
                "select_split": provenance.get("select_split", "val"),
+               # cross_attn's init (decoders from before the choice were zero-initialised).
+               "agg_init": provenance.get("agg_init", "zero"),
                "ensemble": [dict(m) for m in provenance.get("ensemble", ())]}
     return write_checkpoint(decoder, hparams, path)
 

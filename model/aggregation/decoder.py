@@ -36,11 +36,14 @@ class AggregationDecoder(QCNetDecoder):
     Args:
         config: the base's configuration (the decoder predicts its F steps).
         agg: one of ``AGGREGATIONS``.
+        zero_init: ``cross_attn`` only: start the aggregation layer as the identity (zero
+            post-norm gains) rather than with its standard initialisation.
         horizon: the evaluated part of the F predicted steps (``variant.horizon_slice`` of
             the latest step); outputs and the loss cover only these H steps.
     """
 
-    def __init__(self, config: QCNetConfig, agg: str, horizon: slice) -> None:
+    def __init__(self, config: QCNetConfig, agg: str, horizon: slice,
+                 zero_init: bool = True) -> None:
         super().__init__(config)
         if agg not in AGGREGATIONS:
             raise ValueError(f"unknown aggregation {agg!r}; choose one of {AGGREGATIONS}")
@@ -53,10 +56,13 @@ class AggregationDecoder(QCNetDecoder):
             )
             # Zero post-norms make both residual branches vanish: the layer starts as the
             # identity, so the decoder starts as the base decoder and learns what to take
-            # from the cached queries (the gains get gradients from the first step).
-            for norm in (self.agg_attn_layer.attn_postnorm, self.agg_attn_layer.ff_postnorm):
-                torch.nn.init.zeros_(norm.weight)
-                torch.nn.init.zeros_(norm.bias)
+            # from the cached queries. With the paper's learning rate the gains barely grow
+            # (docs/repro.md), so training uses the layer's standard init (zero_init=False).
+            if zero_init:
+                for norm in (self.agg_attn_layer.attn_postnorm,
+                             self.agg_attn_layer.ff_postnorm):
+                    torch.nn.init.zeros_(norm.weight)
+                    torch.nn.init.zeros_(norm.bias)
 
     def forward(self, batch: CacheBatch) -> dict[str, Tensor]:
         """A cache batch -> outputs over the horizon (see ``aggregate_decode``)."""

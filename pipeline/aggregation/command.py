@@ -52,6 +52,7 @@ from pipeline.train.module import add_select_argument, add_trainer_arguments, ru
 
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
 # base's weight decay and cosine annealing, batch 32.
+AGG_INITS = ("standard", "zero")
 DEFAULTS = {"epochs": 8, "batch_size": 32, "lr": 2.5e-4, "weight_decay": 1e-4}
 
 
@@ -78,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weight-decay", type=float, default=DEFAULTS["weight_decay"])
     parser.add_argument("--max-train-samples", type=int, default=None,
                         help="train on at most about this many samples per epoch")
+    parser.add_argument("--agg-init", choices=AGG_INITS, default="standard",
+                        help="cross_attn's aggregation layer: standard (its usual init) or "
+                             "zero (post-norm gains 0: starts as the identity; they barely "
+                             "open at the paper's learning rate, docs/repro.md)")
     add_select_argument(parser)
     add_trainer_arguments(parser)
 
@@ -188,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
     hparams = {
         "agg": args.agg, "variant": variant.name, "base_sha256": base_sha,
         "cache_fingerprint": train_fps[0], "val_cache_fingerprint": val_fps[0],
-        "input": args.input, "select_split": args.select_split,
+        "input": args.input, "select_split": args.select_split, "agg_init": args.agg_init,
         "ensemble": [{"name": member_name(c), "base_sha256": sha, "cache_fingerprint": t,
                       "val_cache_fingerprint": v} for c, sha, t, v in zip(
                           args.ensemble_base_ckpts, member_shas, train_fps[1:], val_fps[1:],

@@ -39,7 +39,8 @@ class AggregationModule(L.LightningModule):
         variant = get_variant(hparams["variant"])
         self.config = QCNetConfig.from_hparams(dict(hparams["base_hparams"]))
         self.net = AggregationDecoder(self.config, hparams["agg"],
-                                      variant.horizon_slice(variant.latest_step))
+                                      variant.horizon_slice(variant.latest_step),
+                                      zero_init=hparams.get("agg_init", "zero") == "zero")
 
     def forward(self, batch: CacheBatch) -> dict[str, torch.Tensor]:
         return self.net(batch)

@@ -148,7 +148,7 @@ def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
                 raise EvaluationError(f"{path}: a {hparams['input']}-ensemble decoder; pass "
                                       "its other bases with --ensemble-base-ckpts")
             check_ensemble(hparams, str(path), [{"base_sha256": s} for s in member_shas])
-        name = learned_row(hparams["input"], hparams["agg"])
+        name = learned_row(hparams["input"], hparams["agg"], hparams.get("agg_init", "zero"))
         if name in decoders:
             raise EvaluationError(f"{path}: a second decoder for the row {name}")
         decoders[name] = Learned(decoder, hparams["input"], hparams.get("select_split", "val"))

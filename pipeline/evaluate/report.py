@@ -45,10 +45,16 @@ LATEST_ONLY = "latest_only_"
 _LEARNED_PREFIX = {"temporal": "", "model": MODEL_ENS, "dual": DUAL_ENS, "latest": LATEST_ONLY}
 
 
-def learned_row(input: str, agg: str) -> str:
-    """The row of a decoder trained with aggregation ``agg`` on ``input`` (temporal, model or
-    dual; see ``pipeline.ensemble.cache``), e.g. ``learned_add``, ``dual_ens_learned_add``."""
-    return f"{_LEARNED_PREFIX[input]}learned_{agg}"
+ZERO_INIT = "_zero_init"
+
+
+def learned_row(input: str, agg: str, init: str = "standard") -> str:
+    """The row of a decoder trained with aggregation ``agg`` on ``input`` (temporal, model,
+    dual or latest; see ``pipeline.ensemble.cache``), e.g. ``learned_add``,
+    ``dual_ens_learned_add``; a ``cross_attn`` decoder trained from the zero init (``init``)
+    gets its own row, ``learned_cross_attn_zero_init``."""
+    suffix = ZERO_INIT if agg == "cross_attn" and init == "zero" else ""
+    return f"{_LEARNED_PREFIX[input]}learned_{agg}{suffix}"
 
 
 #: Row names. Learned rows are named by the caller; these have fixed meanings.
@@ -74,7 +80,9 @@ METHOD_LABELS = {BASELINE: "Single frame (latest frame's 6 modes)",
                  **{learned_row(i, a): f"{text} w/ LearnAgg ({op})"
                     for i, text in _INPUT_LABELS.items() for a, op in _OPERATIONS.items()},
                  **{learned_row("latest", a): "Control: the same decoder recipe on the latest "
-                    f"frame alone ({op})" for a, op in _OPERATIONS.items()}}
+                    f"frame alone ({op})" for a, op in _OPERATIONS.items()},
+                 **{learned_row(i, "cross_attn", "zero"): f"{text} w/ LearnAgg (cross-attention, "
+                    "zero-initialised gains)" for i, text in _INPUT_LABELS.items()}}
 
 # The paper's own figures, copied from its tables as data: K.-Y. Hong, C.-C. Wang, W.-C. Lin,
 # "Multi-modal Motion Prediction using Temporal Ensembling with Learning-based Aggregation"

@@ -52,13 +52,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--list", action="store_true", help="print the stages and exit")
 
 
+def decoder_runs(run: VariantRun) -> list[tuple[str, str, tuple[str, ...]]]:
+    """(name suffix, aggregation, extra train-agg options) of each decoder of a run."""
+    out = []
+    for agg in run.aggs:
+        inits = run.cross_attn_inits if agg == "cross_attn" else ("standard",)
+        for init in inits:
+            # The zero-init cross_attn run keeps the protocol's first name.
+            suffix = agg if agg != "cross_attn" or init == "zero" else f"{agg}-{init}"
+            out.append((suffix, agg, ("--agg-init", init)))
+    if run.control_agg is not None:
+        out.append((f"latest-{run.control_agg}", run.control_agg, ("--input", "latest")))
+    return out
+
+
 def paths(work: Path, run: VariantRun) -> dict[str, Path]:
     v = run.variant
-    control = {} if run.control_agg is None else {
-        "control": work / "checkpoints" / f"agg-{v}-latest-{run.control_agg}" / "agg.ckpt"}
     return {"base": work / "checkpoints" / f"base-{v}" / "base.ckpt",
-            **{f"agg-{a}": work / "checkpoints" / f"agg-{v}-{a}" / "agg.ckpt" for a in run.aggs},
-            **control}
+            **{suffix: work / "checkpoints" / f"agg-{v}-{suffix}" / "agg.ckpt"
+               for suffix, _, _ in decoder_runs(run)}}
 
 
 def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list[Stage]:
@@ -88,10 +100,8 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list
                 "cache-queries", "--variant", v, "--split", split, "--base-ckpt", str(p["base"]),
                 "--shards", str(shards), "--out", str(cache), "--device", profile.cache_device,
                 *limit), cache / v / f"{split}.zarr"))
-        decoders = [(f"train-agg-{v}-{a}", a, p[f"agg-{a}"], ()) for a in run.aggs]
-        if run.control_agg is not None:
-            decoders.append((f"train-agg-{v}-latest-{run.control_agg}", run.control_agg,
-                             p["control"], ("--input", "latest")))
+        decoders = [(f"train-agg-{v}-{suffix}", agg, p[suffix], extra)
+                    for suffix, agg, extra in decoder_runs(run)]
         for name, agg, ckpt, extra in decoders:
             plan.append(Stage(name, (
                 "train-agg", "--variant", v, "--agg", agg, "--cache", str(cache),

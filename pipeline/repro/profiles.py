@@ -18,6 +18,9 @@ class VariantRun:
     # The control decoder: this aggregation's recipe fed only the latest frame (--input
     # latest), which separates the frames' contribution from the decoder's extra training.
     control_agg: str | None = "add"
+    # cross_attn is trained once per init (train-agg --agg-init): "zero" was the protocol's
+    # first run, "standard" its amendment's fix (docs/repro.md).
+    cross_attn_inits: tuple[str, ...] = ("standard",)
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,7 @@ class Profile:
 CPU = Profile(
     name="cpu", train=2240, val=1000, select_fraction=0.1,
     runs=(VariantRun("50_60", base_epochs=3, base_windows=3000, train_cache_limit=None,
-                     aggs=("add", "mean", "cross_attn")),
+                     aggs=("add", "mean", "cross_attn"), cross_attn_inits=("zero", "standard")),
           VariantRun("40_70", base_epochs=3, base_windows=3000, train_cache_limit=1000,
                      aggs=("add",), label="smaller run", control_agg=None)))
 
@@ -58,7 +61,7 @@ GPU = Profile(
 TINY = Profile(
     name="tiny", train=10, val=4, select_fraction=0.2,
     runs=(VariantRun("50_60", base_epochs=1, base_windows=8, train_cache_limit=None,
-                     aggs=("add", "cross_attn")),),
+                     aggs=("add", "cross_attn"), cross_attn_inits=("zero", "standard")),),
     agg_epochs=1, devices=("--accelerator", "cpu", "--devices", "1"), n_resamples=50)
 
 PROFILES = {p.name: p for p in (CPU, GPU, TINY)}

@@ -31,11 +31,12 @@ def test_the_study_runs_every_stage_and_reports(study):
     # Checkpoints chosen on the carved split, the report scored on val.
     assert run["selection"] == {"scored": "val", "base": "select",
                                 "decoders": {"learned_add": "select",
+                                             "learned_cross_attn_zero_init": "select",
                                              "learned_cross_attn": "select",
                                              "latest_only_learned_add": "select"}}
     assert run["primary"]["decision"]
     assert set(run["secondary"]) == {"minADE6", "MR6", "brier_minFDE6", "minFDE1"}
-    assert set(run["cross_attn_open"]) == {"learned_cross_attn"}
+    assert set(run["cross_attn_open"]) == {"learned_cross_attn", "learned_cross_attn_zero_init"}
     diagnostics = run["diagnostics"]
     assert len(diagnostics["per_frame"]) == 10 and diagnostics["oracle"]["pool"] == 60
     assert diagnostics["oracle"]["minFDE60"] <= diagnostics["latest_frame"]["minFDE6"]
@@ -80,7 +81,7 @@ def test_decoder_stages_are_grouped_to_run_side_by_side(tmp_path):
     plan = stages(CPU, tmp_path, tmp_path / "out", ["50_60"])
     groups = [[s.name for s in g] for g in side_by_side(plan)]
     assert ["train-agg-50_60-add", "train-agg-50_60-mean", "train-agg-50_60-cross_attn",
-            "train-agg-50_60-latest-add"] in groups
+            "train-agg-50_60-cross_attn-standard", "train-agg-50_60-latest-add"] in groups
     assert all(len(g) == 1 for g in groups if not g[0].startswith("train-agg"))
 
 

@@ -115,3 +115,13 @@ def test_add_and_mean_formulas(make_decoder):
 def test_unknown_aggregation_is_refused(base, variant):
     with pytest.raises(ValueError, match="unknown aggregation"):
         AggregationDecoder(base.config, "max", variant.horizon_slice(variant.latest_step))
+
+
+def test_cross_attn_init_choice(make_decoder, base, variant):
+    from model.aggregation.decoder import AggregationDecoder
+    horizon = variant.horizon_slice(variant.latest_step)
+    zero = AggregationDecoder(base.config, "cross_attn", horizon)
+    standard = AggregationDecoder(base.config, "cross_attn", horizon, zero_init=False)
+    for branch in ("attn_postnorm", "ff_postnorm"):
+        assert not getattr(zero.agg_attn_layer, branch).weight.any()
+        assert (getattr(standard.agg_attn_layer, branch).weight == 1).all()
