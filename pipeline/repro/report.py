@@ -113,10 +113,11 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
                   f"{base.get('val_cv_minFDE', float('nan')):.3f} m for constant velocity.", ""]
     lines += [line.replace("## ", "### ") for line in diagnostics_markdown(s["diagnostics"])]
     for name, is_open in s["cross_attn_open"].items():
+        rms = s["diagnostics"]["gains"][name]["attn_postnorm.weight"]
         lines.append(f"- `{name}`: the attention branch is "
                      + ("open" if is_open else "**switched off**")
-                     + f" by the protocol's rule (attention post-norm gain RMS >= "
-                     f"{CLOSED_GAIN_RMS}).")
+                     + f" by the protocol's rule (attention post-norm gain RMS {rms:.4f} "
+                     + (">=" if is_open else "<") + f" {CLOSED_GAIN_RMS}).")
     lines.append("")
     lines += [f"![{Path(f).stem}]({Path(f).relative_to(out).as_posix()})"
               for f in s["figures"] if Path(f).is_relative_to(out)]
