@@ -91,7 +91,8 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list
             "train-base", "--variant", v, "--config", profile.base_config, "--shards",
             str(shards), "--out", str(p["base"].parent), "--seed", str(profile.base_seed),
             "--epochs", str(run.base_epochs), "--batch-size", str(profile.base_batch_size),
-            *windows, "--select-split", SELECT_SPLIT, *profile.devices, *profile.base_extra),
+            *windows, "--select-split", SELECT_SPLIT, "--accelerator", profile.accelerator,
+            "--devices", str(profile.base_devices)),
             p["base"]))
         for split in ("train", SELECT_SPLIT, SCORED_SPLIT):
             limit = (("--limit", str(run.train_cache_limit))
@@ -107,7 +108,8 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list
                 "train-agg", "--variant", v, "--agg", agg, "--cache", str(cache),
                 "--base-ckpt", str(p["base"]), "--out", str(ckpt.parent),
                 "--seed", str(profile.agg_seed), "--epochs", str(profile.agg_epochs),
-                "--select-split", SELECT_SPLIT, *extra, *profile.devices[:2], "--devices", "1"),
+                "--select-split", SELECT_SPLIT, *extra, "--accelerator", profile.accelerator,
+                "--devices", "1"),
                 ckpt, single_process=True))
         plan.append(Stage(f"eval-{v}", (
             "eval-val", "--variant", v, "--split", SCORED_SPLIT, "--cache", str(cache),

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 
 @dataclass(frozen=True)
@@ -36,10 +36,10 @@ class Profile:
     agg_epochs: int = 8
     base_config: str = "small"
     base_batch_size: int = 4
-    devices: tuple[str, ...] = ("--accelerator", "cpu", "--devices", "2")
+    accelerator: str = "cpu"  # Lightning's, for the base and the decoders
+    base_devices: int = 2  # the base trains on this many processes; each decoder on one
     cache_device: str = "cpu"
     n_resamples: int = 2000
-    base_extra: tuple[str, ...] = field(default=())
 
 
 CPU = Profile(
@@ -55,13 +55,13 @@ GPU = Profile(
                      aggs=("add", "mean", "cross_attn")),
           VariantRun("40_70", base_epochs=30, base_windows=None, train_cache_limit=None,
                      aggs=("add", "cross_attn"))),
-    base_batch_size=32, devices=("--accelerator", "gpu", "--devices", "1"), cache_device="cuda")
+    base_batch_size=32, accelerator="gpu", base_devices=1, cache_device="cuda")
 
 #: For the test suite only: every stage on a handful of scenarios; its numbers mean nothing.
 TINY = Profile(
     name="tiny", train=10, val=4, select_fraction=0.2,
     runs=(VariantRun("50_60", base_epochs=1, base_windows=8, train_cache_limit=None,
                      aggs=("add", "cross_attn"), cross_attn_inits=("zero", "standard")),),
-    agg_epochs=1, devices=("--accelerator", "cpu", "--devices", "1"), n_resamples=50)
+    agg_epochs=1, base_devices=1, n_resamples=50)
 
 PROFILES = {p.name: p for p in (CPU, GPU, TINY)}
