@@ -13,18 +13,24 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
 from torch import nn
 
+from model.metrics import constant_velocity as cv_extrapolation
 from model.variant import Variant
 from pipeline.evaluate.aggregation import softmax
 from pipeline.evaluate.metrics import agent_metrics, kept_agents, summarise
 
-_CHUNK = 2048
+#: What the diagnostics report of a set of modes (minADE/minFDE/MR of its best mode).
+SCORES = ("minADE6", "minFDE6", "MR6")
 
 
-def _chunked(s: int):
-    return (slice(lo, lo + _CHUNK) for lo in range(0, s, _CHUNK))
+def _means(traj: NDArray, prob: NDArray, gt: NDArray, gt_mask: NDArray) -> dict[str, float]:
+    """:data:`SCORES` of ``traj [S, K, H, 2]`` averaged over the kept agents (agent_metrics
+    bounds its own memory)."""
+    means = summarise(agent_metrics(traj, prob, gt, gt_mask))
+    return {key: means[key] for key in SCORES}
 
 
 def oracle(candidates: NDArray, gt: NDArray, gt_mask: NDArray,
@@ -36,13 +42,9 @@ def oracle(candidates: NDArray, gt: NDArray, gt_mask: NDArray,
     if frame_mask is not None:
         candidates = np.where(np.asarray(frame_mask, bool)[:, :, None, None, None], candidates,
                               candidates[:, -1:])
-    parts = []
-    for sl in _chunked(s):
-        pool = candidates[sl].reshape(-1, m * k, *candidates.shape[-2:])
-        uniform = np.full(pool.shape[:2], 1.0 / (m * k))
-        parts.append(agent_metrics(pool, uniform, gt[sl], gt_mask[sl]))
-    means = summarise({key: np.concatenate([p[key] for p in parts]) for key in parts[0]})
     n = m * k
+    pool = candidates.reshape(s, n, *candidates.shape[-2:])
+    means = _means(pool, np.full((s, n), 1.0 / n), gt, gt_mask)
     return {f"minADE{n}": means["minADE6"], f"minFDE{n}": means["minFDE6"],
             f"MR{n}": means["MR6"], "pool": n}
 
@@ -56,14 +58,10 @@ def per_frame(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArra
     present = np.ones((s, m), bool) if frame_mask is None else np.asarray(frame_mask, bool)
     for frame, step in enumerate(variant.frame_steps):
         idx = np.flatnonzero(present[:, frame] & kept_agents(gt_mask))
-        parts = [agent_metrics(candidates[i, frame], softmax(logits[i, frame]), gt[i],
-                               gt_mask[i]) for i in np.array_split(idx, max(1, len(idx) // _CHUNK))
-                 if len(i)]
-        means = (summarise({key: np.concatenate([p[key] for p in parts]) for key in parts[0]})
-                 if parts else dict.fromkeys(("minADE6", "minFDE6", "MR6"), float("nan")))
+        means = (_means(candidates[idx, frame], softmax(logits[idx, frame]), gt[idx],
+                        gt_mask[idx]) if len(idx) else dict.fromkeys(SCORES, float("nan")))
         rows.append({"frame": f"t-{m - 1 - frame}" if frame < m - 1 else "t", "step": step,
-                     "agents": int(len(idx)),
-                     **{key: means[key] for key in ("minADE6", "minFDE6", "MR6")}})
+                     "agents": int(len(idx)), **means})
     return rows
 
 
@@ -88,12 +86,10 @@ def constant_velocity(variant: Variant, last: NDArray, previous: NDArray, headin
     ``last``/``previous [S, 2]``, ``valid [S]`` where both exist, else standing still),
     rotated into each agent's frame, on the same evaluated steps."""
     step = np.where(valid[:, None], np.asarray(last, np.float64) - previous, 0.0)  # [S, 2]
-    c, s = np.cos(-np.asarray(heading, np.float64)), np.sin(-np.asarray(heading, np.float64))
-    local = np.stack([c * step[:, 0] - s * step[:, 1], s * step[:, 0] + c * step[:, 1]], -1)
-    ahead = np.arange(variant.num_future_steps)[variant.horizon_slice(variant.latest_step)] + 1
-    traj = local[:, None, None, :] * ahead[None, None, :, None]  # [S, 1, H, 2]
-    means = summarise(agent_metrics(traj, np.ones((len(traj), 1)), gt, gt_mask))
-    return {key: means[key] for key in ("minADE6", "minFDE6", "MR6")}
+    traj = cv_extrapolation(torch.from_numpy(step), torch.as_tensor(heading, dtype=torch.float64),
+                            variant.num_future_steps, dt=1.0).numpy()  # [S, F, 2], per step
+    traj = traj[:, None, variant.horizon_slice(variant.latest_step)]  # [S, 1, H, 2]
+    return _means(traj, np.ones((len(traj), 1)), gt, gt_mask)
 
 
 def gains(decoder: nn.Module) -> dict[str, float] | None:
@@ -118,15 +114,13 @@ def diagnose(variant: Variant, arrays: dict[str, NDArray],
     by row name."""
     gt, mask = arrays["gt"], np.asarray(arrays["gt_mask"], dtype=bool)
     frames = arrays.get("frame_mask")
-    kept = kept_agents(mask)
-    baseline = [agent_metrics(arrays["traj"][sl, -1], softmax(arrays["pi"][sl, -1]), gt[sl],
-                              mask[sl]) for sl in _chunked(len(gt))]
-    base = summarise({key: np.concatenate([p[key] for p in baseline]) for key in baseline[0]})
+    each = per_frame(variant, arrays["traj"], arrays["pi"], gt, mask, frames)
     return {
-        "latest_frame": {key: base[key] for key in ("minADE6", "minFDE6", "MR6")},
+        # The latest frame holds every kept agent: its row is the single-frame baseline.
+        "latest_frame": {key: each[-1][key] for key in SCORES},
         "oracle": oracle(arrays["traj"], gt, mask, frames),
-        "per_frame": per_frame(variant, arrays["traj"], arrays["pi"], gt, mask, frames),
-        "diversity_m": diversity(arrays["traj"], kept, frames),
+        "per_frame": each,
+        "diversity_m": diversity(arrays["traj"], kept_agents(mask), frames),
         "constant_velocity": constant_velocity(
             variant, arrays["origin"], arrays["previous"], arrays["heading"],
             arrays["previous_valid"], gt, mask),
