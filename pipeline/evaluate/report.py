@@ -287,6 +287,11 @@ def _paper_block(key: str) -> dict[str, Any]:
                       "ours": ours} for name, values, ours in table["rows"]]}
 
 
+def _difference_dicts(per: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+    """``{metric: PairedDifference}`` as JSON-ready dicts, with the relative difference."""
+    return {m: {**asdict(d), "relative": d.relative} for m, d in per.items()}
+
+
 def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
                  dataset: DatasetInfo, learned: Sequence[str] | None = None,
                  baseline: str = BASELINE, ensemble_members: Sequence[Mapping[str, str]] = (),
@@ -308,12 +313,11 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
     # Each temporal row against its latest-frame-only control: what the earlier frames add.
     contrasts = {}
     for name in rows:
-        if name.startswith(LATEST_ONLY) and name.removeprefix(LATEST_ONLY) in rows:
-            temporal = name.removeprefix(LATEST_ONLY)
-            contrasts[temporal] = {"control": name, **{m: {**asdict(d), "relative": d.relative}
-                                   for m, d in paired_differences(
-                                       rows[name], {temporal: rows[temporal]}, n_resamples,
-                                       seed, level)[temporal].items()}}
+        temporal = name.removeprefix(LATEST_ONLY)
+        if name.startswith(LATEST_ONLY) and temporal in rows:
+            per = paired_differences(rows[name], {temporal: rows[temporal]}, n_resamples, seed,
+                                     level)[temporal]
+            contrasts[temporal] = {"control": name, **_difference_dicts(per)}
     traj_rows = [baseline] + [n for n in TRAJECTORY_METHODS if n in rows]
     # The paper's main comparison is its element-wise-add row; without one, the first learned.
     main = [baseline] + ([LEARNED_ADD] if LEARNED_ADD in learned else learned[:1])
@@ -340,8 +344,7 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
                            "means": summarise({m: r[m] for m in METRICS})}
                     for name, r in rows.items()},
         "bootstrap": {"n_resamples": n_resamples, "seed": seed, "level": level},
-        "paired_differences": {name: {m: {**asdict(d), "relative": d.relative}
-                                      for m, d in per.items()} for name, per in diffs.items()},
+        "paired_differences": {name: _difference_dicts(per) for name, per in diffs.items()},
         "contrasts": contrasts,
         "miss_counts": {name: asdict(miss_counts(rows[baseline]["minFDE6"], r["minFDE6"]))
                         for name, r in others.items()},
