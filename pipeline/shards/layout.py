@@ -27,9 +27,8 @@ def present_splits(root: Path, wanted: tuple[str, ...] = SPLITS) -> list[str]:
 def carve(scenario_dirs: list[Path], fraction: float) -> tuple[list[Path], list[Path]]:
     """Split scenarios into (kept, carved): the ``round(fraction * n)`` with the smallest
     blake2b hash of their id are carved. A scenario's side depends only on its id and the
-    fraction's cut, not on the folder's other contents' order; both lists stay sorted by id."""
-    if not 0.0 <= fraction < 1.0:
-        raise ValueError(f"--select-fraction must be in [0, 1), got {fraction}")
+    fraction's cut, not on the folder's other contents' order; both lists stay sorted by id.
+    ``fraction`` is in [0, 1) (``tempens shards`` checks it before any work)."""
     n = round(fraction * len(scenario_dirs))
     ranked = sorted(scenario_dirs, key=lambda p: hashlib.blake2b(p.name.encode()).hexdigest())
     carved = set(ranked[:n])
