@@ -22,6 +22,7 @@ from pathlib import Path
 from model.errors import InputError, StageError
 from pipeline.repro.profiles import PROFILES, Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
+from pipeline.shards.writer import atomic_write
 
 SCORED_SPLIT = "val"
 
@@ -66,13 +67,6 @@ def decoder_runs(run: VariantRun) -> list[tuple[str, str, tuple[str, ...]]]:
     return out
 
 
-def paths(work: Path, run: VariantRun) -> dict[str, Path]:
-    v = run.variant
-    return {"base": work / "checkpoints" / f"base-{v}" / "base.ckpt",
-            **{suffix: work / "checkpoints" / f"agg-{v}-{suffix}" / "agg.ckpt"
-               for suffix, _, _ in decoder_runs(run)}}
-
-
 def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list[Stage]:
     """Every stage of the study in order, for the runs whose variant is in ``variants``."""
     root, shards, cache = work / "av2-synth", work / "shards", work / "cache"
@@ -85,35 +79,37 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list
               shards / SCORED_SPLIT / "manifest.json"),
     ]
     for run in (r for r in profile.runs if r.variant in variants):
-        v, p = run.variant, paths(work, run)
+        v = run.variant
+        base = work / "checkpoints" / f"base-{v}" / "base.ckpt"
         windows = ("--max-train-windows", str(run.base_windows)) if run.base_windows else ()
         plan.append(Stage(f"train-base-{v}", (
             "train-base", "--variant", v, "--config", profile.base_config, "--shards",
-            str(shards), "--out", str(p["base"].parent), "--seed", str(profile.base_seed),
+            str(shards), "--out", str(base.parent), "--seed", str(profile.base_seed),
             "--epochs", str(run.base_epochs), "--batch-size", str(profile.base_batch_size),
             *windows, "--select-split", SELECT_SPLIT, "--accelerator", profile.accelerator,
             "--devices", str(profile.base_devices)),
-            p["base"]))
+            base))
         for split in ("train", SELECT_SPLIT, SCORED_SPLIT):
             limit = (("--limit", str(run.train_cache_limit))
                      if split == "train" and run.train_cache_limit else ())
             plan.append(Stage(f"cache-{v}-{split}", (
-                "cache-queries", "--variant", v, "--split", split, "--base-ckpt", str(p["base"]),
+                "cache-queries", "--variant", v, "--split", split, "--base-ckpt", str(base),
                 "--shards", str(shards), "--out", str(cache), "--device", profile.cache_device,
                 *limit), cache / v / f"{split}.zarr"))
-        decoders = [(f"train-agg-{v}-{suffix}", agg, p[suffix], extra)
+        decoders = [(f"train-agg-{v}-{suffix}", agg,
+                     work / "checkpoints" / f"agg-{v}-{suffix}" / "agg.ckpt", extra)
                     for suffix, agg, extra in decoder_runs(run)]
         for name, agg, ckpt, extra in decoders:
             plan.append(Stage(name, (
                 "train-agg", "--variant", v, "--agg", agg, "--cache", str(cache),
-                "--base-ckpt", str(p["base"]), "--out", str(ckpt.parent),
+                "--base-ckpt", str(base), "--out", str(ckpt.parent),
                 "--seed", str(profile.agg_seed), "--epochs", str(profile.agg_epochs),
                 "--select-split", SELECT_SPLIT, *extra, "--accelerator", profile.accelerator,
                 "--devices", "1"),
                 ckpt, single_process=True))
         plan.append(Stage(f"eval-{v}", (
             "eval-val", "--variant", v, "--split", SCORED_SPLIT, "--cache", str(cache),
-            "--shards", str(shards), "--base-ckpt", str(p["base"]), "--agg-ckpts",
+            "--shards", str(shards), "--base-ckpt", str(base), "--agg-ckpts",
             *(str(ckpt) for _, _, ckpt, _ in decoders), "--av2-root", str(root), "--out",
             str(out), "--name", f"{v}-{SCORED_SPLIT}", "--n-resamples",
             str(profile.n_resamples), "--device", profile.cache_device),
@@ -152,10 +148,8 @@ def read_record(work: Path) -> dict:
 
 
 def write_record(work: Path, record: dict) -> None:
-    path = work / "stages.json"
-    tmp = path.with_name(".stages.json.tmp")
-    tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    atomic_write(work / "stages.json",
+                 lambda tmp: tmp.write_text(json.dumps(record, indent=1, sort_keys=True)))
 
 
 def run_stage(stage: Stage, log: Path) -> dict:
