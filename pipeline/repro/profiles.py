@@ -47,7 +47,7 @@ CPU = Profile(
     runs=(VariantRun("50_60", base_epochs=3, base_windows=3000, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"), cross_attn_inits=("zero", "standard")),
           VariantRun("40_70", base_epochs=3, base_windows=3000, train_cache_limit=1000,
-                     aggs=("add",), label="smaller run", control_agg=None)))
+                     aggs=("add",), label="smaller run")))
 
 GPU = Profile(
     name="gpu", train=22400, val=10000, select_fraction=0.1,
