@@ -8,6 +8,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+from model.variant import get_variant
 from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown
 from pipeline.repro.command import elapsed
 from pipeline.repro.profiles import Profile, VariantRun
@@ -106,7 +107,8 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
                   f"MR6 {_diff(c['MR6'], 'MR6')}.", ""]
     base = s["base_training"]
     if base is not None:
-        lines += [f"Base training: {base['wall_s'] / 60:.0f} min; on `{sel['base']}` (all 60 "
+        steps = get_variant(s["variant"]).num_future_steps
+        lines += [f"Base training: {base['wall_s'] / 60:.0f} min; on `{sel['base']}` (all {steps} "
                   f"predicted steps) the chosen epoch's minFDE6 is "
                   f"{base.get('best_val_minFDE', float('nan')):.3f} m, the last epoch's "
                   f"{base.get('val_minFDE', float('nan')):.3f} m against "

@@ -10,6 +10,7 @@ from model.errors import InputError
 from pipeline.cli import main
 from pipeline.repro.command import stages
 from pipeline.repro.profiles import CPU, PROFILES, TINY
+from pipeline.repro.report import run_markdown
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +56,13 @@ def test_a_second_run_only_rebuilds_the_report(study, capsys):
     printed = capsys.readouterr().out
     assert printed.count("done in an earlier run") == len(stages(TINY, work, out, ["50_60"]))
     assert (work / "stages.json").read_text() == before
+
+
+def test_the_base_line_names_the_variants_own_horizon(study):
+    work, out = study
+    run = json.loads((out / "study.json").read_text())["runs"][0]
+    assert "(all 60 predicted steps)" in "\n".join(run_markdown(run, out))
+    assert "(all 70 predicted steps)" in "\n".join(run_markdown({**run, "variant": "40_70"}, out))
 
 
 def test_list_and_bad_options(tmp_path, capsys):
