@@ -143,8 +143,8 @@ class WindowDataset(torch.utils.data.Dataset):
     """One model input per window, as ``pipeline.shards.windows.cut_window`` returns it."""
 
     def __init__(self, root: Path | str, split: str, variant: Variant,
-                 frames: Sequence[int] | None = None):
-        self.store = ShardStore(root, split)
+                 frames: Sequence[int] | None = None, cache_shards: int = 2):
+        self.store = ShardStore(root, split, cache_shards)
         self.variant = variant
         self.index = self.store.windows(variant, frames)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import json
 import time
@@ -25,14 +26,15 @@ from pipeline.train.module import (
 
 # Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
 # `small` is sized for the demo's budget on two CPU processes (`--accelerator cpu --devices
-# 2`). Its windows per epoch (the total over the processes) are the budget; its small batches
-# beat larger ones on the same windows (the README's "Measured figures" has the runs). It
-# trains on the scored agents only.
+# 2`). Its windows per epoch (the total over the processes) are the budget. `warmup` (a
+# share of all steps; None is the reference's per-epoch cosine) and `clip` (the gradient's
+# largest norm; None: no clipping) are the recipe's schedule and clipping; docs/base.md has
+# the seed study that chose them.
 RECIPES = {
     "full": {"epochs": 64, "batch_size": 32, "lr": 5e-4, "max_train_windows": None,
-             "train_agents": "all"},
+             "train_agents": "all", "warmup": None, "clip": None},
     "small": {"epochs": 4, "batch_size": 4, "lr": 1e-3, "max_train_windows": 2600,
-              "train_agents": "scored"},
+              "train_agents": "scored", "warmup": None, "clip": None},
 }
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,11 +54,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-agents", choices=sorted(TRAIN_AGENTS), default=None,
                         help="agents the loss covers: all (the reference; full's default) or "
                              "scored (AV2's scored and focal tracks; small's default)")
+    parser.add_argument("--warmup", type=float, default=None,
+                        help="linear warmup over this share of all steps, then a cosine per "
+                             "step (default: the configuration's; without, a cosine per epoch)")
+    parser.add_argument("--clip", type=float, default=None,
+                        help="clip the gradient to this norm (default: the configuration's)")
+    parser.add_argument("--open-shards", type=int, default=8,
+                        help="train shards each process keeps decoded; every batch mixes "
+                             "windows of this many shards (default 8)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="change an architecture hyperparameter of the configuration, e.g. "
                              "--set pl2a_radius=30 (repeatable; saved in the checkpoint)")
     add_select_argument(parser)
     add_trainer_arguments(parser)
+
+def pick(given, default):
+    """The option when given, else the recipe's value (0 is a value, not a default)."""
+    return default if given is None else given
+
 
 def hparams_for(args: argparse.Namespace) -> dict:
     variant = get_variant(args.variant)
@@ -65,6 +80,29 @@ def hparams_for(args: argparse.Namespace) -> dict:
     config = QCNetConfig.for_variant(variant, size=args.config).with_overrides(args.set)
     config = dataclasses.replace(config, lr=args.lr or recipe["lr"], T_max=epochs)
     return dataclasses.asdict(config)
+
+def recipe_of(args: argparse.Namespace) -> dict:
+    """The training recipe a run used: its configuration's defaults with the options given."""
+    recipe = RECIPES[args.config]
+    given = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
+             "max_train_windows": args.max_train_windows, "train_agents": args.train_agents,
+             "warmup": args.warmup, "clip": args.clip}
+    return {**{k: pick(given[k], v) for k, v in recipe.items()}, "config": args.config,
+            "seed": args.seed, "open_shards": args.open_shards, "devices": args.devices}
+
+
+def epoch_curve(out: Path) -> list[dict[str, float]]:
+    """One dict per epoch of the run's validation metrics (``val_*``), from its CSV log
+    (every version, so a resumed run's earlier epochs count too; a later row wins)."""
+    epochs: dict[int, dict[str, float]] = {}
+    for path in sorted((out / "logs").glob("version_*/metrics.csv")):
+        with path.open() as f:
+            for row in csv.DictReader(f):
+                values = {k: float(v) for k, v in row.items() if k.startswith("val_") and v}
+                if values:
+                    epochs.setdefault(int(row["epoch"]), {}).update(values)
+    return [{"epoch": e, **epochs[e]} for e in sorted(epochs)]
+
 
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
@@ -80,15 +118,17 @@ def run(args: argparse.Namespace) -> int:
     data = WindowDataModule(
         args.shards, variant, args.batch_size or recipe["batch_size"], args.num_workers,
         args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed,
-        args.select_split)
+        args.select_split, args.open_shards)
     checkpoints, loggers = run_outputs(out)
     memory = MemoryMonitor()
     trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=args.accelerator,
                         devices=args.devices, num_nodes=args.num_nodes,
                         callbacks=[checkpoints, memory],
-                        logger=loggers, deterministic=True, gradient_clip_val=None,
+                        logger=loggers, deterministic=True,
+                        gradient_clip_val=pick(args.clip, recipe["clip"]),
                         log_every_n_steps=10)
-    module = BaseModule(hparams, train_agents=args.train_agents or recipe["train_agents"])
+    module = BaseModule(hparams, train_agents=args.train_agents or recipe["train_agents"],
+                        warmup=pick(args.warmup, recipe["warmup"]))
     last = out / "checkpoints" / "last.ckpt"
     trainer.fit(module, datamodule=data, ckpt_path=str(last) if args.resume and last.exists()
                 else None)
@@ -103,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
         best_score = checkpoints.best_model_score
         summary = {**metrics, "best_val_minFDE": None if best_score is None else float(best_score),
                    "memory_per_epoch": memory.history, "wall_s": elapsed,
-                   "select_split": args.select_split}
+                   "select_split": args.select_split, "recipe": recipe_of(args),
+                   "per_epoch": epoch_curve(out)}
         (out / "metrics.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
         print(f"train-base: {variant.name}/{args.config} {hparams['T_max']} epochs in "
               f"{elapsed:.0f} s; last-epoch {args.select_split} minFDE "

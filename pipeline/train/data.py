@@ -38,7 +38,8 @@ def training_frames(variant: Variant) -> tuple[int, ...]:
 
 
 class EpochSubsetSampler(Sampler[int]):
-    """``limit`` windows per epoch, shuffled, and other windows every epoch.
+    """``limit`` windows per epoch, drawn at random from all ``size``, and other windows every
+    epoch.
 
     One seeded permutation of all ``size`` windows is cut into consecutive slices of
     ``limit``; epoch ``e`` takes slice ``e`` (wrapping around), so a budget of a few thousand
@@ -46,32 +47,38 @@ class EpochSubsetSampler(Sampler[int]):
     calls ``set_epoch`` before every epoch (also after ``--resume``); without it the sampler
     counts its own passes.
 
-    With ``groups`` (the shard of each window), the permutation keeps each shard's windows
-    together (the shards in a random order, each one's windows shuffled) and so does each
-    epoch's reshuffle: the reader then decodes each shard once per pass instead of once per
-    window, and a batch draws its windows from one or two shards' scenarios.
+    With ``groups`` (the shard of each window), an epoch's windows are interleaved over
+    ``open_groups`` shards at a time: the shards in a random order, taken ``open_groups`` at a
+    time, each such block's windows shuffled together. A reader that keeps ``open_groups``
+    decoded shards then decodes each shard once per epoch, and every batch mixes windows of
+    ``open_groups`` shards. (Keeping each shard's windows in one stretch instead made an
+    epoch of a few thousand windows come from one or two shards' scenarios, and its batches
+    from one: the base's data order was far from random.)
     """
 
     def __init__(self, size: int, limit: int, seed: int = 0,
-                 groups: np.ndarray | None = None) -> None:
+                 groups: np.ndarray | None = None, open_groups: int = 8) -> None:
         if not 0 < limit <= size:
             raise ValueError(f"limit must be in 1..{size}, got {limit}")
         if groups is not None and len(groups) != size:
             raise ValueError(f"groups has {len(groups)} entries for {size} windows")
-        self.size, self.limit, self.seed = size, limit, seed
+        if open_groups < 1:
+            raise ValueError(f"open_groups must be at least 1, got {open_groups}")
+        self.size, self.limit, self.seed, self.open_groups = size, limit, seed, open_groups
         self.groups = None if groups is None else np.asarray(groups)
-        self.order = self._shuffled(np.arange(size), np.random.default_rng(seed))
+        self.order = np.random.default_rng(seed).permutation(size)
         self.epoch = 0
 
-    def _shuffled(self, indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """``indices`` in a random order, shard by shard when there are groups."""
-        mixed = rng.permutation(indices)
+    def _interleaved(self, picked: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``picked`` shuffled, within blocks of ``open_groups`` shards when there are groups."""
+        mixed = rng.permutation(picked)
         if self.groups is None:
             return mixed
         groups = self.groups[mixed]
         shards = np.unique(groups)
-        rank = dict(zip(shards.tolist(), rng.permutation(shards.size).tolist(), strict=True))
-        return mixed[np.argsort([rank[g] for g in groups.tolist()], kind="stable")]
+        block = rng.permutation(shards.size) // self.open_groups  # each shard's block
+        block_of = dict(zip(shards.tolist(), block.tolist(), strict=True))
+        return mixed[np.argsort([block_of[g] for g in groups.tolist()], kind="stable")]
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -82,7 +89,7 @@ class EpochSubsetSampler(Sampler[int]):
     def __iter__(self):
         start = (self.epoch * self.limit) % self.size
         picked = np.take(self.order, np.arange(start, start + self.limit), mode="wrap")
-        shuffled = self._shuffled(picked, np.random.default_rng((self.seed, self.epoch)))
+        shuffled = self._interleaved(picked, np.random.default_rng((self.seed, self.epoch)))
         self.epoch += 1
         return iter(shuffled.tolist())
 
@@ -92,21 +99,22 @@ class WindowDataModule(L.LightningDataModule):
     the ``select_split`` scenarios (the checkpoint choice).
 
     ``max_train_windows`` caps the windows per epoch (other ones each epoch);
-    ``max_val_windows`` validates on a fixed random subset.
+    ``max_val_windows`` validates on a fixed random subset; ``open_shards`` is how many
+    decoded train shards each process keeps, and so how many shards every batch mixes.
     """
 
     def __init__(self, shards: Path, variant: Variant, batch_size: int, num_workers: int = 0,
                  max_train_windows: int | None = None, max_val_windows: int | None = None,
-                 seed: int = 0, select_split: str = "val"):
+                 seed: int = 0, select_split: str = "val", open_shards: int = 8):
         super().__init__()
         self.shards, self.variant = Path(shards), variant
         self.batch_size, self.num_workers = batch_size, num_workers
         self.max_train_windows, self.max_val_windows = max_train_windows, max_val_windows
-        self.seed, self.select_split = seed, select_split
+        self.seed, self.select_split, self.open_shards = seed, select_split, open_shards
 
     def setup(self, stage: str | None = None) -> None:
         self.train_set = WindowDataset(self.shards, "train", self.variant,
-                                       training_frames(self.variant))
+                                       training_frames(self.variant), self.open_shards)
         self.val_set = self._limited(
             WindowDataset(self.shards, self.select_split, self.variant,
                           (self.variant.latest_step,)),
@@ -128,7 +136,8 @@ class WindowDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         size = len(self.train_set)
         limit = size if self.max_train_windows is None else min(self.max_train_windows, size)
-        sampler = EpochSubsetSampler(size, limit, self.seed, groups=self.train_set.shard_of())
+        sampler = EpochSubsetSampler(size, limit, self.seed, groups=self.train_set.shard_of(),
+                                     open_groups=self.open_shards)
         return self._loader(self.train_set, shuffle=False, sampler=sampler)
 
     def val_dataloader(self) -> DataLoader:

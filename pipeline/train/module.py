@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import lightning as L
@@ -14,7 +15,13 @@ from torch import nn
 
 from model.config import QCNetConfig
 from model.losses import qcnet_loss
-from model.metrics import constant_velocity, displacement_metrics, to_agent_frame
+from model.metrics import (
+    collapse_flag,
+    constant_velocity,
+    displacement_metrics,
+    mode_coverage,
+    to_agent_frame,
+)
 from model.qcnet import QCNet
 
 FOCAL = TrackCategory.FOCAL_TRACK.value  # the agents validation scores
@@ -42,6 +49,18 @@ def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:
             {"params": [p for p in params if p not in decay], "weight_decay": 0.0}]
 
 
+def warmup_cosine(total_steps: int, warmup_steps: int):
+    """The learning-rate factor of step ``i``: linear from 1/warmup to 1 over the warmup
+    steps, then a cosine from 1 to 0 at ``total_steps``."""
+    decay = max(total_steps - warmup_steps, 1)
+
+    def factor(step: int) -> float:
+        if step < warmup_steps:
+            return (step + 1) / warmup_steps
+        return 0.5 * (1 + math.cos(math.pi * min(step - warmup_steps, decay) / decay))
+    return factor
+
+
 class BaseModule(L.LightningModule):
     """Trains a ``QCNet``; its checkpoints keep the reference's state_dict names.
 
@@ -49,14 +68,17 @@ class BaseModule(L.LightningModule):
     checkpoint of ours is loadable wherever a reference QCNet checkpoint is, and vice versa.
     """
 
-    def __init__(self, hparams: dict, train_agents: str = "all"):
+    def __init__(self, hparams: dict, train_agents: str = "all", warmup: float | None = None):
         super().__init__()
         self.save_hyperparameters(hparams)
         self.config = QCNetConfig.from_hparams(dict(hparams))
         self.net = QCNet(self.config)
         if train_agents not in TRAIN_AGENTS:
             raise ValueError(f"train_agents must be one of {sorted(TRAIN_AGENTS)}")
+        if warmup is not None and not 0 <= warmup < 1:
+            raise ValueError(f"warmup must be a share of the steps in [0, 1), got {warmup}")
         self.min_category = TRAIN_AGENTS[train_agents]
+        self.warmup = warmup
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         return self.net(batch)
@@ -97,6 +119,17 @@ class BaseModule(L.LightningModule):
             self.log(f"val_{name}", value.mean(), batch_size=value.numel(), sync_dist=True,
                      prog_bar=name in ("minFDE", "cv_minFDE"))
 
+    def on_validation_epoch_end(self) -> None:
+        # After the epoch's means are reduced over processes: the collapse rule reads them.
+        means = self.trainer.callback_metrics
+        if "val_minFDE1" not in means:
+            return
+        K = self.config.num_modes
+        shares = torch.stack([means[f"val_win_share_{k}"].detach().cpu() for k in range(K)])
+        flag = collapse_flag(float(means["val_minFDE"]), float(means["val_minFDE1"]), shares)
+        for name, value in flag.items():
+            self.log(f"val_{name}", float(value), sync_dist=False)
+
     def focal_metrics(self, out: dict, batch: dict) -> dict[str, torch.Tensor]:
         """Per focal agent: the model's metrics and a constant-velocity extrapolation's."""
         T = self.config.num_historical_steps
@@ -107,7 +140,12 @@ class BaseModule(L.LightningModule):
         heading = batch["agent__heading"][keep, T - 1]
         target = to_agent_frame(batch["agent__position"][keep, T:, :2], origin, heading)
         mask = mask[keep]
-        metrics = displacement_metrics(out["loc_refine"][keep], out["pi"][keep], target, mask)
+        loc, pi = out["loc_refine"][keep], out["pi"][keep]
+        metrics = displacement_metrics(loc, pi, target, mask)
+        coverage = mode_coverage(loc, pi, target, mask)
+        metrics["minFDE1"], metrics["spread"] = coverage["minFDE1"], coverage["spread"]
+        for k in range(loc.shape[1]):  # each mode's share of the wins, as a mean over agents
+            metrics[f"win_share_{k}"] = (coverage["winner"] == k).to(loc.dtype)
         cv = constant_velocity(batch["agent__velocity"][keep, T - 1, :2], heading,
                                self.config.num_future_steps, STEP_SECONDS)
         one_mode = torch.zeros(len(cv), 1, device=cv.device)
@@ -116,10 +154,18 @@ class BaseModule(L.LightningModule):
         return metrics
 
     def configure_optimizers(self):
+        """AdamW; the reference's cosine over ``T_max`` epochs, or with ``warmup`` a linear
+        warmup over that share of all steps and a cosine over the rest, stepped per batch."""
         optimizer = torch.optim.AdamW(parameter_groups(self.net, self.config.weight_decay),
                                       lr=self.config.lr)
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=self.config.T_max)
-        return [optimizer], [scheduler]
+        if self.warmup is None:
+            scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer,
+                                                                   T_max=self.config.T_max)
+            return [optimizer], [scheduler]
+        total = int(self.trainer.estimated_stepping_batches)
+        schedule = warmup_cosine(total, round(self.warmup * total))
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+        return [optimizer], [{"scheduler": scheduler, "interval": "step"}]
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["state_dict"] = {k.removeprefix("net."): v

@@ -32,20 +32,29 @@ def test_a_budget_outside_the_dataset_is_refused(limit):
         EpochSubsetSampler(size=10, limit=limit)
 
 
-def test_groups_keep_each_shard_together():
-    """With the shard of each window, an epoch reads each shard in one stretch (the reader
-    decodes a shard at a time) and still covers other windows each epoch."""
-    groups = np.repeat(np.arange(6), 20)  # 6 shards of 20 windows
-    sampler = EpochSubsetSampler(size=120, limit=40, seed=5, groups=groups)
-    epochs = [list(sampler) for _ in range(3)]
+def test_an_epoch_is_drawn_from_every_shard_and_read_a_block_of_shards_at_a_time():
+    """With the shard of each window, an epoch's windows are a random draw from all shards
+    (not one shard's), read ``open_groups`` shards at a time, each shard in one block."""
+    groups = np.repeat(np.arange(12), 20)  # 12 shards of 20 windows
+    sampler = EpochSubsetSampler(size=240, limit=60, seed=5, groups=groups, open_groups=4)
+    epochs = [list(sampler) for _ in range(4)]
     for epoch in epochs:
         shards = groups[epoch]
-        changes = int((shards[1:] != shards[:-1]).sum())
-        assert changes <= 2, "each shard in one stretch: at most three shards per slice"
-    assert sorted(i for e in epochs for i in e) == list(range(120))
-    assert epochs[0] != sorted(epochs[0])  # shuffled within the shards
-    replay = EpochSubsetSampler(size=120, limit=40, seed=5, groups=groups)
+        assert len(set(shards.tolist())) >= 10, "an epoch draws from (nearly) every shard"
+        open_sets = [set()]
+        for s in shards.tolist():
+            if s not in open_sets[-1] and len(open_sets[-1]) == 4:
+                open_sets.append(set())
+            open_sets[-1].add(s)
+        assert len(open_sets) == 3  # 12 shards, 4 open at a time
+        assert sum(len(b) for b in open_sets) == len(set(shards.tolist())), "none reopened"
+        first = shards[:15]
+        assert len(set(first.tolist())) > 1, "a batch mixes the block's shards"
+    assert sorted(i for e in epochs for i in e) == list(range(240))
+    replay = EpochSubsetSampler(size=240, limit=60, seed=5, groups=groups, open_groups=4)
     replay.set_epoch(1)
     assert list(replay) == epochs[1]
-    with pytest.raises(ValueError, match="groups has 3 entries for 120 windows"):
-        EpochSubsetSampler(size=120, limit=40, groups=groups[:3])
+    with pytest.raises(ValueError, match="groups has 3 entries for 240 windows"):
+        EpochSubsetSampler(size=240, limit=60, groups=groups[:3])
+    with pytest.raises(ValueError, match="open_groups must be at least 1"):
+        EpochSubsetSampler(size=240, limit=60, groups=groups, open_groups=0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from model.config import QCNetConfig
 from model.variant import V50_60
 from pipeline.train import command
 from pipeline.train.data import WindowDataModule, training_frames
-from pipeline.train.module import BaseModule, parameter_groups
+from pipeline.train.module import BaseModule, parameter_groups, warmup_cosine
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +46,15 @@ def test_fit_writes_a_reference_layout_checkpoint(shards, tmp_path, capsys):
     assert not model.training
     assert (out / "checkpoints" / "last.ckpt").is_file()
     assert "constant velocity" in capsys.readouterr().out
+    # Each epoch's mode-coverage diagnostics and the collapse rule's verdict are kept.
+    summary = json.loads((out / "metrics.json").read_text())
+    (epoch,) = summary["per_epoch"]
+    assert {"val_minFDE", "val_minFDE1", "val_spread", "val_effective_modes",
+            "val_fde6_over_fde1", "val_collapsed"} <= set(epoch)
+    shares = [epoch[f"val_win_share_{k}"] for k in range(6)]
+    assert sum(shares) == pytest.approx(1.0)
+    assert epoch["val_minFDE"] <= epoch["val_minFDE1"]
+    assert summary["recipe"]["train_agents"] == "scored" and summary["recipe"]["seed"] == 2023
     # The Lightning checkpoint itself carries the reference's key names.
     lightning_ckpt = torch.load(out / "checkpoints" / "last.ckpt", weights_only=False)
     assert set(lightning_ckpt["state_dict"]) == set(model.state_dict())
@@ -151,3 +161,24 @@ def test_set_changes_the_trained_configuration():
     assert config.differences(small) == ["num_freq_bands", "pl2a_radius"]
     with pytest.raises(ValueError, match="cannot set"):
         command.hparams_for(parser.parse_args(["--set", "num_modes=3"]))
+
+
+def test_warmup_rises_linearly_then_follows_a_cosine_to_zero():
+    factor = warmup_cosine(total_steps=10, warmup_steps=2)
+    assert [factor(i) for i in range(3)] == [0.5, 1.0, 1.0]
+    assert factor(6) == pytest.approx(0.5)  # half way through the 8 decay steps
+    assert factor(10) == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="warmup must be a share of the steps"):
+        BaseModule(QCNetConfig.for_variant(V50_60, "small").to_hparams(), warmup=1.5)
+
+
+def test_warmup_clipping_and_all_agents_are_the_recorded_recipe(shards, tmp_path):
+    out = tmp_path / "r1"
+    args = train_args(shards, out, warmup=0.25, clip=5.0, train_agents="all", open_shards=3)
+    assert command.run(args) == 0
+    recipe = json.loads((out / "metrics.json").read_text())["recipe"]
+    assert (recipe["warmup"], recipe["clip"], recipe["train_agents"],
+            recipe["open_shards"]) == (0.25, 5.0, "all", 3)
+    # The schedule steps per batch (2 steps: 8 windows in batches of 4), not per epoch.
+    state = torch.load(out / "checkpoints" / "last.ckpt", weights_only=False)
+    assert state["lr_schedulers"][0]["last_epoch"] == 2
