@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "shards": ("pipeline.shards.command", "convert AV2 scenarios into streaming shards"),
     "bench-shards": ("pipeline.shards.bench", "benchmark shard preprocessing"),
     "train-base": ("pipeline.train.command", "train the QCNet base model"),
+    "diagnose-base": ("pipeline.train.diagnose", "how well a base's modes cover a split"),
     "train-bases": ("pipeline.ensemble.train_bases", "train K base instances as Dask tasks"),
     "base-outputs": ("pipeline.export", "export base-model tensors in the parity layout"),
     "bench-model": ("pipeline.train.bench", "benchmark the base model"),

@@ -17,6 +17,7 @@ from av2_testing import train_val_shards
 from model.checkpoint import load_base
 from model.config import QCNetConfig
 from model.variant import V50_60
+from pipeline.cli import main
 from pipeline.train import command
 from pipeline.train.data import WindowDataModule, training_frames
 from pipeline.train.module import BaseModule, parameter_groups, warmup_cosine
@@ -182,3 +183,21 @@ def test_warmup_clipping_and_all_agents_are_the_recorded_recipe(shards, tmp_path
     # The schedule steps per batch (2 steps: 8 windows in batches of 4), not per epoch.
     state = torch.load(out / "checkpoints" / "last.ckpt", weights_only=False)
     assert state["lr_schedulers"][0]["last_epoch"] == 2
+
+
+def test_diagnose_base_reproduces_the_runs_own_last_epoch(shards, tmp_path, capsys):
+    """diagnose-base on the split train-base validated on gives the figures it logged, for
+    the final base and for a kept epoch checkpoint alike."""
+    out = tmp_path / "run"
+    assert command.run(train_args(shards, out)) == 0
+    logged = json.loads((out / "metrics.json").read_text())["per_epoch"][0]
+    epoch_ckpt = next((out / "checkpoints").glob("epoch=*.ckpt"))
+    report = tmp_path / "diag.json"
+    assert main(["diagnose-base", "--base-ckpt", str(out / "base.ckpt"), str(epoch_ckpt),
+                 "--shards", str(shards), "--split", "val", "--out", str(report)]) == 0
+    bases = json.loads(report.read_text())["bases"]
+    for figures in bases.values():
+        for name in ("minFDE", "minFDE1", "spread", "win_share_0", "effective_modes"):
+            assert figures[name] == pytest.approx(logged[f"val_{name}"], rel=1e-4), name
+        assert figures["collapsed"] == bool(logged["val_collapsed"])
+    assert "diagnose-base:" in capsys.readouterr().out

@@ -1,0 +1,77 @@
+"""``tempens diagnose-base``: how well a base's 6 modes cover the futures of a split.
+
+The figures train-base logs every epoch (minFDE6, minFDE1, endpoint spread, each mode's
+share of the wins and the collapse rule of ``model.metrics``), for any base checkpoint
+after the fact: a released base, the epochs a run kept, or a run that predates them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from model.checkpoint import load_base, read_base_config
+from model.metrics import collapse_flag
+from model.variant import get_variant
+from pipeline.shards.reader import WindowDataset
+from pipeline.train.data import collate_windows
+from pipeline.train.module import BaseModule
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--base-ckpt", type=Path, nargs="+", required=True,
+                        help="base checkpoints (base.ckpt or a run's epoch checkpoints)")
+    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    parser.add_argument("--split", default="select",
+                        help="split whose latest-frame windows are scored (default select)")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+
+
+@torch.no_grad()
+def diagnose(module: BaseModule, dataset: WindowDataset, batch_size: int) -> dict:
+    """The means over ``dataset``'s focal agents of ``BaseModule.focal_metrics``, and the
+    collapse rule's verdict on them."""
+    sums: dict[str, float] = {}
+    count = 0
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size,
+                                         collate_fn=collate_windows)
+    for batch in tqdm(loader, desc="diagnose-base", leave=False):
+        batch = module.trained_agents(batch)
+        metrics = module.focal_metrics(module.net(batch), batch)
+        for name, value in metrics.items():
+            sums[name] = sums.get(name, 0.0) + float(value.double().sum())
+        count += len(next(iter(metrics.values())))
+    means = {name: total / max(count, 1) for name, total in sums.items()}
+    shares = torch.tensor([means[f"win_share_{k}"] for k in range(module.config.num_modes)])
+    return {**means, **collapse_flag(means["minFDE"], means["minFDE1"], shares),
+            "agents": count}
+
+
+def run(args: argparse.Namespace) -> int:
+    variant = get_variant(args.variant)
+    dataset = WindowDataset(args.shards, args.split, variant, (variant.latest_step,))
+    results = {}
+    for path in args.base_ckpt:
+        config = read_base_config(path)
+        net = load_base(path, variant=variant)
+        module = BaseModule(config.to_hparams(), train_agents="scored")
+        module.net = net
+        figures = diagnose(module.eval(), dataset, args.batch_size)
+        results[str(path)] = figures
+        verdict = "COLLAPSED" if figures["collapsed"] else "covers"
+        print(f"diagnose-base: {path}: minFDE6 {figures['minFDE']:.3f} minFDE1 "
+              f"{figures['minFDE1']:.3f} (ratio {figures['fde6_over_fde1']:.2f}), spread "
+              f"{figures['spread']:.2f} m, effective modes {figures['effective_modes']:.2f} "
+              f"-> {verdict} ({figures['agents']} {args.split} agents)")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"split": args.split, "variant": variant.name,
+                                        "shards": str(args.shards), "bases": results},
+                                       indent=1, sort_keys=True))
+    return 0
