@@ -32,10 +32,13 @@ def _neighbours(d2: np.ndarray, radius: float, valid: np.ndarray) -> int:
     return int(np.minimum(hits.sum(-1), MAX_NEIGHBORS).sum())
 
 
-def window_edges(window: Mapping[str, np.ndarray], config: QCNetConfig) -> int:
+def window_edges(window: Mapping[str, np.ndarray], config: QCNetConfig,
+                 history: int | None = None, first: int | None = None) -> int:
     """The edges the base's encoder builds for one window (``cut_window`` layout), plus its
-    agent-steps and polygons (nodes cost memory too)."""
-    t, first = config.num_historical_steps, config.first_encoded_step
+    agent-steps and polygons (nodes cost memory too); ``history`` and ``first`` as for
+    ``AgentEncoder.forward``."""
+    t = config.num_historical_steps if history is None else history
+    first = config.first_encoded_step if first is None else first
     valid = np.asarray(window["agent__valid_mask"])[:, first:t]  # [A, S]
     pos = np.asarray(window["agent__position"], np.float32)[:, first:t, :2].transpose(1, 0, 2)
     pl = np.asarray(window["map_polygon__position"], np.float32)[:, :2]

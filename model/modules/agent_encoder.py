@@ -56,14 +56,19 @@ class AgentEncoder(nn.Module):
         self.pl2a_attn_layers = layers(True)
         self.a2a_attn_layers = layers(False)
 
-    def forward(self, batch: dict, x_pl: Tensor) -> Tensor:
+    def forward(self, batch: dict, x_pl: Tensor, history: int | None = None,
+                first: int | None = None) -> Tensor:
         """Batch and polygon encodings [P, H] -> agent encodings ``x_a`` [A, T, H].
 
         Steps before ``config.first_encoded_step`` lie outside every output's receptive
-        field; they are not encoded and come back as zeros.
+        field; they are not encoded and come back as zeros. ``history`` and ``first``
+        (default: T and that step) encode the batch's steps ``first .. history-1`` instead,
+        as if its windows had ``history`` steps: ``model.frames`` encodes the union of a
+        scenario's frame windows and the start of a window that way.
         """
         cfg = self.config
-        first, history = cfg.first_encoded_step, cfg.num_historical_steps
+        first = cfg.first_encoded_step if first is None else first
+        history = cfg.num_historical_steps if history is None else history
         steps = history - first
         num_scenes = batch["num_scenes"]
         pos_all = batch["agent__position"][:, :history, :2]

@@ -3,10 +3,14 @@
 On shards of the four AV2 fixtures (built into a temporary folder) or of ``--shards``:
 
 - build: the cache tasks of ``--timing-variant`` run in process (``writer.build_part``, the
-  work of a Dask worker) and, batch by batch, the plain base forward (collate +
-  ``QCNet.forward``) on the same windows, alternately just before and just after the cache's
-  own forward, so both see the same machine load; overhead = cache time (all of the task
-  but the plain forwards: decode, cut, forward, extract, write) / plain time - 1;
+  work of a Dask worker), once with the shared build and once with the plain one, each with,
+  batch by batch, the plain base forward (collate + ``QCNet.forward``) on the same windows,
+  alternately just before and just after the cache's own forward, so both see the same
+  machine load; ``shared_over_plain`` = the shared build's time (all of the task but the
+  plain forwards: decode, cut, encode, decode, extract, write) / the M plain forwards' time
+  (``plain_build_over_plain`` the same for the plain build), with the breakdown (map,
+  encoder, decoder, write);
+- scenes: the same ratio on the densest fixture and on the dense scene below alone;
 - bytes: on-disk bytes per sample and per scene of each variant's store, projected to the
   AV2 train split (``--train-scenarios`` x (scene + targets per scenario x sample));
 - read: samples/s of ``CacheDataset`` in training order in this one process, and the ratio
@@ -120,13 +124,13 @@ def fixture_shards(work: Path) -> Path:
 
 
 def cache_args(args: argparse.Namespace, variant: Variant, shards: Path, ckpt: Path,
-               out: Path) -> argparse.Namespace:
+               out: Path, build: str = "shared") -> argparse.Namespace:
     parser = argparse.ArgumentParser()
     add_cache_arguments(parser)
     argv = ["--variant", variant.name, "--split", args.split, "--base-ckpt", str(ckpt),
             "--shards", str(shards), "--out", str(out), "--agents", args.agents, "--device",
             "cpu", "--scenarios-per-part", str(args.scenarios_per_part), "--batch-edges",
-            str(args.batch_edges), "--threads-per-worker", str(args.threads)]
+            str(args.batch_edges), "--threads-per-worker", str(args.threads), "--build", build]
     if args.windows_per_batch is not None:
         argv += ["--windows-per-batch", str(args.windows_per_batch)]
     if args.limit is not None:
@@ -175,13 +179,15 @@ def warm_up(model: QCNet, task: writer.PartTask, variant: Variant) -> None:
 
 
 def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
-          timed: bool) -> dict:
-    """Build one variant's store in process; with ``timed``, plain forwards alongside."""
+          timed: bool, build: str = "shared") -> dict:
+    """Build one variant's store in process (``build``: the cache's ``--build``); with
+    ``timed``, plain forwards alongside."""
     torch.manual_seed(0)
     ckpt = save_base(QCNet(QCNetConfig.for_variant(variant, args.size)),
                      work / f"base-{variant.name}.ckpt")
-    shutil.rmtree(cache_path(work / "cache", variant, args.split), ignore_errors=True)
-    plan = plan_cache(cache_args(args, variant, shards, ckpt, work / "cache"))
+    root = work / f"cache-{build}"
+    shutil.rmtree(cache_path(root, variant, args.split), ignore_errors=True)
+    plan = plan_cache(cache_args(args, variant, shards, ckpt, root, build))
     model = writer.load_model(str(ckpt), plan.attrs["base_sha256"], "cpu")  # loaded once
     warm_up(model, plan.tasks[0], variant)
     plain = PlainForwards(model)
@@ -194,12 +200,54 @@ def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
            "num_scenes": attrs["num_scenes"], "cache_s": cache_s,
            "stages_s": {k: sum(s["timing"][k] for s in summaries) for k in summaries[0]["timing"]}}
     if timed:
-        # The cache's decoder only works for its targets (``writer.base_forward``), so its
+        # The cache's decoder only works for its targets (``writer.decode_targets``), so its
         # forwards are cheaper than the plain ones; the rest is the caching machinery.
         machinery = cache_s - out["stages_s"]["forward_s"]
         out.update(windows=plain.windows, plain_s=plain.seconds,
-                   overhead=cache_s / plain.seconds - 1.0, machinery_s=machinery,
-                   machinery_overhead=machinery / plain.seconds)
+                   build_over_plain=cache_s / plain.seconds, machinery_s=machinery,
+                   machinery_over_plain=machinery / plain.seconds)
+    return out
+
+
+def scene_ratio(model: QCNet, variant: Variant, windows: list[dict], agents: str,
+                batch_edges: int | None, repeats: int = 2) -> dict:
+    """The shared build's work on one scene (``PartBuilder``: prepare, encode, decode,
+    extract; no write) over the M plain forwards of its windows, interleaved as in
+    ``build``, ``repeats`` times; with the build's breakdown."""
+    plain = PlainForwards(model)
+    builder = writer.PartBuilder(model, variant, agents, True, "cpu", None, plain,
+                                 batch_edges, build="shared")
+    start = time.perf_counter()
+    for i in range(repeats):
+        builder.add_windows(f"scene{i}", lambda: windows)
+    builder.finish()
+    plain.finish()
+    shared_s = time.perf_counter() - start - plain.seconds
+    return {"agents": int(windows[-1]["agent__num_nodes"]),
+            "polygons": int(len(windows[-1]["map_polygon__position"])),
+            "windows": plain.windows, "shared_s": shared_s, "plain_s": plain.seconds,
+            "shared_over_plain": shared_s / plain.seconds,
+            "breakdown_s": builder.timing.as_dict()}
+
+
+def scene_ratios(args: argparse.Namespace, shards: Path, variant: Variant) -> dict:
+    """``scene_ratio`` on the densest fixture and on the dense synthetic scene."""
+    sid, fixture = densest_fixture(shards, args.split, variant)
+    scenes = {f"fixture_{sid[:8]}": fixture,
+              f"dense_{args.dense_agents}x{args.dense_polygons}": dense_windows(
+                  variant, args.dense_agents, args.dense_polygons)}
+    torch.manual_seed(0)
+    model = QCNet(QCNetConfig.for_variant(variant, args.size)).eval()
+    with torch.inference_mode():
+        model(collate([fixture[-1]]))  # untimed: the first forward sets the allocator up
+    out = {}
+    for name, windows in scenes.items():
+        out[name] = scene_ratio(model, variant, windows, args.agents, args.batch_edges)
+        b = out[name]["breakdown_s"]
+        print(f"bench-cache scene {name} ({out[name]['agents']} agents): shared build "
+              f"{out[name]['shared_s']:.2f} s over M plain forwards {out[name]['plain_s']:.2f} s"
+              f" = {out[name]['shared_over_plain']:.3f} (map {b['map_s']:.2f}, encoder "
+              f"{b['encoder_s']:.2f}, decoder {b['decoder_s']:.2f} s)", flush=True)
     return out
 
 
@@ -366,15 +414,23 @@ def run(args: argparse.Namespace) -> int:
         report: dict = {"shards": str(shards), "split": args.split, "size": args.size,
                         "agents": args.agents, "threads": args.threads, "variants": {}}
         report["memory"] = memory(args, shards, get_variant(args.timing_variant))
+        if not args.memory_only:
+            report["scenes"] = scene_ratios(args, shards, get_variant(args.timing_variant))
         for name in [] if args.memory_only else args.variants:
             variant = get_variant(name)
-            built = build(args, variant, shards, work, timed=name == args.timing_variant)
+            timed = name == args.timing_variant
+            built = build(args, variant, shards, work, timed)
             path = Path(built.pop("path"))
             entry = {"build": built, "bytes": store_bytes(path, built["num_samples"],
                                                           built["num_scenes"],
                                                           args.train_scenarios,
                                                           args.targets_per_scenario)}
-            if name == args.timing_variant:
+            if timed:
+                # The reference build on the same scenarios, timed the same way, beside it.
+                entry["build_plain"] = build(args, variant, shards, work, True, "plain")
+                del entry["build_plain"]["path"]
+                entry["shared_over_plain"] = built["build_over_plain"]
+                entry["plain_build_over_plain"] = entry["build_plain"]["build_over_plain"]
                 entry["read"] = read_rate(path, args.batch_size, args.read_seconds)
                 if args.agg_rate:
                     entry["read"]["ratio_to_agg"] = (entry["read"]["samples_per_s"]
@@ -385,9 +441,11 @@ def run(args: argparse.Namespace) -> int:
             line = (f"bench-cache {name}: {b['num_samples']} samples, {s['per_sample'] / 1e3:.1f}"
                     f" kB/sample + {s['per_scene'] / 1e3:.1f} kB/scene, projected train "
                     f"{s['projected_train_bytes'] / 1e9:.0f} GB")
-            if "overhead" in b:
-                line += (f"; build {b['cache_s']:.1f} s vs plain forwards {b['plain_s']:.1f} s "
-                         f"({b['overhead']:+.1%}; machinery {b['machinery_overhead']:+.1%})")
+            if "shared_over_plain" in entry:
+                line += (f"; shared build {b['cache_s']:.1f} s over M plain forwards "
+                         f"{b['plain_s']:.1f} s = shared_over_plain "
+                         f"{entry['shared_over_plain']:.3f} (plain build "
+                         f"{entry['plain_build_over_plain']:.3f})")
             if "read" in entry:
                 line += f"; read {entry['read']['samples_per_s']:.0f} samples/s"
             print(line)

@@ -38,7 +38,13 @@ from pipeline.cache.store import (
     provenance,
     sample_block,
 )
-from pipeline.cache.writer import TARGET_CATEGORIES, PartTask, build_part, field_shapes
+from pipeline.cache.writer import (
+    BUILDS,
+    TARGET_CATEGORIES,
+    PartTask,
+    build_part,
+    field_shapes,
+)
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.shards.layout import SHARD_SPLITS
 from pipeline.shards.reader import ShardStore
@@ -73,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "plan: fixes the floats; a larger window runs alone)")
     parser.add_argument("--windows-per-batch", type=int, default=None,
                         help="also cap the windows per base forward (default: no cap)")
+    parser.add_argument("--build", choices=BUILDS, default="shared",
+                        help="shared: each scenario's map and agent-steps encoded once for its M "
+                             "frames (the default); plain: the whole base on every window, the "
+                             "reference (the same tensors; recorded, and either cache serves)")
     parser.add_argument("--limit", type=int, default=None, help="first N eligible scenarios")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a cache built from other inputs instead of refusing")
@@ -156,6 +166,7 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
         "scenarios_per_part": args.scenarios_per_part,
         "windows_per_batch": args.windows_per_batch,
         "batch_edges": args.batch_edges,
+        "build": args.build,
         "sample_block": block,
         "num_parts": len(plan),
         "complete": False,
@@ -167,7 +178,7 @@ def plan_cache(args: argparse.Namespace) -> CachePlan:
     tasks = [PartTask(i, scenarios, str(args.shards), args.split, variant.name, str(path),
                       str(args.base_ckpt), sha, agents, args.dtype, args.device,
                       args.windows_per_batch, block, args.threads_per_worker,
-                      args.batch_edges)
+                      args.batch_edges, args.build)
              for i, scenarios in enumerate(plan)]
     first = [shards.scenario_ids[scenarios[0]] for scenarios in plan]
     return CachePlan(path, root, attrs, tasks, first)

@@ -3,9 +3,12 @@
 Per scenario, the targets are the latest window's agents of the wanted categories (focal;
 focal and scored with ``agents="scored"``) that the base predicts there (observed at the
 current step, ``mask_dst``) and, where ground truth exists, with a valid step in the
-evaluation interval. For each of the variant's M frames the base runs in eval mode on the
-window, several windows per forward (as many as fit the edge budget, see ``model.budget``);
-for each target the task keeps the refined mode queries,
+evaluation interval. The base runs in eval mode on the variant's M frame windows, in one
+of two builds (``BUILDS``): ``shared`` (the default) encodes the scenario's map once and each
+agent-step once for all M frames (``model.frames``), then decodes the M frames; ``plain``,
+the reference, runs the whole base on each window, several windows per forward (as many as
+fit the edge budget, see ``model.budget``). Both give the same tensors (a test compares
+them). For each target the task keeps the refined mode queries,
 the mode logits and ``loc_refine`` sliced to the horizon and moved from that frame's agent
 frame into the latest one. From the latest frame it keeps the decoder inputs of the targets
 and, per scene, of the neighbours and polygons within the decoder's radii of them (see
@@ -17,7 +20,6 @@ leaves no part, a rerun computes it again with the same batching and the same by
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import time
@@ -35,6 +37,7 @@ from model.batch import collate, to_device
 from model.budget import plan_batches, window_edges
 from model.checkpoint import load_base
 from model.config import QCNetConfig
+from model.frames import FrameTiming, encode_frames
 from model.graph import MAX_NEIGHBORS, radius_search
 from model.modules.decoder import DecoderInputs
 from model.qcnet import QCNet
@@ -56,6 +59,8 @@ from pipeline.shards.windows import cut_window
 
 #: AV2 track categories of the targets (2 = SCORED, 3 = FOCAL).
 TARGET_CATEGORIES: dict[str, tuple[int, ...]] = {"focal": (3,), "scored": (2, 3)}
+#: How the M frames are encoded: each agent-step once for all frames, or each window alone.
+BUILDS = ("shared", "plain")
 
 # Loaded once per worker process: (checkpoint sha256, device) -> model, (root, split) -> store.
 _MODELS: dict[tuple[str, str], QCNet] = {}
@@ -81,6 +86,7 @@ class PartTask:
     sample_block: int
     threads: int | None = None  # torch intra-op threads of the worker (None: leave as is)
     batch_edges: int | None = None  # encoder edges per forward (``model.budget``)
+    build: str = "shared"  # one of BUILDS
 
     @property
     def name(self) -> str:
@@ -96,12 +102,16 @@ class Timing:
     """Seconds spent per stage of a task (the benchmark's breakdown)."""
 
     prepare: float = 0.0  # decode records, cut windows, pick targets
-    forward: float = 0.0  # collate + base forward
+    forward: float = 0.0  # collate + base forward (the sum of the next three and collation)
+    map: float = 0.0  # the map encoder
+    encoder: float = 0.0  # the agent encoder
+    decoder: float = 0.0  # the decoder's graph and its forward
     extract: float = 0.0  # pick rows, transform, prune
     write: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
-        return {"prepare_s": self.prepare, "forward_s": self.forward,
+        return {"prepare_s": self.prepare, "forward_s": self.forward, "map_s": self.map,
+                "encoder_s": self.encoder, "decoder_s": self.decoder,
                 "extract_s": self.extract, "write_s": self.write}
 
 
@@ -201,46 +211,88 @@ def prune_scene(pos_m: Tensor, target_rows: Tensor, pos_nbr: Tensor, pos_pl: Ten
     return torch.unique(nbr), torch.unique(pl)
 
 
-@torch.inference_mode()
-def base_forward(model: QCNet, scenes: Sequence[dict], device: str,
-                 targets: Sequence[np.ndarray] | None = None
-                 ) -> tuple[DecoderInputs, dict[str, Tensor]]:
-    """The base forward (``QCNet.forward``) on a batch of windows, split where the decoder
-    inputs can be read: -> (decoder inputs of every agent, decoder outputs).
+def decode_targets(model: QCNet, batch: dict, scene: dict[str, Tensor],
+                   scenes: Sequence[dict], targets: Sequence[np.ndarray] | None = None,
+                   timing: Timing | None = None) -> tuple[DecoderInputs, dict[str, Tensor]]:
+    """The decoder on a batch of windows and their scene encoding -> (decoder inputs of
+    every agent, decoder outputs of every agent).
 
-    ``targets`` (agent rows of each window) restricts the decoder's work to those agents:
-    the others get ``mask_dst`` false, so no edges. The targets' outputs do not change: every
-    decoder edge ends at one target, each target's edges depend only on its own
-    ``mask_dst``, and the radius searches cap their candidates before that filter. The
-    encoder, which dominates the cost, is untouched.
+    ``targets`` (agent rows of each window) restricts the decoder's work to those agents
+    (``DecoderInputs.select``: every neighbour and polygon stays a source); the other
+    agents' outputs are zeros. The targets' outputs do not change: every decoder edge ends
+    at one target, and the radius searches cap their candidates before the target filter.
     """
-    batch = to_device(collate(scenes), device)
-    scene = model.encoder(batch)
+    start = time.perf_counter()
     inputs = DecoderInputs.from_scene(batch, scene, model.config)
-    if targets is not None:
+    if targets is None:
+        out = model.decoder.decode(inputs, model.decoder.build_graph(inputs))
+    else:
         first = np.cumsum([0] + [int(s["agent__num_nodes"]) for s in scenes[:-1]])
         rows = torch.from_numpy(np.concatenate([f + r for f, r in zip(first, targets,
                                                                       strict=True)]))
-        keep = torch.zeros_like(inputs.mask_dst)
-        keep[rows.to(keep.device)] = True
-        inputs = dataclasses.replace(inputs, mask_dst=inputs.mask_dst & keep)
-    return inputs, model.decoder.decode(inputs, model.decoder.build_graph(inputs))
+        rows = rows.to(inputs.mask_dst.device)
+        picked = inputs.select(rows)
+        decoded = model.decoder.decode(picked, model.decoder.build_graph(picked))
+        out = {}
+        for key, value in decoded.items():
+            out[key] = value.new_zeros(inputs.mask_dst.shape[0], *value.shape[1:])
+            out[key][rows] = value
+    if timing is not None:
+        timing.decoder += time.perf_counter() - start
+    return inputs, out
+
+
+@torch.inference_mode()
+def base_forward(model: QCNet, scenes: Sequence[dict], device: str,
+                 targets: Sequence[np.ndarray] | None = None, timing: Timing | None = None
+                 ) -> tuple[DecoderInputs, dict[str, Tensor]]:
+    """The base forward (``QCNet.forward``) on a batch of windows, split where the decoder
+    inputs can be read (``decode_targets``, which ``targets`` restricts); the encoder, which
+    dominates the cost, runs on every agent."""
+    timing = timing if timing is not None else Timing()
+    batch = to_device(collate(scenes), device)
+    start = time.perf_counter()
+    x_pl = model.encoder.map_encoder(batch)
+    timing.map += time.perf_counter() - start
+    start = time.perf_counter()
+    x_a = model.encoder.agent_encoder(batch, x_pl)
+    timing.encoder += time.perf_counter() - start
+    return decode_targets(model, batch, {"x_pl": x_pl, "x_a": x_a}, scenes, targets, timing)
+
+
+@torch.inference_mode()
+def shared_forward(model: QCNet, windows: Sequence[dict], device: str,
+                   targets: Sequence[np.ndarray] | None = None, timing: Timing | None = None,
+                   batch_edges: int | None = None
+                   ) -> tuple[DecoderInputs, dict[str, Tensor]]:
+    """``base_forward`` on one scenario's M frame windows, encoded together
+    (``model.frames.encode_frames``): the same outputs."""
+    timing = timing if timing is not None else Timing()
+    parts = FrameTiming()
+    batch, scene = encode_frames(model, windows, device, parts, batch_edges)
+    timing.map += parts.map
+    timing.encoder += parts.union + parts.restart
+    return decode_targets(model, batch, scene, windows, targets, timing)
 
 
 class PartBuilder:
     """Accumulates the samples of one part, scenario by scenario, in order.
 
-    ``add(scenario_id, record)`` queues a scenario's M windows; a forward runs once the queue
-    holds more than the next batch of ``model.budget.plan_batches`` (at most ``batch_edges``
-    encoder edges and ``windows_per_batch`` windows; the rest at ``finish``). The batches are
-    the greedy plan over the part's windows in order, so they, and with them every float,
-    depend only on the part's scenarios and the budget, never on memory at run time.
+    ``add(scenario_id, record)`` takes a scenario's M windows. The ``shared`` build runs
+    them at once (``shared_forward``). The ``plain`` build queues them; a forward runs once
+    the queue holds more than the next batch of ``model.budget.plan_batches`` (at most
+    ``batch_edges`` encoder edges and ``windows_per_batch`` windows; the rest at
+    ``finish``). Either way the batches depend only on the part's scenarios and the budget,
+    never on memory at run time, and so does every float.
     """
 
     def __init__(self, model: QCNet, variant: Variant, agents: str, with_gt: bool,
                  device: str, windows_per_batch: int | None,
                  on_batch: Callable[[list[dict]], None] | None = None,
-                 batch_edges: int | None = None):
+                 batch_edges: int | None = None, build: str = "shared"):
+        if build not in BUILDS:
+            raise ValueError(f"build must be one of {BUILDS}, got {build!r}")
+        self.build = build
         self.model, self.variant, self.config = model, variant, model.config
         self.on_batch = on_batch  # called with each batch's windows before its forward
         self.categories = TARGET_CATEGORIES[agents]
@@ -279,8 +331,13 @@ class PartBuilder:
             job.pending = len(windows)
             self.open.append(job)
             self.queue.extend((job, f, w) for f, w in enumerate(windows))
-            self.costs.extend(window_edges(w, self.config) for w in windows)
+            if self.build == "plain":
+                self.costs.extend(window_edges(w, self.config) for w in windows)
         self.timing.prepare += time.perf_counter() - start
+        if self.build == "shared":
+            if self.queue:
+                self._flush(len(self.queue))
+            return
         while len(sizes := self._plan()) > 1:  # the first batch is final once one follows
             self._flush(sizes[0])
 
@@ -333,8 +390,13 @@ class PartBuilder:
         if self.on_batch is not None:
             self.on_batch([w for _, _, w in batch])
         start = time.perf_counter()
-        inputs, out = base_forward(self.model, [w for _, _, w in batch], self.device,
-                                   [job.rows[f][job.rows[f] >= 0] for job, f, _ in batch])
+        windows = [w for _, _, w in batch]
+        targets = [job.rows[f][job.rows[f] >= 0] for job, f, _ in batch]
+        if self.build == "shared":  # one scenario's M windows
+            inputs, out = shared_forward(self.model, windows, self.device, targets,
+                                         self.timing, self.batch_edges)
+        else:
+            inputs, out = base_forward(self.model, windows, self.device, targets, self.timing)
         self.timing.forward += time.perf_counter() - start
         start = time.perf_counter()
         inputs = DecoderInputs(**{k: v.cpu() if isinstance(v, Tensor) else v
@@ -428,7 +490,7 @@ class PartBuilder:
 
     def finish(self) -> dict[str, np.ndarray]:
         """Run what is queued; -> the part's arrays (``write_part`` casts to store dtypes)."""
-        while self.queue:
+        while self.queue:  # only the plain build leaves windows queued
             self._flush(self._plan()[0])
         shapes = field_shapes(self.variant, self.config, self.with_gt)
         arrays: dict[str, np.ndarray] = {}
@@ -496,7 +558,7 @@ def build_part(task: PartTask, on_batch: Callable[[list[dict]], None] | None = N
     shards = shard_store(task.shards, task.split)
     variant = get_variant(task.variant)
     builder = PartBuilder(model, variant, task.agents, task.split != "test", device,
-                          task.windows_per_batch, on_batch, task.batch_edges)
+                          task.windows_per_batch, on_batch, task.batch_edges, task.build)
     for i in task.scenarios:
         sid = shards.scenario_ids[i]
         try:

@@ -8,6 +8,7 @@ from av2_testing import tiny_base_config
 
 from model.budget import plan_batches, window_edges
 from model.config import QCNetConfig
+from model.frames import encode_frames, restart_steps
 from model.qcnet import QCNet
 from model.variant import V50_60
 from pipeline.cache.writer import PartBuilder
@@ -36,7 +37,7 @@ def test_edges_grow_with_density_not_only_agents() -> None:
     assert window_edges(window, config) > 2 * linear
 
 
-def test_part_builder_forwards_the_plan_of_all_its_windows() -> None:
+def test_plain_part_builder_forwards_the_plan_of_all_its_windows() -> None:
     """The batches do not depend on how the scenarios arrive, only on the windows' edges."""
     torch.manual_seed(0)
     config = tiny_base_config(V50_60)
@@ -47,9 +48,35 @@ def test_part_builder_forwards_the_plan_of_all_its_windows() -> None:
     budget = 3 * int(np.median(costs))
     seen: list[int] = []
     builder = PartBuilder(model, V50_60, "scored", True, "cpu", None,
-                          lambda windows: seen.append(len(windows)), batch_edges=budget)
+                          lambda windows: seen.append(len(windows)), batch_edges=budget,
+                          build="plain")
     for i, scene in enumerate(scenes):
         builder.add_windows(f"s{i}", lambda scene=scene: scene)
     arrays = builder.finish()
     assert seen == plan_batches(costs, budget) and len(seen) > 3
     assert len(arrays["mode_queries"]) == len(builder.track_ids) > 0
+
+
+def test_shared_build_restarts_window_prefixes_within_the_budget(monkeypatch) -> None:
+    """The shared build's re-encoded window starts (a ``full`` configuration has them) go
+    through the encoder in batches of at most the budget, each prefix once."""
+    config = QCNetConfig.for_variant(V50_60, "full")
+    restart = restart_steps(config)
+    assert list(restart) == [20]
+    windows = dense_windows(V50_60, 12, 20)
+    costs = [window_edges(w, config, restart.stop, 0) for w in windows[1:]]
+    budget = 2 * max(costs)
+    seen: list[int] = []
+    model = QCNet(config).eval()
+    forward = model.encoder.agent_encoder.forward
+
+    def counted(batch, x_pl, history=None, first=None):
+        if history == restart.stop:
+            seen.append(int(batch["num_scenes"]))
+        return forward(batch, x_pl, history, first)
+
+    monkeypatch.setattr(model.encoder.agent_encoder, "forward", counted)
+    with torch.inference_mode():
+        encode_frames(model, windows, batch_edges=budget)
+    assert seen == plan_batches(costs, budget) and sum(seen) == len(windows) - 1
+    assert max(seen) == 2
