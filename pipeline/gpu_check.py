@@ -107,13 +107,13 @@ def build_shards(root: Path, out: Path, limit: int | None) -> None:
 
 
 def build_cache(shards: Path, out: Path, ckpt: Path, device: str, limit: int | None,
-                client: Client) -> dict[str, Any]:
+                client: Client, build: str = "shared") -> dict[str, Any]:
     """``cache-queries`` of the val split on ``device`` -> its path, windows and seconds."""
     parser = argparse.ArgumentParser()
     cache_command.add_arguments(parser)
     argv = ["--variant", VARIANT, "--split", "val", "--base-ckpt", str(ckpt), "--shards",
             str(shards), "--out", str(out), "--device", device, "--dtype", "float32",
-            "--scenarios-per-part", "1"]
+            "--scenarios-per-part", "1", "--build", build]
     if limit is not None:
         argv += ["--limit", str(limit)]
     plan = cache_command.plan_cache(parser.parse_args(argv))
@@ -157,6 +157,10 @@ def part_cache(device: torch.device, fixtures: Path, parity: Path, work: Path, t
             out["device"] = build_cache(shards, work / "cache-device", ckpt, str(device),
                                         limit, client)
         out["device"]["peak_gpu_mib"] = entry["peak_gpu_mib"]
+        # The reference build on the device, for the shared build's ratio there.
+        out["device_plain"] = build_cache(shards, work / "cache-device-plain", ckpt,
+                                          str(device), limit, client, build="plain")
+    out["shared_over_plain_build"] = out["device"]["seconds"] / out["device_plain"]["seconds"]
     diff = cache_difference(Path(out["cpu"]["path"]), Path(out["device"]["path"]))
     out["max_abs_diff_vs_cpu"] = diff
     out["tolerance"] = CACHE_TOLERANCE
@@ -202,6 +206,8 @@ def goals(report: dict[str, Any]) -> dict[str, Any]:
         "te_incremental_within_single": o["te_incremental_ms"] <= o["single_full_ms"],
         "single_within_80ms": o["single_full_ms"] <= online.PAPER_SINGLE_MS,
         "caches_agree_1e-3": report["cache_queries"]["agrees"],
+        "shared_cache_within_half_of_plain":
+            report["cache_queries"]["shared_over_plain_build"] <= 0.5,
     }
 
 

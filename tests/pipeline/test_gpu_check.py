@@ -37,7 +37,9 @@ def test_tiny_cpu_run_measures_every_part(tmp_path: Path, capsys) -> None:
     for setting in ("single_full", "te_full", "te_incremental"):
         assert online[f"{setting}_ms"] > 0
     assert set(report["goals"]) == {"te_incremental_within_single", "single_within_80ms",
-                                    "caches_agree_1e-3"}
+                                    "caches_agree_1e-3", "shared_cache_within_half_of_plain"}
+    assert cache["device_plain"]["windows"] == cache["device"]["windows"]
+    assert cache["shared_over_plain_build"] > 0
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")
