@@ -17,6 +17,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
+from model.metrics import collapse_flag, displacement_metrics, mode_coverage, win_shares
 from model.metrics import constant_velocity as cv_extrapolation
 from model.variant import Variant
 from pipeline.evaluate.aggregation import softmax
@@ -107,6 +108,25 @@ def gains(decoder: nn.Module) -> dict[str, float] | None:
     return out
 
 
+def base_coverage(candidates: NDArray, logits: NDArray, gt: NDArray, gt_mask: NDArray
+                  ) -> dict[str, Any]:
+    """How the base's latest-frame modes cover the futures (``model.metrics``: minFDE6 and
+    minFDE1, the mean distance between mode endpoints, each mode's share of the wins, the
+    collapse rule), on the evaluated steps of the kept agents."""
+    keep = kept_agents(gt_mask)
+    loc = torch.from_numpy(np.asarray(candidates[keep, -1], np.float64))
+    target = torch.from_numpy(np.asarray(gt[keep], np.float64))
+    mask = torch.from_numpy(np.asarray(gt_mask[keep], bool))
+    pi = torch.from_numpy(np.asarray(logits[keep, -1], np.float64))
+    coverage = mode_coverage(loc, pi, target, mask)
+    min_fde = float(displacement_metrics(loc, pi, target, mask)["minFDE"].mean())
+    min_fde1 = float(coverage["minFDE1"].mean())
+    shares = win_shares(coverage["winner"], loc.shape[1])
+    return {"minFDE6": min_fde, "minFDE1": min_fde1,
+            "spread_m": float(coverage["spread"].mean()), "win_shares": shares.tolist(),
+            **collapse_flag(min_fde, min_fde1, shares)}
+
+
 def diagnose(variant: Variant, arrays: dict[str, NDArray],
              decoders: dict[str, nn.Module]) -> dict[str, Any]:
     """All of the above from eval-val's arrays (``traj``, ``pi``, ``gt``, ``gt_mask``,
@@ -118,6 +138,7 @@ def diagnose(variant: Variant, arrays: dict[str, NDArray],
     return {
         # The latest frame holds every kept agent: its row is the single-frame baseline.
         "latest_frame": {key: each[-1][key] for key in SCORES},
+        "base_coverage": base_coverage(arrays["traj"], arrays["pi"], gt, mask),
         "oracle": oracle(arrays["traj"], gt, mask, frames),
         "per_frame": each,
         "diversity_m": diversity(arrays["traj"], kept_agents(mask), frames),

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from model.metrics import COLLAPSE_MAX_FDE_RATIO, COLLAPSE_MIN_EFFECTIVE_MODES_SHARE
 from model.variant import Variant
 from pipeline.evaluate.aggregation import AGGREGATIONS, softmax
 from pipeline.evaluate.bootstrap import (
@@ -523,6 +524,17 @@ def diagnostics_markdown(diag: Mapping[str, Any]) -> list[str]:
     for f, gap in zip(diag["per_frame"], diag["diversity_m"], strict=True):
         lines.append(f"| {f['frame']} | {f['step']} | {f['agents']} | {f['minFDE6']:.3f} | "
                      f"{100 * f['MR6']:.2f}% | {gap:.3f} |")
+    if "base_coverage" in diag:
+        c = diag["base_coverage"]
+        verdict = ("**collapsed**" if c["collapsed"] else "not collapsed")
+        shares = ", ".join(f"{100 * x:.0f}%" for x in c["win_shares"])
+        lines += ["", f"The base's modes at the latest frame: minFDE6 {c['minFDE6']:.3f} m "
+                  f"against minFDE1 {c['minFDE1']:.3f} m (ratio {c['fde6_over_fde1']:.2f}), "
+                  f"mode endpoints {c['spread_m']:.2f} m apart on average, wins per mode "
+                  f"{shares} ({c['effective_modes']:.2f} effective modes): {verdict} by the "
+                  f"rule of `model/metrics.py` (ratio above {COLLAPSE_MAX_FDE_RATIO}, or "
+                  f"fewer than {COLLAPSE_MIN_EFFECTIVE_MODES_SHARE:.0%} of the modes winning "
+                  "in effect)."]
     if diag["gains"]:
         lines += ["", "Zero-initialised post-norm gains of the cross-attention aggregation "
                   "layer after training (RMS; 0 means the branch is shut):", "",

@@ -9,6 +9,7 @@ from model.aggregation.decoder import AggregationDecoder
 from model.config import QCNetConfig
 from model.variant import V50_60
 from pipeline.evaluate.diagnostics import (
+    base_coverage,
     constant_velocity,
     diagnose,
     diversity,
@@ -96,6 +97,7 @@ def test_diagnose_and_its_markdown():
     assert got["gains"] == {}
     md = "\n".join(diagnostics_markdown(got))
     assert "oracle: best of all 60 frame candidates" in md
+    assert "**collapsed**" in md  # the latest frame's 6 modes coincide
     assert f"at most {float(M):.3f} m of minFDE" in md
 
 
@@ -110,3 +112,23 @@ def test_missing_frames_are_not_candidates():
     assert frames[1]["agents"] == len(gt) and frames[1]["minFDE6"] == pytest.approx(2.0)
     gaps = diversity(traj, np.ones(len(gt), dtype=bool), frame_mask)
     assert np.isnan(gaps[0]) and gaps[1] == pytest.approx(M - 2.0)
+
+
+def test_base_coverage_flags_coinciding_modes_and_not_spread_ones():
+    traj, logits, gt, mask = case()
+    collapsed = base_coverage(traj, logits, gt, mask)  # the latest frame's modes coincide
+    assert collapsed["spread_m"] == pytest.approx(0.0)
+    assert collapsed["win_shares"] == [1.0] + [0.0] * (K - 1)  # ties go to the first mode
+    assert collapsed["collapsed"] and collapsed["effective_modes"] == pytest.approx(1.0)
+    # Fan the latest frame's modes out sideways, each agent's future on a different one.
+    spread = traj.copy()
+    side = np.arange(K) - 2.0
+    spread[:, -1, :, :, 0] = gt[:, None, :, 0]
+    spread[:, -1, :, :, 1] = gt[:, None, :, 1] + side[None, :, None]
+    for agent in range(len(gt)):
+        gt[agent, :, 1] += side[agent % K]
+    got = base_coverage(spread, logits, gt, mask)
+    assert got["minFDE6"] == pytest.approx(0.0) and got["minFDE1"] > 1.0
+    assert got["win_shares"] == [pytest.approx(2 / 12)] * K
+    assert got["effective_modes"] == pytest.approx(K)
+    assert not got["collapsed"]
