@@ -18,13 +18,22 @@ from model.checkpoint import load_base, read_base_config
 from model.metrics import collapse_flag
 from model.variant import get_variant
 from pipeline.shards.reader import WindowDataset
+from pipeline.train.command import epoch_curve
 from pipeline.train.data import collate_windows
 from pipeline.train.module import BaseModule
 
+#: Seeds of one recipe count as robust when their selected minFDE6 lie within this share of
+#: each other (largest / smallest - 1) and none is flagged as collapsed (docs/repro-v2.md).
+SEED_SPREAD = 0.10
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--base-ckpt", type=Path, nargs="+", required=True,
-                        help="base checkpoints (base.ckpt or a run's epoch checkpoints)")
+    given = parser.add_mutually_exclusive_group(required=True)
+    given.add_argument("--base-ckpt", type=Path, nargs="+",
+                       help="base checkpoints (base.ckpt or a run's epoch checkpoints)")
+    given.add_argument("--runs", type=Path, nargs="+",
+                       help="train-base run folders of one recipe, one per seed: each one's "
+                            "base.ckpt, learning curve and recipe, and the seed rule's verdict")
     parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
     parser.add_argument("--shards", type=Path, default=Path("data/shards"))
     parser.add_argument("--split", default="select",
@@ -53,11 +62,21 @@ def diagnose(module: BaseModule, dataset: WindowDataset, batch_size: int) -> dic
             "agents": count}
 
 
+def seed_verdict(figures: list[dict]) -> dict:
+    """The seed rule over one recipe's runs: the spread of their minFDE6 and any flag."""
+    scores = [f["minFDE"] for f in figures]
+    spread = max(scores) / min(scores) - 1
+    flagged = sum(bool(f["collapsed"]) for f in figures)
+    return {"minFDE6_spread": spread, "flagged": flagged,
+            "robust": spread <= SEED_SPREAD and flagged == 0}
+
+
 def run(args: argparse.Namespace) -> int:
     variant = get_variant(args.variant)
     dataset = WindowDataset(args.shards, args.split, variant, (variant.latest_step,))
+    paths = args.base_ckpt or [run / "base.ckpt" for run in args.runs]
     results = {}
-    for path in args.base_ckpt:
+    for path in paths:
         config = read_base_config(path)
         net = load_base(path, variant=variant)
         module = BaseModule(config.to_hparams(), train_agents="scored")
@@ -69,9 +88,23 @@ def run(args: argparse.Namespace) -> int:
               f"{figures['minFDE1']:.3f} (ratio {figures['fde6_over_fde1']:.2f}), spread "
               f"{figures['spread']:.2f} m, effective modes {figures['effective_modes']:.2f} "
               f"-> {verdict} ({figures['agents']} {args.split} agents)")
+    report = {"split": args.split, "variant": variant.name, "shards": str(args.shards),
+              "bases": results}
+    if args.runs:
+        report["runs"] = {str(run): {"curve": epoch_curve(run), "recipe": _recipe(run)}
+                          for run in args.runs}
+        report["seeds"] = seed_verdict(list(results.values()))
+        v = report["seeds"]
+        print(f"diagnose-base: {len(args.runs)} seeds: minFDE6 spread {v['minFDE6_spread']:.1%}"
+              f" (rule {SEED_SPREAD:.0%}), {v['flagged']} flagged -> "
+              f"{'robust' if v['robust'] else 'NOT robust'}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"split": args.split, "variant": variant.name,
-                                        "shards": str(args.shards), "bases": results},
-                                       indent=1, sort_keys=True))
+        args.out.write_text(json.dumps(report, indent=1, sort_keys=True))
     return 0
+
+
+def _recipe(run: Path) -> dict | None:
+    """The recipe a run recorded in its metrics.json (runs before it was recorded: None)."""
+    path = run / "metrics.json"
+    return json.loads(path.read_text()).get("recipe") if path.is_file() else None

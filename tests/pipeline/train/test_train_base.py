@@ -201,3 +201,25 @@ def test_diagnose_base_reproduces_the_runs_own_last_epoch(shards, tmp_path, caps
             assert figures[name] == pytest.approx(logged[f"val_{name}"], rel=1e-4), name
         assert figures["collapsed"] == bool(logged["val_collapsed"])
     assert "diagnose-base:" in capsys.readouterr().out
+
+
+def test_diagnose_base_judges_the_seeds_of_a_recipe(shards, tmp_path, capsys):
+    runs = []
+    for seed in (1, 2):
+        out = tmp_path / f"s{seed}"
+        assert command.run(train_args(shards, out, seed=seed)) == 0
+        runs.append(out)
+    report = tmp_path / "seeds.json"
+    assert main(["diagnose-base", "--runs", *map(str, runs), "--shards", str(shards),
+                 "--split", "val", "--out", str(report)]) == 0
+    got = json.loads(report.read_text())
+    scores = [got["bases"][str(r / "base.ckpt")]["minFDE"] for r in runs]
+    assert got["seeds"]["minFDE6_spread"] == pytest.approx(max(scores) / min(scores) - 1)
+    flagged = sum(got["bases"][str(r / "base.ckpt")]["collapsed"] for r in runs)
+    assert got["seeds"]["flagged"] == flagged
+    assert got["seeds"]["robust"] == (got["seeds"]["minFDE6_spread"] <= 0.1 and not flagged)
+    assert [len(got["runs"][str(r)]["curve"]) for r in runs] == [1, 1]
+    assert got["runs"][str(runs[1])]["recipe"]["seed"] == 2
+    assert "2 seeds: minFDE6 spread" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # one of --base-ckpt and --runs
+        main(["diagnose-base", "--shards", str(shards)])
