@@ -127,6 +127,50 @@ def base_coverage(candidates: NDArray, logits: NDArray, gt: NDArray, gt_mask: ND
             **collapse_flag(min_fde, min_fde1, shares)}
 
 
+def missing_behaviours(candidates: NDArray, logits: NDArray, gt: NDArray, gt_mask: NDArray,
+                       learned: dict[str, tuple[NDArray, NDArray]],
+                       frame_mask: NDArray | None = None) -> dict[str, Any]:
+    """The paper's mechanism measured directly: how often the base's 6 modes cover the
+    future at the previous frame (t-1) but miss it at the latest (t), and the share of those
+    misses each learned row (``learned[name] = (traj [S, K, H, 2], logits [S, K])``)
+    recovers (hits at t). Over the kept agents the base predicted at both frames; a hit is
+    MR6 = 0 on the evaluated steps."""
+    keep = kept_agents(gt_mask)
+    if frame_mask is not None:
+        keep &= np.asarray(frame_mask, bool)[:, -2]
+    idx = np.flatnonzero(keep)
+
+    def missed(traj: NDArray, pi: NDArray) -> NDArray:
+        return agent_metrics(traj[idx], softmax(pi[idx]), gt[idx], gt_mask[idx])["MR6"] > 0
+
+    before = missed(candidates[:, -2], logits[:, -2])
+    now = missed(candidates[:, -1], logits[:, -1])
+    lost = ~before & now
+    out: dict[str, Any] = {"agents": int(idx.size), "hit_then_missed": int(lost.sum()),
+                           "rate": float(lost.mean()) if idx.size else float("nan"),
+                           "recovered": {}}
+    for name, (traj, pi) in learned.items():
+        hits = ~missed(traj, pi)
+        out["recovered"][name] = (float((lost & hits).sum() / lost.sum()) if lost.any()
+                                  else float("nan"))
+    return out
+
+
+def consistency(candidates: NDArray, logits: NDArray, gt_mask: NDArray,
+                frame_mask: NDArray | None = None) -> float:
+    """The mean displacement (m) between the base's most likely trajectory at the previous
+    frame and at the latest one, over their common (evaluated) steps, of the kept agents the
+    base predicted at both."""
+    keep = kept_agents(gt_mask)
+    if frame_mask is not None:
+        keep &= np.asarray(frame_mask, bool)[:, -2]
+    rows = np.flatnonzero(keep)
+    if not rows.size:
+        return float("nan")
+    top = [candidates[rows, f, logits[rows, f].argmax(-1)] for f in (-2, -1)]  # [S, H, 2]
+    return float(np.linalg.norm(top[0] - top[1], axis=-1).mean())
+
+
 def diagnose(variant: Variant, arrays: dict[str, NDArray],
              decoders: dict[str, nn.Module]) -> dict[str, Any]:
     """All of the above from eval-val's arrays (``traj``, ``pi``, ``gt``, ``gt_mask``,
@@ -146,4 +190,10 @@ def diagnose(variant: Variant, arrays: dict[str, NDArray],
             variant, arrays["origin"], arrays["previous"], arrays["heading"],
             arrays["previous_valid"], gt, mask),
         "gains": {name: g for name, d in decoders.items() if (g := gains(d)) is not None},
+        "missing_behaviours": missing_behaviours(
+            arrays["traj"], arrays["pi"], gt, mask,
+            {name: (arrays[f"{name}/traj"], arrays[f"{name}/pi"]) for name in decoders},
+            frames),
+        "consistency_m": {"single_frame": consistency(arrays["traj"], arrays["pi"], mask,
+                                                      frames)},
     }

@@ -524,6 +524,16 @@ def diagnostics_markdown(diag: Mapping[str, Any]) -> list[str]:
     for f, gap in zip(diag["per_frame"], diag["diversity_m"], strict=True):
         lines.append(f"| {f['frame']} | {f['step']} | {f['agents']} | {f['minFDE6']:.3f} | "
                      f"{100 * f['MR6']:.2f}% | {gap:.3f} |")
+    if "missing_behaviours" in diag:
+        mb = diag["missing_behaviours"]
+        recovered = ", ".join(f"`{n}` {100 * r:.1f}%" for n, r in mb["recovered"].items())
+        lines += ["", f"Missing behaviours: of {mb['agents']} agents the base predicted at "
+                  f"t-1 and t, {mb['hit_then_missed']} ({100 * mb['rate']:.1f}%) are hit by its "
+                  "6 modes at t-1 and missed at t" + (f"; recovered at t by {recovered}"
+                                                      if recovered else "") + ". The base's "
+                  "most likely trajectory moves "
+                  f"{diag['consistency_m']['single_frame']:.3f} m on average between t-1 and t "
+                  "over the evaluated steps."]
     if "base_coverage" in diag:
         c = diag["base_coverage"]
         verdict = ("**collapsed**" if c["collapsed"] else "not collapsed")

@@ -10,10 +10,12 @@ from model.config import QCNetConfig
 from model.variant import V50_60
 from pipeline.evaluate.diagnostics import (
     base_coverage,
+    consistency,
     constant_velocity,
     diagnose,
     diversity,
     gains,
+    missing_behaviours,
     oracle,
     per_frame,
 )
@@ -98,6 +100,7 @@ def test_diagnose_and_its_markdown():
     md = "\n".join(diagnostics_markdown(got))
     assert "oracle: best of all 60 frame candidates" in md
     assert "**collapsed**" in md  # the latest frame's 6 modes coincide
+    assert "Missing behaviours:" in md
     assert f"at most {float(M):.3f} m of minFDE" in md
 
 
@@ -132,3 +135,23 @@ def test_base_coverage_flags_coinciding_modes_and_not_spread_ones():
     assert got["win_shares"] == [pytest.approx(2 / 12)] * K
     assert got["effective_modes"] == pytest.approx(K)
     assert not got["collapsed"]
+
+
+def test_missing_behaviours_count_hits_lost_at_t_and_their_recovery():
+    s = 8
+    gt = np.cumsum(np.ones((s, H, 2)), axis=1)
+    traj = np.repeat(gt[:, None, None], M, 1).repeat(K, 2)  # every frame exact
+    traj[:4, -1] += 5.0  # the latest frame misses the first four agents
+    logits = np.zeros((s, M, K))
+    mask = np.ones((s, H), dtype=bool)
+    learned = gt[:, None].repeat(K, 1).copy()
+    learned[:1] += 5.0  # the learned row hits three of those four
+    got = missing_behaviours(traj, logits, gt, mask, {"learned_add": (learned, np.zeros((s, K)))})
+    assert (got["agents"], got["hit_then_missed"]) == (8, 4)
+    assert got["rate"] == pytest.approx(0.5)
+    assert got["recovered"]["learned_add"] == pytest.approx(0.75)
+    frame_mask = np.ones((s, M), dtype=bool)
+    frame_mask[:2, -2] = False  # not predicted at t-1: not counted
+    assert missing_behaviours(traj, logits, gt, mask, {}, frame_mask)["hit_then_missed"] == 2
+    # The most likely trajectories of t-1 and t lie 5 * sqrt(2) m apart for half the agents.
+    assert consistency(traj, logits, mask) == pytest.approx(0.5 * 5 * np.sqrt(2))
