@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import os
 import pickle
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -65,8 +66,13 @@ def _torch_load(path: str | os.PathLike, trusted: bool) -> Mapping[str, Any]:
         with torch.serialization.safe_globals(safe):
             return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
+        if not zipfile.is_zipfile(path):  # torch writes zip archives since 1.6
+            raise CheckpointError(f"{path}: not a checkpoint (not a torch file)") from err
+        # torch's message is a paragraph about weights_only; its reason is one line of it.
+        lines = [line for line in str(err).splitlines() if "Unsupported global" in line]
+        reason = lines[0].strip() if lines else type(err).__name__
         raise CheckpointError(
-            f"{path}: holds objects beyond tensors and plain containers ({err}); "
+            f"{path}: holds objects beyond tensors and plain containers ({reason}); "
             "pass trusted=True to unpickle it if you trust its source"
         ) from err
 

@@ -70,6 +70,29 @@ def test_truncated_checkpoint(base: Path, tmp_path: Path) -> None:
     assert message.startswith(f"{cut}: not a readable checkpoint (truncated")
 
 
+@pytest.mark.parametrize("command", ["cache-queries", "train-agg", "eval-val", "diagnose-base"])
+def test_a_file_that_is_no_checkpoint(base: Path, tmp_path: Path, command: str) -> None:
+    """Every command that loads a base says so in one line, not torch's paragraph."""
+    garbage = tmp_path / "x.ckpt"
+    garbage.write_text("garbage\n")
+    argv = {"cache-queries": cache_queries(garbage, tmp_path),
+            "train-agg": train_agg(garbage, tmp_path / "cache", tmp_path),
+            "eval-val": ["eval-val", "--variant", "50_60", "--base-ckpt", str(garbage),
+                         "--cache", str(tmp_path / "cache"), "--agg-ckpts", str(garbage)],
+            "diagnose-base": ["diagnose-base", "--base-ckpt", str(garbage), "--shards",
+                              str(tmp_path / "shards")]}[command]
+    message = one_line_error(tempens(*argv), command)
+    assert message == f"{garbage}: not a checkpoint (not a torch file)"
+
+
+def test_a_checkpoint_holding_other_objects(tmp_path: Path) -> None:
+    odd = tmp_path / "odd.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": {}, "extra": Path("somewhere")}, odd)
+    message = one_line_error(tempens(*cache_queries(odd, tmp_path)), "cache-queries")
+    assert message.startswith(f"{odd}: holds objects beyond tensors and plain containers (")
+    assert "Unsupported global" in message and "weights_only" not in message
+
+
 def test_unknown_variant(base: Path, tmp_path: Path) -> None:
     message = one_line_error(tempens(*cache_queries(base, tmp_path, "30_80")), "cache-queries")
     assert message.startswith("unknown variant '30_80'")

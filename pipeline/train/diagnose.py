@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from model.checkpoint import load_base, read_base_config
+from model.checkpoint import load_base
 from model.metrics import collapse_flag
 from model.variant import get_variant
 from pipeline.shards.reader import WindowDataset
@@ -73,13 +73,12 @@ def seed_verdict(figures: list[dict]) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     variant = get_variant(args.variant)
-    dataset = WindowDataset(args.shards, args.split, variant, (variant.latest_step,))
     paths = args.base_ckpt or [run / "base.ckpt" for run in args.runs]
+    bases = {path: load_base(path, variant=variant) for path in paths}  # every one, first
+    dataset = WindowDataset(args.shards, args.split, variant, (variant.latest_step,))
     results = {}
-    for path in paths:
-        config = read_base_config(path)
-        net = load_base(path, variant=variant)
-        module = BaseModule(config.to_hparams(), train_agents="scored")
+    for path, net in bases.items():
+        module = BaseModule(net.config.to_hparams(), train_agents="scored")
         module.net = net
         figures = diagnose(module.eval(), dataset, args.batch_size)
         results[str(path)] = figures
