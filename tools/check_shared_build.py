@@ -64,16 +64,19 @@ def main() -> None:
                     worst[key] = max(worst.get(key, 0.0), error)
                 elif not np.array_equal(shared, plain):
                     unequal.append(f"{store.scenario_ids[index]}/{key}")
-            if (n + 1) % 50 == 0:
+            if (n + 1) % 50 == 0 or n + 1 == len(eligible):
                 print(f"{n + 1}/{len(eligible)} scenarios, worst scaled error "
                       f"{max(worst.values()):.2e}", flush=True)
-    report = {"shards": str(args.shards), "split": args.split, "variant": variant.name,
-              "base_ckpt": str(args.base_ckpt), "base_sha256": sha256_file(args.base_ckpt),
-              "base_config": model.config.to_hparams(), "agents": args.agents,
-              "scenarios": len(eligible), "worst_scaled_error": worst,
-              "unequal_exact_arrays": unequal, "seconds": time.perf_counter() - started}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1, sort_keys=True))
+                # Written as it goes, so that a stopped check still reports what it compared.
+                report = {"shards": str(args.shards), "split": args.split,
+                          "variant": variant.name, "base_ckpt": str(args.base_ckpt),
+                          "base_sha256": sha256_file(args.base_ckpt),
+                          "base_config": model.config.to_hparams(), "agents": args.agents,
+                          "scenarios": n + 1, "of": len(eligible), "worst_scaled_error": worst,
+                          "unequal_exact_arrays": unequal,
+                          "seconds": time.perf_counter() - started}
+                args.out.parent.mkdir(parents=True, exist_ok=True)
+                args.out.write_text(json.dumps(report, indent=1, sort_keys=True))
     print(f"check_shared_build: {len(eligible)} scenarios, worst scaled error "
           f"{max(worst.values()):.2e} ({max(worst, key=worst.get)}), "
           f"{len(unequal)} unequal exact arrays -> {args.out}")
