@@ -179,15 +179,15 @@ def warm_up(model: QCNet, task: writer.PartTask, variant: Variant) -> None:
 
 
 def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
-          timed: bool, build: str = "shared") -> dict:
-    """Build one variant's store in process (``build``: the cache's ``--build``); with
+          timed: bool, kind: str = "shared") -> dict:
+    """Build one variant's store in process (``kind``: the cache's ``--build``); with
     ``timed``, plain forwards alongside."""
     torch.manual_seed(0)
     ckpt = save_base(QCNet(QCNetConfig.for_variant(variant, args.size)),
                      work / f"base-{variant.name}.ckpt")
-    root = work / f"cache-{build}"
+    root = work / f"cache-{kind}"
     shutil.rmtree(cache_path(root, variant, args.split), ignore_errors=True)
-    plan = plan_cache(cache_args(args, variant, shards, ckpt, root, build))
+    plan = plan_cache(cache_args(args, variant, shards, ckpt, root, kind))
     model = writer.load_model(str(ckpt), plan.attrs["base_sha256"], "cpu")  # loaded once
     warm_up(model, plan.tasks[0], variant)
     plain = PlainForwards(model)
@@ -230,16 +230,13 @@ def scene_ratio(model: QCNet, variant: Variant, windows: list[dict], agents: str
             "breakdown_s": builder.timing.as_dict()}
 
 
-def scene_ratios(args: argparse.Namespace, shards: Path, variant: Variant) -> dict:
-    """``scene_ratio`` on the densest fixture and on the dense synthetic scene."""
-    sid, fixture = densest_fixture(shards, args.split, variant)
-    scenes = {f"fixture_{sid[:8]}": fixture,
-              f"dense_{args.dense_agents}x{args.dense_polygons}": dense_windows(
-                  variant, args.dense_agents, args.dense_polygons)}
+def scene_ratios(args: argparse.Namespace, variant: Variant, scenes: dict[str, list[dict]]
+                 ) -> dict:
+    """``scene_ratio`` on each of ``bench_scenes``."""
     torch.manual_seed(0)
     model = QCNet(QCNetConfig.for_variant(variant, args.size)).eval()
-    with torch.inference_mode():
-        model(collate([fixture[-1]]))  # untimed: the first forward sets the allocator up
+    with torch.inference_mode():  # untimed: the first forward sets the allocator up
+        model(collate([next(iter(scenes.values()))[-1]]))
     out = {}
     for name, windows in scenes.items():
         out[name] = scene_ratio(model, variant, windows, args.agents, args.batch_edges)
@@ -374,12 +371,18 @@ def densest_fixture(shards: Path, split: str, variant: Variant) -> tuple[str, li
     return best[1], best[2]
 
 
-def memory(args: argparse.Namespace, shards: Path, variant: Variant) -> dict:
-    """Peak RSS of one worker per scene and batching (see the module docstring)."""
+def bench_scenes(args: argparse.Namespace, shards: Path, variant: Variant
+                 ) -> dict[str, list[dict]]:
+    """The two scenes the memory and per-scene timings use, by name: the densest scenario of
+    the shards and the dense synthetic scene, each as its M windows."""
     sid, fixture = densest_fixture(shards, args.split, variant)
-    scenes = {f"fixture_{sid[:8]}": fixture,
-              f"dense_{args.dense_agents}x{args.dense_polygons}": dense_windows(
-                  variant, args.dense_agents, args.dense_polygons)}
+    return {f"fixture_{sid[:8]}": fixture,
+            f"dense_{args.dense_agents}x{args.dense_polygons}": dense_windows(
+                variant, args.dense_agents, args.dense_polygons)}
+
+
+def memory(args: argparse.Namespace, variant: Variant, scenes: dict[str, list[dict]]) -> dict:
+    """Peak RSS of one worker per scene and batching (see the module docstring)."""
     batchings = {f"budget_{args.batch_edges}_edges": (args.batch_edges, args.windows_per_batch)}
     if args.memory_windows:
         batchings[f"fixed_{args.memory_windows}_windows"] = (None, args.memory_windows)
@@ -413,9 +416,11 @@ def run(args: argparse.Namespace) -> int:
         shards = args.shards or fixture_shards(work)
         report: dict = {"shards": str(shards), "split": args.split, "size": args.size,
                         "agents": args.agents, "threads": args.threads, "variants": {}}
-        report["memory"] = memory(args, shards, get_variant(args.timing_variant))
+        timing_variant = get_variant(args.timing_variant)
+        scenes = bench_scenes(args, shards, timing_variant)
+        report["memory"] = memory(args, timing_variant, scenes)
         if not args.memory_only:
-            report["scenes"] = scene_ratios(args, shards, get_variant(args.timing_variant))
+            report["scenes"] = scene_ratios(args, timing_variant, scenes)
         for name in [] if args.memory_only else args.variants:
             variant = get_variant(name)
             timed = name == args.timing_variant
