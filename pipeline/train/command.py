@@ -11,7 +11,7 @@ from pathlib import Path
 
 import lightning as L
 
-from model.checkpoint import save_base
+from model.checkpoint import CheckpointError, read_checkpoint, save_base
 from model.config import QCNetConfig
 from model.variant import get_variant
 from pipeline.train.data import WindowDataModule
@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="change an architecture hyperparameter of the configuration, e.g. "
                              "--set pl2a_radius=30 (repeatable; saved in the checkpoint)")
+    parser.add_argument("--resume-from", type=Path, default=None,
+                        help="a Lightning checkpoint (e.g. a committed last.ckpt) to continue "
+                             "from when the run folder has no last.ckpt of its own")
     add_select_argument(parser)
     add_trainer_arguments(parser)
 
@@ -104,17 +107,46 @@ def epoch_curve(out: Path) -> list[dict[str, float]]:
     return [{"epoch": e, **epochs[e]} for e in sorted(epochs)]
 
 
+def check_resumable(path: Path, hparams: dict) -> None:
+    """Raise ``CheckpointError`` unless ``path`` is a Lightning training checkpoint of a model
+    with ``hparams``' architecture (its optimiser fields may differ)."""
+    ckpt = read_checkpoint(path, trusted=True)  # Lightning's state holds more than tensors
+    missing = [k for k in ("state_dict", "optimizer_states", "epoch", "hyper_parameters")
+               if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: not a training checkpoint to resume (no "
+                              f"{', '.join(missing)}); a base.ckpt holds weights only")
+    theirs = QCNetConfig.from_hparams(dict(ckpt["hyper_parameters"]))
+    differ = QCNetConfig.from_hparams(hparams).differences(theirs)
+    if differ:
+        raise CheckpointError(f"{path}: its model differs from this run's in "
+                              f"{', '.join(differ)}")
+
+
+def resume_point(args: argparse.Namespace, out: Path) -> str | None:
+    """The checkpoint training continues from: the run's own last.ckpt with ``--resume``,
+    else ``--resume-from``, else none (a fresh run)."""
+    last = out / "checkpoints" / "last.ckpt"
+    if args.resume and last.exists():
+        return str(last)
+    if args.resume_from is not None:
+        return str(args.resume_from)
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     variant = get_variant(args.variant)
     recipe = RECIPES[args.config]
     out = args.out or Path("data/checkpoints") / f"base-{variant.name}-{args.config}-s{args.seed}"
     final = out / "base.ckpt"
+    hparams = hparams_for(args)
+    if args.resume_from is not None:
+        check_resumable(args.resume_from, hparams)
     if final.exists() and not args.resume:
         print(f"train-base: {final} exists, nothing to do (delete it or pass --resume)")
         return 0
     L.seed_everything(args.seed, workers=True)
-    hparams = hparams_for(args)
     data = WindowDataModule(
         args.shards, variant, args.batch_size or recipe["batch_size"], args.num_workers,
         args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed,
@@ -129,11 +161,12 @@ def run(args: argparse.Namespace) -> int:
                         log_every_n_steps=10)
     module = BaseModule(hparams, train_agents=args.train_agents or recipe["train_agents"],
                         warmup=pick(args.warmup, recipe["warmup"]))
-    last = out / "checkpoints" / "last.ckpt"
-    trainer.fit(module, datamodule=data, ckpt_path=str(last) if args.resume and last.exists()
-                else None)
+    trainer.fit(module, datamodule=data, ckpt_path=resume_point(args, out))
     if trainer.is_global_zero:  # the other DDP processes only trained
-        best = checkpoints.best_model_path or str(last)
+        # A run resumed from a copied checkpoint may name a best file it never had here.
+        best = checkpoints.best_model_path
+        if not best or not Path(best).exists():
+            best = str(out / "checkpoints" / "last.ckpt")
         best_module = BaseModule.load_from_checkpoint(best, map_location="cpu",
                                                       weights_only=False)
         save_base(best_module.net, final)

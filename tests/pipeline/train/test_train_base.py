@@ -14,7 +14,7 @@ import pytest
 import torch
 from av2_testing import train_val_shards
 
-from model.checkpoint import load_base
+from model.checkpoint import CheckpointError, load_base
 from model.config import QCNetConfig
 from model.variant import V50_60
 from pipeline.cli import main
@@ -61,6 +61,23 @@ def test_fit_writes_a_reference_layout_checkpoint(shards, tmp_path, capsys):
     assert set(lightning_ckpt["state_dict"]) == set(model.state_dict())
     # Resuming for one more epoch loads the optimiser state onto the right parameters.
     assert command.run(train_args(shards, out, resume=True, epochs=2)) == 0
+
+    # A committed copy of last.ckpt continues in a folder of its own (a bare machine): the
+    # run picks up at epoch 2, and its best file from the old folder is not needed.
+    copied = tmp_path / "committed.ckpt"
+    copied.write_bytes((out / "checkpoints" / "last.ckpt").read_bytes())
+    again = tmp_path / "elsewhere"
+    assert command.run(train_args(shards, again, resume_from=copied, epochs=3)) == 0
+    epochs = [e["epoch"] for e in json.loads((again / "metrics.json").read_text())["per_epoch"]]
+    assert epochs == [2]
+    load_base(again / "base.ckpt", expected=QCNetConfig.for_variant(V50_60, "small"))
+
+    # Weights alone, or another model, cannot be resumed: one line each, before training.
+    with pytest.raises(CheckpointError, match="not a training checkpoint.*optimizer_states"):
+        command.run(train_args(shards, tmp_path / "w", resume_from=out / "base.ckpt"))
+    with pytest.raises(CheckpointError, match="differs from this run's in hidden_dim"):
+        command.run(train_args(shards, tmp_path / "m", resume_from=copied,
+                               set=["hidden_dim=32"]))
 
 
 def test_training_windows_cover_standard_and_streaming_frames(shards):
