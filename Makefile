@@ -149,12 +149,19 @@ demo-ensemble: demo
 
 # The reproduction study (docs/repro.md): its own world, a base chosen on a split carved from
 # train, caches of every scenario, the decoders, and reports/repro/. Resumable: a second run
-# only rebuilds the report. REPRO_PROFILE=gpu is the larger study for a machine with a GPU.
+# only rebuilds the report. REPRO_PROFILE=gpu is the larger study for a machine with a GPU;
+# REPRO_PROFILE=v2 is protocol v2 (docs/repro-v2.md). A profile with a shipped base starts
+# from it after checking its sha256; `make repro-base` retrains that base with the profile's
+# recipe (the variant's train-base stage only; its run folder is resumable).
 REPRO_PROFILE ?= cpu
 REPRO_ARGS ?=
-.PHONY: repro
+.PHONY: repro repro-base
 repro: $(STAMP)
 	$(TEMPENS) repro --profile $(REPRO_PROFILE) $(REPRO_ARGS)
+
+repro-base: $(STAMP)
+	$(TEMPENS) repro --profile $(REPRO_PROFILE) --retrain-base --variants $(VARIANT) \
+		--until train-base-$(VARIANT) $(REPRO_ARGS)
 
 # Online replay of one scenario folder as a GIF (single-frame and aggregated predictions).
 SCENARIO ?=

@@ -5,6 +5,8 @@ Every other module reads T, F, M, N and the evaluation interval from here.
 
 from __future__ import annotations
 
+import dataclasses
+import re
 from dataclasses import dataclass
 
 from av2.datasets.motion_forecasting.constants import (
@@ -26,6 +28,11 @@ class Variant:
     Frame ``c`` (current step) observes steps ``c-T+1 .. c`` and predicts ``c+1 .. c+F``.
     The M frames have current steps ``T .. T+M-1``; the latest frame is ``T+M-1`` and every
     frame's prediction is sliced to the evaluation interval ``[T+M, TOTAL_STEPS)``.
+
+    A lagged variant (``lagged(k)``, named ``<name>-lag<k>``) has the same frames ``k`` steps
+    earlier: TempEns's prediction ``k`` frames back, which the consistency diagnostic compares
+    with the latest one. It uses its family's shard windows (AV2's focal track is observed
+    over the whole scenario).
     """
 
     name: str
@@ -35,11 +42,27 @@ class Variant:
     needs_future: bool  # whether the variant reads steps the test split does not have
     num_frames: int = 10  # M
     num_modes: int = 6  # N
+    lag: int = 0  # steps the frames end before the family's latest frame
+
+    @property
+    def family(self) -> str:
+        """The unlagged variant's name (the shards' windows are listed under it)."""
+        return self.name.removesuffix(f"-lag{self.lag}")
+
+    def lagged(self, lag: int) -> Variant:
+        """This variant's frames ``lag`` steps earlier (``lag`` 0: the variant itself)."""
+        family = VARIANTS[self.family]
+        if lag == 0:
+            return family
+        if not 0 < lag < family.num_historical_steps:
+            raise InputError(f"a lag must be in 0..{family.num_historical_steps - 1}, got {lag}")
+        return dataclasses.replace(family, name=f"{family.name}-lag{lag}", lag=lag)
 
     @property
     def frame_steps(self) -> tuple[int, ...]:
         """Current steps of the M frames, oldest first."""
-        return tuple(range(self.num_historical_steps, self.num_historical_steps + self.num_frames))
+        first = self.num_historical_steps - self.lag
+        return tuple(range(first, first + self.num_frames))
 
     @property
     def latest_step(self) -> int:
@@ -85,8 +108,11 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (V50_60, V40_70)}
 
 
 def get_variant(name: str) -> Variant:
-    """Look a variant up by name (``50_60`` or ``40_70``, a ``V`` prefix is accepted)."""
-    key = name.upper().removeprefix("V")
+    """Look a variant up by name (``50_60`` or ``40_70``, a ``V`` prefix is accepted; a
+    ``-lag<k>`` suffix gives ``lagged(k)``)."""
+    key, lag = name.upper().removeprefix("V"), 0
+    if found := re.fullmatch(r"(.+)-LAG(\d+)", key):
+        key, lag = found.group(1), int(found.group(2))
     if key not in VARIANTS:
         raise InputError(f"unknown variant {name!r}; choose one of {sorted(VARIANTS)}")
-    return VARIANTS[key]
+    return VARIANTS[key].lagged(lag)

@@ -37,9 +37,10 @@ from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import EnsembleCache, open_ensemble
 from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
-from pipeline.evaluate.diagnostics import diagnose
+from pipeline.evaluate.diagnostics import consistency_across, diagnose
 from pipeline.evaluate.errors import EvaluationError
 from pipeline.evaluate.figures import plot_case, plot_metric_bars, plot_per_frame, select_cases
+from pipeline.evaluate.metrics import kept_agents
 from pipeline.evaluate.report import (
     BASELINE,
     DatasetInfo,
@@ -65,6 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="trained aggregation decoders (agg.ckpt), one row each; model- "
                              "and dual-ensemble ones need --ensemble-base-ckpts")
     add_ensemble_arguments(parser)
+    parser.add_argument("--previous-cache", type=Path, default=None,
+                        help="cache root holding <variant>-lag1 (cache-queries --variant "
+                             "<variant>-lag1: the frames one step earlier): adds each "
+                             "decoder's consistency between t-1 and t to the diagnostics")
     parser.add_argument("--name", default=None,
                         help="report file stem (default <variant>-<split>); also prefixes "
                              "its figures")
@@ -217,6 +222,49 @@ def selection(base_ckpt: Path, decoders: dict[str, Learned], scored: str) -> dic
             "decoders": {name: d.select_split for name, d in decoders.items()}}
 
 
+def previous_consistency(args: argparse.Namespace, variant: Variant,
+                         decoders: dict[str, Learned], arrays: dict, device: str
+                         ) -> dict[str, float]:
+    """Each row's consistency between t-1 and t (``diagnostics.consistency_across``): the
+    decoders run again on the lagged cache, over the scenario steps the latest frame's rows
+    cover. The single-frame row is included (it equals the one from the cache's own frames)."""
+    lagged = variant.lagged(1)
+    expect = expected_provenance(args.base_ckpt, args.shards, args.split, lagged)
+    cache = QueryCache(cache_path(args.previous_cache, lagged, args.split), expect)
+    indices = focal_indices(cache, args.batch_size)
+    # The lagged frame predicts from one step earlier: its first evaluated step is not one
+    # the latest frame predicts, so every row reads one step later in its own F steps.
+    horizon = variant.horizon_slice(lagged.latest_step)
+    kept_horizons = {name: d.decoder.horizon for name, d in decoders.items()}
+    try:
+        for learned in decoders.values():
+            learned.decoder.horizon = horizon
+        back = collect(cache, indices, decoders, args.batch_size, device)
+    finally:
+        for name, learned in decoders.items():
+            learned.decoder.horizon = kept_horizons[name]
+    row_of = {key: i for i, key in enumerate(zip(back["scenario_id"], back["track_id"],
+                                                 strict=True))}
+    keys = list(zip(arrays["scenario_id"], arrays["track_id"], strict=True))
+    missing = [k for k in keys if k not in row_of]
+    if missing:
+        raise EvaluationError(f"{cache.path}: no sample for {len(missing)} of the "
+                              f"{len(keys)} focal agents (first: {missing[0]})")
+    rows = np.array([row_of[k] for k in keys])
+    first = horizon.start - lagged.horizon_slice(lagged.latest_step).start
+    steps = slice(first, first + variant.eval_steps)  # of the lagged cache's own horizon
+    frames = ((back["origin"][rows], back["heading"][rows]), (arrays["origin"], arrays["heading"]))
+    keep = kept_agents(arrays["gt_mask"])
+    out = {BASELINE: consistency_across(
+        (arrays["traj"][:, -1], arrays["pi"][:, -1]),
+        (back["traj"][rows, -1][:, :, steps], back["pi"][rows, -1]), frames, keep)}
+    for name in decoders:
+        out[name] = consistency_across((arrays[f"{name}/traj"], arrays[f"{name}/pi"]),
+                                       (back[f"{name}/traj"][rows], back[f"{name}/pi"][rows]),
+                                       frames, keep)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     variant = get_variant(args.variant)
@@ -250,6 +298,9 @@ def run(args: argparse.Namespace) -> int:
     means = {name: row["means"] for name, row in evaluation.report["methods"].items()}
     figures.append(plot_metric_bars(means, args.out / "figures" / f"{prefix}-bars.png"))
     diagnostics = diagnose(variant, arrays, {n: d.decoder for n, d in decoders.items()})
+    if args.previous_cache is not None:
+        diagnostics["consistency_m"]["across_caches"] = previous_consistency(
+            args, variant, decoders, arrays, device)
     figures.append(plot_per_frame(diagnostics, args.out / "figures" / f"{prefix}-frames.png"))
     report = {**evaluation.report, "figures": [str(f) for f in figures],
               "selection": selection(args.base_ckpt, decoders, args.split),

@@ -22,6 +22,7 @@ from model.metrics import constant_velocity as cv_extrapolation
 from model.variant import Variant
 from pipeline.evaluate.aggregation import softmax
 from pipeline.evaluate.metrics import agent_metrics, kept_agents, summarise
+from pipeline.evaluate.submission import agent_to_world
 
 #: What the diagnostics report of a set of modes (minADE/minFDE/MR of its best mode).
 SCORES = ("minADE6", "minFDE6", "MR6")
@@ -169,6 +170,27 @@ def consistency(candidates: NDArray, logits: NDArray, gt_mask: NDArray,
         return float("nan")
     top = [candidates[rows, f, logits[rows, f].argmax(-1)] for f in (-2, -1)]  # [S, H, 2]
     return float(np.linalg.norm(top[0] - top[1], axis=-1).mean())
+
+
+def consistency_across(now: tuple[NDArray, NDArray], before: tuple[NDArray, NDArray],
+                       frames: tuple[tuple[NDArray, NDArray], tuple[NDArray, NDArray]],
+                       keep: NDArray) -> float:
+    """The mean displacement (m) between a method's most likely trajectory at the previous
+    frame and at the latest one, for predictions from two caches (``cache-queries --variant
+    <v>-lag1`` and the standard one).
+
+    ``now`` and ``before`` are (``traj [S, K, H, 2]``, ``pi [S, K]``) over the same H scenario
+    steps, each in its own cache's agent frames; ``frames`` gives each one's (origin [S, 2],
+    heading [S]) to put them in the world; ``keep [S]`` the agents counted.
+    """
+    rows = np.flatnonzero(keep)
+    if not rows.size:
+        return float("nan")
+    tops = []
+    for (traj, pi), (origin, heading) in zip((before, now), frames, strict=True):
+        top = traj[rows, pi[rows].argmax(-1)]  # [S, H, 2]
+        tops.append(agent_to_world(top, origin[rows], heading[rows]))
+    return float(np.linalg.norm(tops[0] - tops[1], axis=-1).mean())
 
 
 def diagnose(variant: Variant, arrays: dict[str, NDArray],

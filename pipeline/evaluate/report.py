@@ -534,6 +534,11 @@ def diagnostics_markdown(diag: Mapping[str, Any]) -> list[str]:
                   "most likely trajectory moves "
                   f"{diag['consistency_m']['single_frame']:.3f} m on average between t-1 and t "
                   "over the evaluated steps."]
+        across = diag["consistency_m"].get("across_caches")
+        if across:
+            moves = ", ".join(f"`{n}` {m:.3f} m" for n, m in across.items())
+            lines += ["", "Consistency between t-1 and t (each row's most likely trajectory, "
+                      f"from the cache one step back): {moves}."]
     if "base_coverage" in diag:
         c = diag["base_coverage"]
         verdict = ("**collapsed**" if c["collapsed"] else "not collapsed")

@@ -19,6 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from model.checkpoint import sha256_file
 from model.errors import InputError, StageError
 from pipeline.repro.profiles import PROFILES, Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
@@ -50,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                         help="single-process stages (the decoders) run this many at a time "
                              "(default: one per core)")
+    parser.add_argument("--retrain-base", action="store_true",
+                        help="train the base with the profile's recipe instead of starting "
+                             "from the shipped one (make repro-base)")
     parser.add_argument("--list", action="store_true", help="print the stages and exit")
 
 
@@ -67,8 +71,41 @@ def decoder_runs(run: VariantRun) -> list[tuple[str, str, tuple[str, ...]]]:
     return out
 
 
-def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list[Stage]:
-    """Every stage of the study in order, for the runs whose variant is in ``variants``."""
+def base_folder(run: VariantRun, work: Path, retrain: bool = False) -> Path:
+    """Where a run's ``base.ckpt`` and ``metrics.json`` are: the shipped base's folder, or
+    the study's own training run."""
+    if run.shipped is not None and not retrain:
+        return run.shipped.path.parent
+    return work / "checkpoints" / f"base-{run.variant}"
+
+
+def check_shipped(runs: list[VariantRun]) -> None:
+    """Raise ``InputError`` unless every shipped base is there with the protocol's sha256."""
+    for run in runs:
+        if run.shipped is None:
+            continue
+        path = run.shipped.path
+        if not path.is_file():
+            raise InputError(f"{path}: the shipped {run.variant} base is missing "
+                             f"(git checkout it, or pass --retrain-base)")
+        digest = sha256_file(path)
+        if digest != run.shipped.sha256:
+            raise InputError(f"{path}: sha256 {digest[:12]}... is not the shipped base's "
+                             f"{run.shipped.sha256[:12]}... (restore it, or pass --retrain-base)")
+
+
+def base_recipe(profile: Profile) -> tuple[str, ...]:
+    """train-base options for the profile's recipe fields that are set."""
+    options = {"--train-agents": profile.base_train_agents, "--warmup": profile.base_warmup,
+               "--clip": profile.base_clip, "--open-shards": profile.base_open_shards}
+    return tuple(x for flag, value in options.items() if value is not None
+                 for x in (flag, str(value)))
+
+
+def stages(profile: Profile, work: Path, out: Path, variants: list[str],
+           retrain: bool = False) -> list[Stage]:
+    """Every stage of the study in order, for the runs whose variant is in ``variants``;
+    a shipped base is used as it is unless ``retrain``."""
     root, shards, cache = work / "av2-synth", work / "shards", work / "cache"
     plan = [
         Stage("synth", ("synth", "--out", str(root), "--seed", str(profile.world_seed),
@@ -80,15 +117,17 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str]) -> list
     ]
     for run in (r for r in profile.runs if r.variant in variants):
         v = run.variant
-        base = work / "checkpoints" / f"base-{v}" / "base.ckpt"
+        base = base_folder(run, work, retrain) / "base.ckpt"
         windows = ("--max-train-windows", str(run.base_windows)) if run.base_windows else ()
-        plan.append(Stage(f"train-base-{v}", (
-            "train-base", "--variant", v, "--config", profile.base_config, "--shards",
-            str(shards), "--out", str(base.parent), "--seed", str(profile.base_seed),
-            "--epochs", str(run.base_epochs), "--batch-size", str(profile.base_batch_size),
-            *windows, "--select-split", SELECT_SPLIT, "--accelerator", profile.accelerator,
-            "--devices", str(profile.base_devices)),
-            base))
+        if run.shipped is None or retrain:
+            plan.append(Stage(f"train-base-{v}", (
+                "train-base", "--variant", v, "--config", profile.base_config, "--shards",
+                str(shards), "--out", str(base.parent), "--seed", str(profile.base_seed),
+                "--epochs", str(run.base_epochs), "--batch-size", str(profile.base_batch_size),
+                *windows, *base_recipe(profile), "--select-split", SELECT_SPLIT,
+                "--accelerator", profile.accelerator, "--devices", str(profile.base_devices),
+                "--resume"),  # an interrupted stage continues from its last epoch
+                base))
         for split in ("train", SELECT_SPLIT, SCORED_SPLIT):
             limit = (("--limit", str(run.train_cache_limit))
                      if split == "train" and run.train_cache_limit else ())
@@ -184,7 +223,10 @@ def run(args: argparse.Namespace) -> int:
     unknown = sorted(set(variants) - set(known))
     if unknown:
         raise InputError(f"--variants {unknown}: the {profile.name} profile runs {known}")
-    plan = stages(profile, work, out, variants)
+    runs = [r for r in profile.runs if r.variant in variants]
+    if not args.retrain_base:
+        check_shipped(runs)  # before any stage runs
+    plan = stages(profile, work, out, variants, args.retrain_base)
     if args.until is not None and args.until not in [s.name for s in plan]:
         raise InputError(f"--until {args.until}: no such stage ({', '.join(s.name for s in plan)})")
     if args.list:
@@ -213,8 +255,9 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.repro.report import write_study
 
     # The summary covers every variant already run, in the full plan's order.
-    everything = stages(profile, work, out, known)
-    md = write_study(profile, work, out, list(profile.runs),
+    everything = stages(profile, work, out, known, args.retrain_base)
+    bases = {r.variant: base_folder(r, work, args.retrain_base) for r in profile.runs}
+    md = write_study(profile, work, out, list(profile.runs), bases,
                      {s.name: record[s.name] for s in everything if s.name in record})
     print(f"repro: {profile.name}: {len(plan)} stages, {elapsed(record) / 60:.0f} min of wall "
           f"time in all ({time.perf_counter() - started:.0f} s in this run) -> {md}")

@@ -3,6 +3,23 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+
+#: Committed artefacts (shipped bases) are named relative to the repository's root.
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class ShippedBase:
+    """A committed base: a folder with its ``base.ckpt`` and the training run's
+    ``metrics.json`` (recipe and per-epoch curve), and the sha256 the protocol names."""
+
+    folder: str  # relative to the repository root
+    sha256: str
+
+    @property
+    def path(self) -> Path:
+        return REPO_ROOT / self.folder / "base.ckpt"
 
 
 @dataclass(frozen=True)
@@ -21,6 +38,8 @@ class VariantRun:
     # cross_attn is trained once per init (train-agg --agg-init): "zero" was the protocol's
     # first run, "standard" its amendment's fix (docs/repro.md).
     cross_attn_inits: tuple[str, ...] = ("standard",)
+    # The base the study starts from; None trains one (so does `repro --retrain-base`).
+    shipped: ShippedBase | None = None
 
 
 @dataclass(frozen=True)
@@ -38,8 +57,14 @@ class Profile:
     base_batch_size: int = 4
     accelerator: str = "cpu"  # Lightning's, for the base and the decoders
     base_devices: int = 2  # the base trains on this many processes; each decoder on one
+    # The base recipe's options beyond the `small` defaults (None: the default's).
+    base_train_agents: str | None = None
+    base_warmup: float | None = None
+    base_clip: float | None = None
+    base_open_shards: int | None = None
     cache_device: str = "cpu"
     n_resamples: int = 2000
+    protocol: str = "docs/repro.md"  # the protocol the profile carries out
 
 
 CPU = Profile(
@@ -57,6 +82,17 @@ GPU = Profile(
                      aggs=("add", "cross_attn"))),
     base_batch_size=32, accelerator="gpu", base_devices=1, cache_device="cuda")
 
+#: Protocol v2 (docs/repro-v2.md): a world no other part of the repository uses, the
+#: R1/R2 base recipe (all agents, warmup, clipping, 8 open shards) at Stage 2's budget.
+V2 = Profile(
+    name="v2", train=2240, val=1000, select_fraction=0.1, world_seed=6113,
+    runs=(VariantRun("50_60", base_epochs=24, base_windows=2600, train_cache_limit=None,
+                     aggs=("add", "mean", "cross_attn")),
+          VariantRun("40_70", base_epochs=24, base_windows=2600, train_cache_limit=None,
+                     aggs=("add", "mean", "cross_attn"))),
+    base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,
+    protocol="docs/repro-v2.md")
+
 #: For the test suite only: every stage on a handful of scenarios; its numbers mean nothing.
 TINY = Profile(
     name="tiny", train=10, val=4, select_fraction=0.2,
@@ -64,4 +100,4 @@ TINY = Profile(
                      aggs=("add", "cross_attn"), cross_attn_inits=("zero", "standard")),),
     agg_epochs=1, base_devices=1, n_resamples=50)
 
-PROFILES = {p.name: p for p in (CPU, GPU, TINY)}
+PROFILES = {p.name: p for p in (CPU, GPU, V2, TINY)}

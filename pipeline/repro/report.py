@@ -8,6 +8,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+from model.checkpoint import sha256_file
 from model.variant import get_variant
 from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown
 from pipeline.repro.command import elapsed
@@ -17,7 +18,6 @@ PRIMARY = ("learned_add", "minFDE6")
 SECONDARY = ("minADE6", "MR6", "brier_minFDE6", "minFDE1")
 #: docs/repro.md's rule: below this RMS the cross-attention branch counts as switched off.
 CLOSED_GAIN_RMS = 0.05
-PROTOCOL = Path("docs/repro.md")
 
 
 def decision(diff: dict[str, float]) -> str:
@@ -39,23 +39,24 @@ def _diff(d: dict[str, float], metric: str) -> str:
             f"[{d['low']:+.3f}, {d['high']:+.3f}]")
 
 
-def protocol_commit() -> str | None:
+def protocol_commit(protocol: str) -> str | None:
     """The commit that last changed the protocol (None outside a git checkout)."""
     try:
-        out = subprocess.run(["git", "log", "-1", "--format=%h %cs", "--", str(PROTOCOL)],
+        out = subprocess.run(["git", "log", "-1", "--format=%h %cs", "--", protocol],
                              capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return None
     return out or None
 
 
-def summarise_run(run: VariantRun, work: Path, out: Path) -> dict[str, Any] | None:
-    """One variant's figures for the summary, or None when its report does not exist yet."""
+def summarise_run(run: VariantRun, base: Path, out: Path) -> dict[str, Any] | None:
+    """One variant's figures for the summary (``base``: the folder of its base.ckpt and
+    training metrics.json), or None when its report does not exist yet."""
     path = out / f"{run.variant}-val.json"
     if not path.is_file():
         return None
     report = json.loads(path.read_text())
-    base_metrics = work / "checkpoints" / f"base-{run.variant}" / "metrics.json"
+    base_metrics = base / "metrics.json"
     diffs = report["paired_differences"]
     primary = diffs.get(PRIMARY[0], {}).get(PRIMARY[1])
     gains = report["diagnostics"]["gains"]
@@ -72,6 +73,8 @@ def summarise_run(run: VariantRun, work: Path, out: Path) -> dict[str, Any] | No
                             for n, g in gains.items()},
         "base_training": json.loads(base_metrics.read_text()) if base_metrics.is_file()
         else None,
+        "base": {"path": str(base / "base.ckpt"), "sha256": sha256_file(base / "base.ckpt"),
+                 "shipped": run.shipped is not None and run.shipped.path.parent == base},
         "figures": report["figures"],
     }
 
@@ -113,6 +116,8 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
                   f"{base.get('best_val_minFDE', float('nan')):.3f} m, the last epoch's "
                   f"{base.get('val_minFDE', float('nan')):.3f} m against "
                   f"{base.get('val_cv_minFDE', float('nan')):.3f} m for constant velocity.", ""]
+    shipped = "the shipped base" if s["base"]["shipped"] else "a base trained by this run"
+    lines += [f"Base: {shipped}, `{s['base']['path']}`, sha256 `{s['base']['sha256']}`.", ""]
     lines += [line.replace("## ", "### ") for line in diagnostics_markdown(s["diagnostics"])]
     for name, is_open in s["cross_attn_open"].items():
         rms = s["diagnostics"]["gains"][name]["attn_postnorm.weight"]
@@ -127,16 +132,18 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
 
 
 def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
-                record: dict[str, dict]) -> Path:
-    """Write ``<out>/README.md`` and ``<out>/study.json``; -> the Markdown's path."""
-    summaries = [s for run in runs if (s := summarise_run(run, work, out)) is not None]
-    commit = protocol_commit()
-    study = {"profile": profile.name, "protocol": str(PROTOCOL), "protocol_commit": commit,
+                bases: dict[str, Path], record: dict[str, dict]) -> Path:
+    """Write ``<out>/README.md`` and ``<out>/study.json`` (``bases``: each variant's base
+    folder); -> the Markdown's path."""
+    summaries = [s for run in runs
+                 if (s := summarise_run(run, bases[run.variant], out)) is not None]
+    commit = protocol_commit(profile.protocol)
+    study = {"profile": profile.name, "protocol": profile.protocol, "protocol_commit": commit,
              "world": {"seed": profile.world_seed, "train": profile.train, "val": profile.val,
                        "select_fraction": profile.select_fraction},
              "runs": summaries, "stages": record}
     lines = [f"# Reproduction study ({profile.name} profile)", "",
-             f"Protocol: [{PROTOCOL}](../../{PROTOCOL})"
+             f"Protocol: [{profile.protocol}](../../{profile.protocol})"
              + (f" (last changed in {commit})" if commit else "") + ". World: synthetic, "
              f"seed {profile.world_seed}, {profile.train} train scenarios of which "
              f"{profile.select_fraction:.0%} carved into `select` (checkpoint selection), "

@@ -131,10 +131,10 @@ class ShardStore:
         steps = variant.frame_steps if frames is None else tuple(frames)
         out = []
         for s, shard in enumerate(self.manifest["shards"]):
-            if variant.name not in shard["windows"]:
+            if variant.family not in shard["windows"]:
                 raise ShardFormatError(f"{self.split_dir}: split {self.split!r} has no "
-                                       f"{variant.name} windows")
-            out.extend((self._first[s] + row, c) for row in shard["windows"][variant.name]
+                                       f"{variant.family} windows")
+            out.extend((self._first[s] + row, c) for row in shard["windows"][variant.family]
                        for c in steps)
         return out
 

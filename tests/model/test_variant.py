@@ -34,3 +34,17 @@ def test_get_variant():
     assert get_variant("V50_60") is V50_60 and get_variant("40_70") is V40_70
     with pytest.raises(ValueError, match="unknown variant"):
         get_variant("30_80")
+
+
+def test_a_lagged_variant_is_its_family_one_step_back():
+    lagged = get_variant("50_60-lag1")
+    assert lagged == V50_60.lagged(1) and lagged.family == "50_60" and lagged.lag == 1
+    assert lagged.frame_steps == tuple(range(49, 59)) and lagged.eval_start == 59
+    assert lagged.window(49) == (0, 110)  # the oldest frame still fits the scenario
+    assert lagged.lagged(0) is V50_60 and V40_70.lagged(1).frame_steps[0] == 39
+    # Where the latest frame's rows sit in the lagged frame's F steps: one step later.
+    assert V50_60.horizon_slice(lagged.latest_step) == slice(1, 51)
+    with pytest.raises(ValueError, match="a lag must be in 0..49"):
+        V50_60.lagged(50)
+    with pytest.raises(ValueError, match="unknown variant"):
+        get_variant("30_80-lag1")

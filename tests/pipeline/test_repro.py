@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -77,7 +78,7 @@ def test_list_and_bad_options(tmp_path, capsys):
 
 
 def test_profiles_follow_the_protocol():
-    assert set(PROFILES) == {"cpu", "gpu", "tiny"}
+    assert set(PROFILES) == {"cpu", "gpu", "v2", "tiny"}
     assert CPU.val >= 1000 and round(CPU.train * (1 - CPU.select_fraction)) >= 2000
     main_run = CPU.runs[0]
     assert main_run.variant == "50_60" and main_run.train_cache_limit is None
@@ -108,3 +109,47 @@ def test_the_gpu_profile_runs_every_stage_on_the_gpu(tmp_path):
     assert "gpu" in by_name["train-base-50_60"] and "gpu" in by_name["train-agg-40_70-add"]
     assert by_name["cache-40_70-val"][-2:] == ("--device", "cuda")
     assert "--max-train-windows" not in by_name["train-base-50_60"]
+
+
+def test_a_shipped_base_is_used_only_with_its_hash(tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    from model.checkpoint import sha256_file
+    from pipeline.repro.profiles import ShippedBase
+
+    folder = tmp_path / "weights"
+    folder.mkdir()
+    (folder / "base.ckpt").write_bytes(b"a base")
+    digest = sha256_file(folder / "base.ckpt")
+
+    def with_base(sha: str):
+        run = dataclasses.replace(TINY.runs[0], shipped=ShippedBase(str(folder), sha))
+        monkeypatch.setitem(PROFILES, "tiny", dataclasses.replace(TINY, runs=(run,)))
+
+    argv = ["repro", "--profile", "tiny", "--work", str(tmp_path / "work"), "--list"]
+    with_base(digest)
+    assert main(argv) == 0
+    listed = capsys.readouterr().out
+    assert "train-base-50_60" not in listed and f"--base-ckpt {folder}/base.ckpt" in listed
+    assert main([*argv, "--retrain-base"]) == 0
+    assert "train-base-50_60: tempens train-base" in capsys.readouterr().out
+
+    with_base("0" * 64)  # the file is not the protocol's base: refused before any stage
+    with pytest.raises(InputError, match=r"base.ckpt: sha256 \w{12}\.\.\. is not the shipped "):
+        main(argv[:-1])
+    assert not (tmp_path / "work" / "stages.json").exists()
+    (folder / "base.ckpt").unlink()
+    with pytest.raises(InputError, match="shipped 50_60 base is missing"):
+        main(argv)
+
+
+def test_the_v2_profile_is_protocol_v2():
+    from pipeline.repro.profiles import V2
+    others = {p.world_seed for p in PROFILES.values() if p is not V2}
+    assert V2.world_seed == 6113 and V2.world_seed not in others
+    assert V2.protocol == "docs/repro-v2.md" and {r.variant for r in V2.runs} == {"50_60", "40_70"}
+    plan = {s.name: " ".join(s.argv) for s in stages(V2, Path("w"), Path("o"), ["50_60"], True)}
+    for option in ("--train-agents all", "--warmup 0.05", "--clip 5.0", "--open-shards 8",
+                   "--epochs 24", "--max-train-windows 2600", "--seed 2023"):
+        assert option in plan["train-base-50_60"]
+    assert "train-agg-50_60-latest-add" in plan and "--seed 6113" in plan["synth"]

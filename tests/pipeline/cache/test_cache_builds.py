@@ -17,7 +17,7 @@ from model.checkpoint import save_base
 from model.config import QCNetConfig
 from model.frames import encode_frames, restart_steps, union_window
 from model.qcnet import QCNet
-from model.variant import V40_70, V50_60, Variant
+from model.variant import V40_70, V50_60, Variant, get_variant
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cli import main
 from pipeline.shards.reader import ShardStore
@@ -132,3 +132,26 @@ def test_the_default_build_is_shared_and_matches_plain(store32, workdir, base_ck
     assert main(cache_args(out, base_ckpt, shards, "--dtype", "float32", "--build", "plain",
                            "--scheduler", scheduler)) == 0
     assert_same_stores(store32, out / "50_60" / "val.zarr")
+
+
+def test_a_lagged_cache_holds_the_frames_one_step_earlier(store32, workdir, base_ckpt, shards,
+                                                          scheduler):
+    """``--variant 50_60-lag1``: frames 49..58, their tensors the standard cache's frames
+    50..58 where they overlap, and the latest scene one step back."""
+    out = workdir / "cache32-lag1"
+    args = cache_args(out, base_ckpt, shards, "--dtype", "float32", "--scheduler", scheduler)
+    args[args.index("--variant") + 1] = "50_60-lag1"
+    assert main(args) == 0
+    lagged = get_variant("50_60-lag1")
+    assert lagged.frame_steps == tuple(range(49, 59))
+    now = QueryCache(store32, expected_provenance(base_ckpt, shards, "val", V50_60))
+    back = QueryCache(out / "50_60-lag1" / "val.zarr",
+                      expected_provenance(base_ckpt, shards, "val", lagged))
+    assert len(now) == len(back)
+    a, b = now.read(np.arange(len(now))), back.read(np.arange(len(back)))
+    assert a.track_id == b.track_id
+    # The same windows give the same mode queries (frame-invariant), one frame apart.
+    torch.testing.assert_close(b.mode_queries[:, 1:], a.mode_queries[:, :-1], **TOL)
+    # The history ends one step earlier; the horizon starts one step earlier.
+    torch.testing.assert_close(b.inputs.pos_hist[:, 1:], a.inputs.pos_hist[:, :-1], **TOL)
+    assert b.gt.shape[1] == a.gt.shape[1] + 1

@@ -73,6 +73,29 @@ def test_eval_val_writes_every_row(world):
     assert (base / "reports" / "figures" / "50_60-bars.png").stat().st_size > 0
 
 
+def test_eval_val_measures_consistency_from_the_cache_one_step_back(world):
+    """``--previous-cache``: each row's t-1 prediction from a ``50_60-lag1`` cache; the
+    single-frame row's equals the one from the standard cache's own frames t-1 and t."""
+    base, ckpts = world
+    assert main(["cache-queries", "--variant", "50_60-lag1", "--split", "val", "--base-ckpt",
+                 str(ckpts["base"]), "--shards", str(base / "shards"), "--out",
+                 str(base / "cache"), "--workers", "1"]) == 0
+    assert main(eval_args(base, ckpts["base"], "--agg-ckpts", str(base / "agg" / "agg.ckpt"),
+                          "--previous-cache", str(base / "cache"), "--num-figures", "0",
+                          "--name", "consistency")) == 0
+    diag = json.loads((base / "reports" / "consistency.json").read_text())["diagnostics"]
+    across = diag["consistency_m"]["across_caches"]
+    assert set(across) == {"single_frame", "learned_add"}
+    # float16 embeddings, float32 trajectories: the two routes agree to the millimetre.
+    assert across["single_frame"] == pytest.approx(diag["consistency_m"]["single_frame"],
+                                                   abs=1e-3)
+    assert across["learned_add"] > 0
+    assert "Consistency between t-1 and t" in (base / "reports" / "consistency.md").read_text()
+    # A lagged cache of another base is refused like any other cache.
+    with pytest.raises(CacheMismatchError, match="base_sha256"):
+        main(eval_args(base, ckpts["other"], "--previous-cache", str(base / "cache")))
+
+
 def test_eval_refuses_a_cache_of_another_base(world):
     base, ckpts = world
     with pytest.raises(CacheMismatchError, match="base_sha256"):

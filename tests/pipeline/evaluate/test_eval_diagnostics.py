@@ -11,6 +11,7 @@ from model.variant import V50_60
 from pipeline.evaluate.diagnostics import (
     base_coverage,
     consistency,
+    consistency_across,
     constant_velocity,
     diagnose,
     diversity,
@@ -155,3 +156,23 @@ def test_missing_behaviours_count_hits_lost_at_t_and_their_recovery():
     assert missing_behaviours(traj, logits, gt, mask, {}, frame_mask)["hit_then_missed"] == 2
     # The most likely trajectories of t-1 and t lie 5 * sqrt(2) m apart for half the agents.
     assert consistency(traj, logits, mask) == pytest.approx(0.5 * 5 * np.sqrt(2))
+
+
+def test_consistency_across_caches_compares_in_the_world_frame():
+    """The same world trajectory seen from two agent frames (one step apart, turned by 90
+    degrees) is perfectly consistent; shifting the earlier one by 3 m costs 3 m."""
+    s = 4
+    world = np.cumsum(np.ones((s, H, 2)), axis=1)
+    origins = (np.zeros((s, 2)), np.ones((s, 2)))  # (t-1, t)
+    headings = (np.zeros(s), np.full(s, np.pi / 2))
+    rot = np.array([[0.0, 1.0], [-1.0, 0.0]])  # world -> the frame turned by 90 degrees
+    now = ((world - origins[1][:, None]) @ rot.T)[:, None].repeat(K, 1)
+    before = world[:, None].repeat(K, 1)
+    pi = np.zeros((s, K))
+    frames = tuple(zip(origins, headings, strict=True))
+    keep = np.ones(s, dtype=bool)
+    assert consistency_across((now, pi), (before, pi), frames, keep) == pytest.approx(0, abs=1e-9)
+    shifted = before.copy()
+    shifted[..., 0] += 3.0
+    assert consistency_across((now, pi), (shifted, pi), frames, keep) == pytest.approx(3.0)
+    assert np.isnan(consistency_across((now, pi), (before, pi), frames, ~keep))
