@@ -9,12 +9,16 @@ BIN := $(VENV)/bin
 TEMPENS := $(BIN)/tempens
 STAMP := $(VENV)/.installed
 
-AV2_ROOT ?= data/av2-synth
-SHARDS ?= data/shards
-CACHE ?= data/cache
-CKPTS ?= data/checkpoints
+# One data root: every default path below derives from it, as the commands' own defaults do
+# (exported as TEMPENS_DATA, which `tempens --data` also sets).
+DATA ?= data
+export TEMPENS_DATA := $(DATA)
+AV2_ROOT ?= $(DATA)/av2-synth
+SHARDS ?= $(DATA)/shards
+CACHE ?= $(DATA)/cache
+CKPTS ?= $(DATA)/checkpoints
 REPORTS ?= reports
-BENCH ?= data/bench
+BENCH ?= $(DATA)/bench
 SEED ?= 2024
 VARIANT ?= 50_60
 CONFIG ?= small
@@ -98,8 +102,8 @@ submit: $(STAMP)
 # The main job on the embedded default, sized to finish within 30 minutes on 2 cores: a
 # smaller synthetic world, a short `small` base, caches of a few hundred scenarios. Each stage
 # skips work that is already done, so a second `make demo` only prints the report again.
-DEMO := AV2_ROOT=data/demo/av2-synth SHARDS=data/demo/shards CACHE=data/demo/cache \
-	CKPTS=data/demo/checkpoints REPORTS=reports \
+DEMO := AV2_ROOT=$(DATA)/demo/av2-synth SHARDS=$(DATA)/demo/shards CACHE=$(DATA)/demo/cache \
+	CKPTS=$(DATA)/demo/checkpoints REPORTS=reports \
 	SYNTH_ARGS="--train 1000 --val 300 --test 100" \
 	TRAIN_BASE_ARGS="--max-val-windows 200" \
 	CACHE_ARGS="--limit 100 --scenarios-per-part 50"
@@ -189,5 +193,4 @@ bench-online: $(STAMP)
 	$(TEMPENS) bench-online --out $(BENCH)/online.json
 
 clean:
-	rm -rf data/av2-synth data/av2-synth-report data/shards data/cache data/checkpoints \
-		data/bench data/demo
+	rm -rf $(addprefix $(DATA)/,av2-synth av2-synth-report shards cache checkpoints bench demo)

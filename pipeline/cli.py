@@ -18,6 +18,7 @@ import os
 import sys
 
 from model.errors import InputError, TempensError
+from pipeline.options import DATA_ENV
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipeline.synth.command", "generate the synthetic AV2 world"),
@@ -46,6 +47,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tempens", description=__doc__.splitlines()[0])
+    parser.add_argument("--data", metavar="DIR",
+                        help="root of every default path (default: $TEMPENS_DATA, else data)")
+    parser.add_argument("--debug", action="store_true", help="show errors' tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (_, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -78,6 +82,21 @@ def error_message(err: BaseException) -> str:
     return "\n".join(text.splitlines()[:_MESSAGE_LINES])
 
 
+def leading_options(argv: list[str]) -> tuple[bool, list[str]]:
+    """The options before the command: ``--debug``, and ``--data DIR``, which sets the data
+    root (``pipeline.options``) in the environment so that child processes inherit it;
+    -> (debug, the rest)."""
+    debug = False
+    while argv and argv[0] in ("--debug", "--data"):
+        if argv[0] == "--debug":
+            debug, argv = True, argv[1:]
+            continue
+        if len(argv) < 2:
+            build_parser().error("--data needs a directory")
+        os.environ[DATA_ENV], argv = argv[1], argv[2:]
+    return debug, argv
+
+
 def main(argv: list[str] | None = None, report_errors: bool | None = None) -> int:
     """Run one subcommand; -> its exit status.
 
@@ -87,8 +106,7 @@ def main(argv: list[str] | None = None, report_errors: bool | None = None) -> in
     """
     report_errors = argv is None if report_errors is None else report_errors
     argv = sys.argv[1:] if argv is None else argv
-    debug = argv[:1] == ["--debug"]  # also accepted before the command
-    argv = argv[1:] if debug else argv
+    debug, argv = leading_options(argv)
     if not argv or argv[0] not in COMMANDS:
         build_parser().parse_args(argv)  # prints usage / error and exits
         return 2

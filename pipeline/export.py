@@ -19,6 +19,7 @@ from model.checkpoint import load_base
 from model.config import QCNetConfig
 from model.errors import InputError
 from model.variant import BENCHMARK_OBSERVED, V50_60
+from pipeline.options import data_path
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.layout import list_scenarios
 from pipeline.shards.scenario import load_scenario
@@ -30,7 +31,7 @@ OUTPUT_KEYS = ("x_a", "x_pl", "mode_queries", "loc_propose", "scale_propose", "l
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", type=Path, required=True, help="base checkpoint (50/60)")
-    parser.add_argument("--root", type=Path, default=Path("data/av2-synth"))
+    parser.add_argument("--root", type=Path, default=data_path("av2-synth"))
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--limit", type=int, default=None, help="first N scenarios only")

@@ -42,6 +42,7 @@ from pipeline.cache import command as cache_command
 from pipeline.cache.reader import QueryCache
 from pipeline.online import bench as online
 from pipeline.online.scenes import synthetic_drive, synthetic_map
+from pipeline.options import add_device, data_path
 from pipeline.train.bench import REFERENCE_SCENARIO, _measure
 
 _SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -53,7 +54,7 @@ PAPER_GPU = "RTX 4090"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--device", default="cuda", help="cuda[:i] (default) or cpu")
+    add_device(parser, default="cuda")
     parser.add_argument("--tiny", action="store_true",
                         help="test-suite sizes: small base, one scenario, a small dense scene")
     parser.add_argument("--av2-fixtures", type=Path, default=AV2_FIXTURES,
@@ -61,7 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parity", type=Path, default=PARITY,
                         help="folder of features_<id>.npz and qcnet_av2_random.ckpt")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--out", type=Path, default=Path("data/bench/gpu-check.json"))
+    parser.add_argument("--out", type=Path, default=data_path("bench", "gpu-check.json"))
 
 
 @contextlib.contextmanager

@@ -40,6 +40,7 @@ from pipeline.aggregation.module import RankedCacheDataset
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.cache.writer import TARGET_CATEGORIES
+from pipeline.options import add_device, add_variant, data_path
 from pipeline.shards.scenario import load_scenario
 from pipeline.train.module import parameter_groups
 
@@ -48,7 +49,7 @@ TARGET_SPEEDUP = 20.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    add_variant(parser)
     parser.add_argument("--agg", default="add", choices=AGGREGATIONS)
     parser.add_argument("--size", choices=["full", "small"], default="full",
                         help="model configuration of the step comparison (random weights)")
@@ -62,8 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", type=Path, default=None,
                         help="query cache root: also time one training epoch on its train split")
     parser.add_argument("--batch-size", type=int, default=32, help="batch of the epoch timing")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
-    parser.add_argument("--out", type=Path, default=Path("data/bench/agg.json"))
+    add_device(parser)
+    parser.add_argument("--out", type=Path, default=data_path("bench", "agg.json"))
 
 
 def _decoder(base: QCNet, agg: str, variant: Variant

@@ -48,6 +48,7 @@ from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import open_ensemble
 from pipeline.ensemble.dataset import EnsembleCacheDataset
 from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
+from pipeline.options import add_base_ckpt, add_cache, add_variant, data_path
 from pipeline.train.module import add_select_argument, add_trainer_arguments, run_outputs
 
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
@@ -57,15 +58,14 @@ DEFAULTS = {"epochs": 8, "batch_size": 32, "lr": 2.5e-4, "weight_decay": 1e-4}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    add_variant(parser)
     parser.add_argument("--agg", default="add", choices=AGGREGATIONS)
-    parser.add_argument("--cache", type=Path, default=Path("data/cache"),
-                        help="query cache root (<cache>/<variant>/<split>.zarr)")
-    parser.add_argument("--base-ckpt", type=Path, default=None,
-                        help="the base the cache was built with "
-                             "(default data/checkpoints/base-<variant>-small-s2023/base.ckpt)")
+    add_cache(parser)
+    add_base_ckpt(parser, required=False,
+                  help="the base the cache was built with "
+                       "(default <data>/checkpoints/base-<variant>-small-s2023/base.ckpt)")
     parser.add_argument("--out", type=Path, default=None,
-                        help="run folder (default data/checkpoints/agg-<variant>-<agg>, "
+                        help="run folder (default <data>/checkpoints/agg-<variant>-<agg>, "
                              "agg-<variant>-<input>-<agg> for an ensemble)")
     parser.add_argument("--input", choices=INPUTS, default="temporal",
                         help="temporal: the base's M frames; model: the mean over the ensemble's "
@@ -170,13 +170,13 @@ def run(args: argparse.Namespace) -> int:
     check_input(args)
     variant = get_variant(args.variant)
     kind = "" if args.input == "temporal" else f"{args.input}-"
-    out = args.out or Path("data/checkpoints") / f"agg-{variant.name}-{kind}{args.agg}"
+    out = args.out or data_path("checkpoints") / f"agg-{variant.name}-{kind}{args.agg}"
     final = out / "agg.ckpt"
     if final.exists() and not args.resume:
         print(f"train-agg: {final} exists, nothing to do (delete it or pass --resume)")
         return 0
     base_ckpt = args.base_ckpt or (
-        Path("data/checkpoints") / f"base-{variant.name}-small-s2023" / "base.ckpt")
+        data_path("checkpoints") / f"base-{variant.name}-small-s2023" / "base.ckpt")
     L.seed_everything(args.seed, workers=True, verbose=False)  # keeps stderr for errors
     base_sha = sha256_file(base_ckpt)
     config, base_state = read_base_decoder(base_ckpt)

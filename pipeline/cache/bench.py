@@ -61,6 +61,7 @@ from pipeline.cache.store import (
 )
 from pipeline.cli import main as tempens
 from pipeline.online.scenes import dense_windows
+from pipeline.options import data_path
 from pipeline.shards.windows import cut_window
 
 FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "av2-fixtures" / "val"
@@ -108,7 +109,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mean of the benchmarked shards)")
     parser.add_argument("--work", type=Path, default=None,
                         help="folder for shards, bases and caches (default: a temporary one)")
-    parser.add_argument("--out", type=Path, default=Path("data/bench/cache.json"))
+    parser.add_argument("--out", type=Path, default=data_path("bench", "cache.json"))
 
 
 def fixture_shards(work: Path) -> Path:

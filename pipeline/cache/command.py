@@ -46,6 +46,7 @@ from pipeline.cache.writer import (
     field_shapes,
 )
 from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.options import add_base_ckpt, add_device, add_shards, add_variant, data_path
 from pipeline.shards.layout import SHARD_SPLITS
 from pipeline.shards.reader import ShardStore
 
@@ -58,20 +59,20 @@ LOST_WORKER = (KilledWorker, CommClosedError)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--variant", required=True, help="50_60 or 40_70")
+    add_variant(parser, lagged=True)
     parser.add_argument("--split", required=True, choices=SHARD_SPLITS)
-    parser.add_argument("--base-ckpt", type=Path, required=True, help="frozen base checkpoint")
-    parser.add_argument("--shards", type=Path, default=Path("data/shards"),
-                        help="shard root (holding <split>/manifest.json)")
-    parser.add_argument("--out", type=Path, default=Path("data/cache"),
-                        help="cache root: writes <out>/<variant>/<split>.zarr")
+    add_base_ckpt(parser)
+    add_shards(parser)
+    parser.add_argument("--out", type=Path, default=data_path("cache"),
+                        help="cache root: writes <out>/<variant>/<split>.zarr (default "
+                             "<data>/cache)")
     parser.add_argument("--agents", choices=sorted(TARGET_CATEGORIES), default=None,
                         help="targets: focal, or focal + scored (default: scored on train, "
                              "focal elsewhere)")
     parser.add_argument("--dtype", choices=EMBEDDING_DTYPES, default="float16",
                         help="dtype of the cached embeddings and mode queries")
-    parser.add_argument("--device", default="auto",
-                        help="auto (cuda where a worker sees a GPU), cpu or cuda[:i]")
+    add_device(parser, default="auto", help="where each worker runs the base",
+               per_worker=True)
     parser.add_argument("--scenarios-per-part", type=int, default=128,
                         help="scenarios per part (one Dask task, one writer)")
     parser.add_argument("--batch-edges", type=int, default=DEFAULT_BATCH_EDGES,

@@ -21,6 +21,7 @@ from model.variant import get_variant
 from pipeline.cache import command as cache_queries
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.ensemble.members import forwarded, member_cache_root
+from pipeline.options import data_path
 from pipeline.shards.layout import SHARD_SPLITS
 
 #: Set per member and split here, or by this command's cluster options.
@@ -30,7 +31,7 @@ OWNED = ("--base-ckpt", "--split", "--out", "--scheduler", "--workers", "--threa
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--base-ckpts", type=Path, nargs="+", required=True,
                         help="the members' base checkpoints")
-    parser.add_argument("--out", type=Path, default=Path("data/cache/ens"),
+    parser.add_argument("--out", type=Path, default=data_path("cache", "ens"),
                         help="ensemble cache root: a member's caches go to <out>/<member name>/")
     parser.add_argument("--splits", nargs="+", choices=SHARD_SPLITS, default=["train", "val"])
     add_cluster_arguments(parser)

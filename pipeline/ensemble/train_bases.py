@@ -26,6 +26,7 @@ from model.errors import InputError
 from model.variant import get_variant
 from pipeline.cluster import add_cluster_arguments, dask_client
 from pipeline.ensemble.members import forwarded
+from pipeline.options import data_path
 from pipeline.train import command as train_base
 
 
@@ -34,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="one seed per member (or one for all)")
     parser.add_argument("--epochs", type=int, nargs="+", default=None,
                         help="epochs per member (or one for all; default: train-base's)")
-    parser.add_argument("--out-root", type=Path, default=Path("data/checkpoints"),
+    parser.add_argument("--out-root", type=Path, default=data_path("checkpoints"),
                         help="folder of the members' run folders")
     add_cluster_arguments(parser)
     parser.add_argument("base_args", nargs=argparse.REMAINDER,

@@ -50,18 +50,18 @@ from pipeline.evaluate.report import (
     write_report,
 )
 from pipeline.evaluate.submission import agent_to_world
+from pipeline.options import add_base_ckpt, add_cache, add_device, add_shards, add_variant
 from pipeline.shards.reader import ShardStore
 
 FOCAL = 3  # AV2 TrackCategory.FOCAL_TRACK: the benchmark scores focal agents only
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    add_variant(parser)
     parser.add_argument("--split", default="val", help="a split with ground truth")
-    parser.add_argument("--cache", type=Path, default=Path("data/cache"))
-    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
-    parser.add_argument("--base-ckpt", type=Path, required=True,
-                        help="the base checkpoint the cache was built with")
+    add_cache(parser)
+    add_shards(parser)
+    add_base_ckpt(parser, help="the base checkpoint the cache was built with")
     parser.add_argument("--agg-ckpts", type=Path, nargs="*", default=[],
                         help="trained aggregation decoders (agg.ckpt), one row each; model- "
                              "and dual-ensemble ones need --ensemble-base-ckpts")
@@ -77,8 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the AV2 folder the shards came from (labels the report)")
     parser.add_argument("--out", type=Path, default=Path("reports"))
     parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--device", default="cpu",
-                        help="where the decoders run: cpu or cuda[:i] (auto: cuda if present)")
+    add_device(parser, help="where the decoders run")
     parser.add_argument("--num-figures", type=int, default=4)
     parser.add_argument("--n-resamples", type=int, default=2000)
 
@@ -277,8 +276,6 @@ def run(args: argparse.Namespace) -> int:
                              [m["base_sha256"] for m in members[1:]], base)
     indices = focal_indices(cache.primary, args.batch_size)
     device = args.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
     arrays = collect(cache, indices, decoders, args.batch_size, device)
     synthetic = args.av2_root is not None and (args.av2_root / "synth.json").is_file()
     dataset = DatasetInfo(args.split, len(indices), synthetic,

@@ -20,13 +20,15 @@ from pipeline.evaluate.aggregation import softmax
 from pipeline.evaluate.command import check_base, collect, focal_indices, load_decoders
 from pipeline.evaluate.errors import EvaluationError
 from pipeline.evaluate.submission import agent_to_world, write_submission
+from pipeline.options import add_base_ckpt, add_cache, add_shards, add_variant
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--variant", default="40_70", help="must be 40_70 (test has steps 0-49)")
-    parser.add_argument("--cache", type=Path, default=Path("data/cache"))
-    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
-    parser.add_argument("--base-ckpt", type=Path, required=True)
+    # The test split has steps 0-49 only: 40_70 is the one variant that needs no more.
+    add_variant(parser, default="40_70", choices=["40_70"])
+    add_cache(parser)
+    add_shards(parser)
+    add_base_ckpt(parser)
     parser.add_argument("--agg-ckpt", type=Path, required=True, help="the trained agg.ckpt")
     parser.add_argument("--out", type=Path, default=Path("reports/submission-40_70.parquet"))
     parser.add_argument("--batch-size", type=int, default=256)

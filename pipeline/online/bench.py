@@ -52,6 +52,7 @@ from model.online.predictor import Encoding, Frame, OnlinePredictor, Prediction
 from model.qcnet import QCNet
 from model.variant import Variant, get_variant
 from pipeline.online.scenes import record_frames, synthetic_drive, synthetic_map
+from pipeline.options import add_base_ckpt, add_device, add_variant, data_path
 from pipeline.shards.scenario import ScenarioRecord, load_scenario
 
 PAPER_SINGLE_MS = 80.0
@@ -67,22 +68,22 @@ _SCORED = (TrackCategory.SCORED_TRACK.value, TrackCategory.FOCAL_TRACK.value)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    add_variant(parser)
     parser.add_argument("--size", default="full", choices=("full", "small"),
                         help="base configuration; full uses the parity checkpoint's random "
                              "weights when the variant is 50_60")
-    parser.add_argument("--base-ckpt", type=Path, default=None,
-                        help="a trained base to time instead of random weights (must fit "
-                             "--variant; --size is then the checkpoint's)")
+    add_base_ckpt(parser, required=False,
+                  help="a trained base to time instead of random weights (must fit "
+                       "--variant; --size is then the checkpoint's)")
     parser.add_argument("--frames", type=int, default=5, help="timed frames per setting")
     parser.add_argument("--warmup", type=int, default=1, help="untimed predicted frames first")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
+    add_device(parser)
     parser.add_argument("--scenarios", type=Path, nargs="*", default=None,
                         help="AV2 scenario folders (default: the real fixtures)")
     parser.add_argument("--dense-agents", type=int, default=190)
     parser.add_argument("--dense-polygons", type=int, default=169)
-    parser.add_argument("--out", type=Path, default=Path("data/bench/online.json"))
+    parser.add_argument("--out", type=Path, default=data_path("bench", "online.json"))
 
 
 @dataclass

@@ -37,6 +37,7 @@ from model.online.predictor import Frame, OnlinePredictor, Prediction
 from model.qcnet import QCNet
 from model.variant import Variant, get_variant
 from pipeline.online.scenes import record_frames
+from pipeline.options import add_base_ckpt, add_device, add_variant
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.scenario import ScenarioRecord, load_scenario
 
@@ -51,11 +52,11 @@ class ReplayError(InputError):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", type=Path, required=True,
                         help="scenario folder: scenario_<id>.parquet + log_map_archive_<id>.json")
-    parser.add_argument("--base-ckpt", type=Path, default=None, help="frozen base checkpoint")
+    add_base_ckpt(parser, required=False)
     parser.add_argument("--agg-ckpt", type=Path, default=None,
                         help="aggregation decoder trained on --base-ckpt's mode queries")
-    parser.add_argument("--variant", default=None,
-                        help="50_60 or 40_70 (default: the decoder's, else 50_60)")
+    add_variant(parser, default=None, help="streaming variant (default: the decoder's, else "
+                                           "50_60)")
     parser.add_argument("--first", type=int, default=None,
                         help="first drawn step (default T-1, the first full window)")
     parser.add_argument("--last", type=int, default=None,
@@ -65,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=float, default=10.0, help="GIF frames per second")
     parser.add_argument("--seed", type=int, default=0, help="seed of random-init models")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--device", default="cpu", help="where the models run: cpu or cuda[:i]")
+    add_device(parser)
     parser.add_argument("--out", type=Path, required=True, help="the GIF to write")
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from model.checkpoint import sha256_file
 from model.errors import InputError, StageError
+from pipeline.options import data_path
 from pipeline.repro.profiles import PROFILES, Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.shards.writer import atomic_write
@@ -41,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default="cpu", choices=sorted(PROFILES),
                         help="the study's sizes: cpu (this protocol on 2 cores), gpu, tiny (tests)")
     parser.add_argument("--work", type=Path, default=None,
-                        help="world, shards, caches, checkpoints (default data/repro/<profile>)")
+                        help="world, shards, caches, checkpoints (default <data>/repro/<profile>)")
     parser.add_argument("--out", type=Path, default=None,
                         help="report folder (default reports/repro, reports/repro-<profile>)")
     parser.add_argument("--variants", nargs="+", default=None,
@@ -215,7 +216,7 @@ def run_stage(stage: Stage, log: Path) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     profile = PROFILES[args.profile]
-    work = args.work or Path("data/repro") / profile.name
+    work = args.work or data_path("repro") / profile.name
     out = args.out or Path("reports") / ("repro" if profile.name == "cpu"
                                          else f"repro-{profile.name}")
     known = [r.variant for r in profile.runs]

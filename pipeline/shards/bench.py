@@ -54,6 +54,7 @@ from av2.datasets.motion_forecasting.scenario_serialization import (
 from av2.map.map_api import ArgoverseStaticMap
 
 from model.variant import V40_70, V50_60
+from pipeline.options import data_path
 from pipeline.shards import schema
 from pipeline.shards.scenario import ScenarioRecord, load_scenario, scenario_paths
 from pipeline.shards.windows import check_variant, cut_window
@@ -85,7 +86,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "16 full shards; none to skip them")
     parser.add_argument("--batch-size", type=int, default=256,
                         help="scenarios per shard in the memory runs (as `tempens shards`)")
-    parser.add_argument("--out", type=Path, default=Path("data/bench/shards.json"))
+    parser.add_argument("--out", type=Path, default=data_path("bench", "shards.json"))
 
 
 def _windows(record: ScenarioRecord) -> None:

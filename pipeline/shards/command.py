@@ -15,6 +15,7 @@ from tqdm import tqdm
 from model.errors import InputError
 from model.variant import VARIANTS
 from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.options import data_path
 from pipeline.shards.layout import (
     SCHEMA_VERSION,
     SELECT_SPLIT,
@@ -29,9 +30,9 @@ _LISTED = 10  # failures printed one by one
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--root", type=Path, default=Path("data/av2-synth"),
+    parser.add_argument("--root", type=Path, default=data_path("av2-synth"),
                         help="AV2 motion-forecasting folder holding train/ val/ test/")
-    parser.add_argument("--out", type=Path, default=Path("data/shards"))
+    parser.add_argument("--out", type=Path, default=data_path("shards"))
     parser.add_argument("--splits", nargs="+", default=list(SPLITS), choices=SPLITS,
                         help="splits to convert (those missing under --root are skipped)")
     parser.add_argument("--batch-size", type=int, default=256,

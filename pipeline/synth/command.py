@@ -22,6 +22,7 @@ from distributed import as_completed
 from tqdm import tqdm
 
 from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.options import data_path
 from pipeline.synth.scenario import SPLITS
 from pipeline.synth.writer import run_batch
 
@@ -31,7 +32,7 @@ DEFAULT_COUNTS = {"train": 4000, "val": 500, "test": 500}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("data/av2-synth"),
+    parser.add_argument("--out", type=Path, default=data_path("av2-synth"),
                         help="output root (default: data/av2-synth)")
     for split in SPLITS:
         parser.add_argument(f"--{split}", type=int, default=DEFAULT_COUNTS[split],

@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
+from pipeline.options import data_path
 from pipeline.synth.geometry import arc, wrap
 
 if TYPE_CHECKING:
@@ -229,11 +230,11 @@ def _gallery_picks(files: list[Path], stats: list[ScenarioStats], count: int
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--root", type=Path, default=Path("data/av2-synth"),
+    parser.add_argument("--root", type=Path, default=data_path("av2-synth"),
                         help="synthetic world (default: data/av2-synth)")
     parser.add_argument("--fixtures", type=Path, default=Path("../shared/av2-fixtures"),
                         help="real AV2 scenarios (default: ../shared/av2-fixtures)")
-    parser.add_argument("--out", type=Path, default=Path("data/av2-synth-report/gallery.png"),
+    parser.add_argument("--out", type=Path, default=data_path("av2-synth-report", "gallery.png"),
                         help="gallery PNG (default: data/av2-synth-report/gallery.png)")
     parser.add_argument("--max-scenarios", type=int, default=500,
                         help="scenarios read per split (default: 500)")

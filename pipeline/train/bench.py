@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from pipeline.options import add_device, data_path
+
 # The reference implementation's eval forward on the austin fixture, 2 threads, this machine.
 REFERENCE_FORWARD_S = 0.48
 REFERENCE_SCENARIO = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
@@ -29,7 +31,7 @@ _DEFAULT_FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "qcn
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fixtures", type=Path, default=_DEFAULT_FIXTURES,
                         help="folder of features_<id>.npz (and qcnet_av2_random.ckpt)")
-    parser.add_argument("--out", type=Path, default=Path("data/bench/model.json"))
+    parser.add_argument("--out", type=Path, default=data_path("bench", "model.json"))
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per setting")
     parser.add_argument("--warmup", type=int, default=1)
@@ -37,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenarios", nargs="*", default=None, help="scenario ids (all)")
     parser.add_argument("--modes", nargs="+", choices=["eval", "train"],
                         default=["eval", "train"])
-    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
+    add_device(parser)
     parser.add_argument("--memory-epochs", type=int, default=8,
                         help="epochs over all fixtures for the memory-growth run (0: skip)")
 

@@ -14,6 +14,7 @@ import lightning as L
 from model.checkpoint import CheckpointError, read_checkpoint, save_base
 from model.config import QCNetConfig
 from model.variant import get_variant
+from pipeline.options import add_shards, add_variant, data_path
 from pipeline.train.data import WindowDataModule
 from pipeline.train.memory import MemoryMonitor
 from pipeline.train.module import (
@@ -38,12 +39,12 @@ RECIPES = {
 }
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
+    add_variant(parser)
     parser.add_argument("--config", default="small", choices=sorted(RECIPES))
-    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    add_shards(parser)
     parser.add_argument("--out", type=Path, default=None,
                         help="run folder "
-                             "(default data/checkpoints/base-<variant>-<config>-s<seed>)")
+                             "(default <data>/checkpoints/base-<variant>-<config>-s<seed>)")
     parser.add_argument("--seed", type=int, default=2023)
     parser.add_argument("--epochs", type=int, default=None)
     parser.add_argument("--batch-size", type=int, default=None)
@@ -138,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     variant = get_variant(args.variant)
     recipe = RECIPES[args.config]
-    out = args.out or Path("data/checkpoints") / f"base-{variant.name}-{args.config}-s{args.seed}"
+    out = args.out or data_path("checkpoints") / f"base-{variant.name}-{args.config}-s{args.seed}"
     final = out / "base.ckpt"
     hparams = hparams_for(args)
     if args.resume_from is not None:

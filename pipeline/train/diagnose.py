@@ -17,6 +17,7 @@ from tqdm import tqdm
 from model.checkpoint import load_base
 from model.metrics import collapse_flag
 from model.variant import get_variant
+from pipeline.options import add_shards, add_variant
 from pipeline.shards.reader import WindowDataset
 from pipeline.train.command import epoch_curve
 from pipeline.train.data import collate_windows
@@ -34,8 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     given.add_argument("--runs", type=Path, nargs="+",
                        help="train-base run folders of one recipe, one per seed: each one's "
                             "base.ckpt, learning curve and recipe, and the seed rule's verdict")
-    parser.add_argument("--variant", default="50_60", help="50_60 or 40_70")
-    parser.add_argument("--shards", type=Path, default=Path("data/shards"))
+    add_variant(parser)
+    add_shards(parser)
     parser.add_argument("--split", default="select",
                         help="split whose latest-frame windows are scored (default select)")
     parser.add_argument("--batch-size", type=int, default=8)

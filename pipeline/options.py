@@ -1,0 +1,79 @@
+"""The options several commands share, declared once.
+
+The variant, the base checkpoint, the shard and cache roots and the device are declared
+here; the Dask options are in ``pipeline.cluster``. Every default path derives from one data
+root: ``tempens --data DIR <command>`` (or ``TEMPENS_DATA``; default ``data``), which the
+Makefile's ``DATA`` sets too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from model.variant import VARIANTS
+
+#: The environment variable that carries the data root (to DDP ranks and study stages too).
+DATA_ENV = "TEMPENS_DATA"
+
+
+def data_root() -> Path:
+    """The root every default path lies under."""
+    return Path(os.environ.get(DATA_ENV) or "data")
+
+
+def data_path(*parts: str) -> Path:
+    """A default path under the data root, e.g. ``data_path("shards")``."""
+    return data_root().joinpath(*parts)
+
+
+def variant_names(lagged: bool = False) -> list[str]:
+    """The ``--variant`` choices: the variants of ``model.variant``, and with ``lagged`` their
+    frames one step back (``<name>-lag1``, the consistency diagnostic's cache)."""
+    names = list(VARIANTS)
+    return names + [v.lagged(1).name for v in VARIANTS.values()] if lagged else names
+
+
+def add_variant(parser: argparse.ArgumentParser, default: str | None = "50_60",
+                choices: list[str] | None = None, lagged: bool = False,
+                help: str | None = None) -> None:
+    """``--variant`` (a name; ``model.variant.get_variant`` turns it into the Variant)."""
+    parser.add_argument("--variant", default=default, choices=choices or variant_names(lagged),
+                        help=help or f"streaming variant (default {default})")
+
+
+def add_base_ckpt(parser: argparse.ArgumentParser, required: bool = True,
+                  help: str = "the frozen base checkpoint (base.ckpt)") -> None:
+    parser.add_argument("--base-ckpt", type=Path, required=required, default=None, help=help)
+
+
+def add_shards(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--shards", type=Path, default=data_path("shards"),
+                        help="shard root, holding <split>/manifest.json (default "
+                             "<data>/shards)")
+
+
+def add_cache(parser: argparse.ArgumentParser, default: Path | None = None,
+              help: str = "query cache root: <cache>/<variant>/<split>.zarr "
+                          "(default <data>/cache)") -> None:
+    parser.add_argument("--cache", type=Path, default=default or data_path("cache"), help=help)
+
+
+def resolve_device(name: str) -> str:
+    """``auto``: cuda when torch sees a GPU, else cpu; any other name as it is."""
+    if name != "auto":
+        return name
+    import torch  # only when asked: most commands' parsers never need it
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def add_device(parser: argparse.ArgumentParser, default: str = "cpu",
+               help: str = "where the models run", per_worker: bool = False) -> None:
+    """``--device``; ``auto`` is resolved here, or by each Dask worker with ``per_worker``
+    (a worker may see a GPU the driver does not)."""
+    parser.add_argument("--device", default=default,
+                        type=str if per_worker else resolve_device,
+                        help=f"{help}: cpu, cuda[:i] or auto (cuda when present; default "
+                             f"{default})")
