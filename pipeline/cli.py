@@ -45,8 +45,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """A parser whose option errors are one line, like every other error (``--help`` shows
+    the usage)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tempens", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="tempens", description=__doc__.splitlines()[0])
     parser.add_argument("--data", metavar="DIR",
                         help="root of every default path (default: $TEMPENS_DATA, else data)")
     parser.add_argument("--debug", action="store_true", help="show errors' tracebacks")
@@ -112,7 +120,7 @@ def main(argv: list[str] | None = None, report_errors: bool | None = None) -> in
         return 2
     name, rest = argv[0], argv[1:]
     module = importlib.import_module(COMMANDS[name][0])
-    parser = argparse.ArgumentParser(prog=f"tempens {name}", description=COMMANDS[name][1])
+    parser = OneLineParser(prog=f"tempens {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of an error (or set TEMPENS_DEBUG=1)")

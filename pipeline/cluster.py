@@ -6,8 +6,22 @@ import argparse
 import contextlib
 import os
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 from distributed import Client, LocalCluster, Nanny, Scheduler, SpecCluster
+
+
+@dataclass(frozen=True)
+class ClusterSpec:
+    """Where a distributed stage runs: an existing scheduler, else a LocalCluster."""
+
+    scheduler: str | None = None
+    workers: int | None = None  # LocalCluster worker processes (None: one per core or GPU)
+    threads_per_worker: int = 1
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ClusterSpec:
+        return cls(args.scheduler, args.workers, args.threads_per_worker)
 
 
 def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,23 +78,23 @@ def local_gpus(device: str | None) -> int:
 
 
 @contextlib.contextmanager
-def dask_client(args: argparse.Namespace) -> Iterator[Client]:
-    """A client on ``args.scheduler``, else on a local cluster: one worker per GPU when the
-    stage runs on GPUs (``args.device``) and there are several, else one per core."""
-    if args.scheduler:
-        with Client(args.scheduler) as client:
+def dask_client(cluster: ClusterSpec, device: str | None = None) -> Iterator[Client]:
+    """A client on ``cluster.scheduler``, else on a local cluster: one worker per GPU when
+    the stage runs on GPUs (``device``) and there are several, else one per core."""
+    if cluster.scheduler:
+        with Client(cluster.scheduler) as client:
             yield client
         return
-    gpus = local_gpus(getattr(args, "device", None))
+    gpus = local_gpus(device)
     if gpus > 1:
-        if args.workers:
-            gpus = min(gpus, args.workers)
+        if cluster.workers:
+            gpus = min(gpus, cluster.workers)
         envs = gpu_worker_env(gpus, os.environ.get("CUDA_VISIBLE_DEVICES"))
-        with pinned_cluster(envs, args.threads_per_worker) as cluster, \
-                Client(cluster) as client:
+        with pinned_cluster(envs, cluster.threads_per_worker) as local, \
+                Client(local) as client:
             yield client
         return
-    n_workers = args.workers or os.cpu_count() or 1
-    with LocalCluster(n_workers=n_workers, threads_per_worker=args.threads_per_worker,
-                      processes=True, dashboard_address=None) as cluster, Client(cluster) as client:
+    n_workers = cluster.workers or os.cpu_count() or 1
+    with LocalCluster(n_workers=n_workers, threads_per_worker=cluster.threads_per_worker,
+                      processes=True, dashboard_address=None) as local, Client(local) as client:
         yield client

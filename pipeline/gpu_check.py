@@ -40,9 +40,11 @@ from model.variant import get_variant
 from pipeline.aggregation.bench import time_epoch
 from pipeline.cache import command as cache_command
 from pipeline.cache.reader import QueryCache
+from pipeline.cluster import ClusterSpec
 from pipeline.online import bench as online
 from pipeline.online.scenes import synthetic_drive, synthetic_map
 from pipeline.options import add_device, data_path
+from pipeline.shards.command import ShardSpec, build_shards
 from pipeline.train.bench import REFERENCE_SCENARIO, _measure
 
 _SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -95,29 +97,17 @@ def part_bench_model(device: torch.device, parity: Path, tiny: bool) -> dict[str
     return out
 
 
-def build_shards(root: Path, out: Path, limit: int | None) -> None:
-    """``tempens shards`` on the fixtures' val split into ``out``."""
-    from pipeline.cli import main
-
-    argv = ["shards", "--root", str(root), "--out", str(out), "--splits", "val",
-            "--workers", "1"]
-    if limit is not None:
-        argv += ["--limit", str(limit)]
-    if main(argv) != 0:
-        raise RuntimeError(f"tempens shards failed on {root}")
+def fixture_shards(root: Path, out: Path, limit: int | None) -> None:
+    """The fixtures' val split as shards under ``out``."""
+    build_shards(ShardSpec(root, out, ("val",), limit=limit, cluster=ClusterSpec(workers=1)))
 
 
 def build_cache(shards: Path, out: Path, ckpt: Path, device: str, limit: int | None,
                 client: Client, build: str = "shared") -> dict[str, Any]:
     """``cache-queries`` of the val split on ``device`` -> its path, windows and seconds."""
-    parser = argparse.ArgumentParser()
-    cache_command.add_arguments(parser)
-    argv = ["--variant", VARIANT, "--split", "val", "--base-ckpt", str(ckpt), "--shards",
-            str(shards), "--out", str(out), "--device", device, "--dtype", "float32",
-            "--scenarios-per-part", "1", "--build", build]
-    if limit is not None:
-        argv += ["--limit", str(limit)]
-    plan = cache_command.plan_cache(parser.parse_args(argv))
+    plan = cache_command.plan_cache(cache_command.CacheSpec(
+        VARIANT, "val", ckpt, shards, out, dtype="float32", device=device,
+        scenarios_per_part=1, build=build, limit=limit))
     start = time.perf_counter()
     [(attrs, _)] = cache_command.build_caches(client, [plan])
     seconds = time.perf_counter() - start
@@ -140,7 +130,7 @@ def part_cache(device: torch.device, fixtures: Path, parity: Path, work: Path, t
                ) -> tuple[dict[str, Any], Path]:
     limit = 1 if tiny else None
     shards = work / "shards"
-    build_shards(fixtures, shards, limit)
+    fixture_shards(fixtures, shards, limit)
     ckpt = parity / "qcnet_av2_random.ckpt"
     if tiny:
         torch.manual_seed(0)

@@ -95,7 +95,7 @@ def test_a_checkpoint_holding_other_objects(tmp_path: Path) -> None:
 
 def test_unknown_variant(base: Path, tmp_path: Path) -> None:
     message = one_line_error(tempens(*cache_queries(base, tmp_path, "30_80")), "cache-queries")
-    assert message.startswith("unknown variant '30_80'")
+    assert message.startswith("argument --variant: invalid choice: '30_80' (choose from '50_60'")
 
 
 def test_missing_cache(base: Path, tmp_path: Path) -> None:

@@ -48,8 +48,7 @@ from model.config import QCNetConfig
 from model.qcnet import QCNet
 from model.variant import VARIANTS, Variant, get_variant
 from pipeline.cache import writer
-from pipeline.cache.command import add_arguments as add_cache_arguments
-from pipeline.cache.command import finish_cache, plan_cache
+from pipeline.cache.command import CacheSpec, finish_cache, plan_cache
 from pipeline.cache.dataset import CacheDataset
 from pipeline.cache.store import (
     COMPRESSOR,
@@ -59,9 +58,10 @@ from pipeline.cache.store import (
     SCENE_FIELDS,
     cache_path,
 )
-from pipeline.cli import main as tempens
+from pipeline.cluster import ClusterSpec
 from pipeline.online.scenes import dense_windows
 from pipeline.options import data_path
+from pipeline.shards.command import ShardSpec, build_shards
 from pipeline.shards.windows import cut_window
 
 FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "av2-fixtures" / "val"
@@ -119,24 +119,18 @@ def fixture_shards(work: Path) -> Path:
         root.mkdir(parents=True, exist_ok=True)
         if not (root / "val").exists():
             (root / "val").symlink_to(FIXTURES, target_is_directory=True)
-        tempens(["shards", "--root", str(root), "--out", str(out), "--splits", "val",
-              "--workers", "1"])
+        build_shards(ShardSpec(root, out, ("val",), cluster=ClusterSpec(workers=1)))
     return out
 
 
-def cache_args(args: argparse.Namespace, variant: Variant, shards: Path, ckpt: Path,
-               out: Path, build: str = "shared") -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    add_cache_arguments(parser)
-    argv = ["--variant", variant.name, "--split", args.split, "--base-ckpt", str(ckpt),
-            "--shards", str(shards), "--out", str(out), "--agents", args.agents, "--device",
-            "cpu", "--scenarios-per-part", str(args.scenarios_per_part), "--batch-edges",
-            str(args.batch_edges), "--threads-per-worker", str(args.threads), "--build", build]
-    if args.windows_per_batch is not None:
-        argv += ["--windows-per-batch", str(args.windows_per_batch)]
-    if args.limit is not None:
-        argv += ["--limit", str(args.limit)]
-    return parser.parse_args(argv)
+def cache_spec(args: argparse.Namespace, variant: Variant, shards: Path, ckpt: Path,
+               out: Path, build: str = "shared") -> CacheSpec:
+    """The benchmarked store: this command's sizes, built on the CPU."""
+    return CacheSpec(variant.name, args.split, ckpt, shards, out, agents=args.agents,
+                     device="cpu", scenarios_per_part=args.scenarios_per_part,
+                     batch_edges=args.batch_edges, windows_per_batch=args.windows_per_batch,
+                     build=build, limit=args.limit,
+                     cluster=ClusterSpec(threads_per_worker=args.threads))
 
 
 class PlainForwards:
@@ -188,7 +182,7 @@ def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
                      work / f"base-{variant.name}.ckpt")
     root = work / f"cache-{kind}"
     shutil.rmtree(cache_path(root, variant, args.split), ignore_errors=True)
-    plan = plan_cache(cache_args(args, variant, shards, ckpt, root, kind))
+    plan = plan_cache(cache_spec(args, variant, shards, ckpt, root, kind))
     model = writer.load_model(str(ckpt), plan.attrs["base_sha256"], "cpu")  # loaded once
     warm_up(model, plan.tasks[0], variant)
     plain = PlainForwards(model)

@@ -11,6 +11,7 @@ one.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import shutil
 import time
@@ -45,7 +46,7 @@ from pipeline.cache.writer import (
     build_part,
     field_shapes,
 )
-from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.options import add_base_ckpt, add_device, add_shards, add_variant, data_path
 from pipeline.shards.layout import SHARD_SPLITS
 from pipeline.shards.reader import ShardStore
@@ -140,46 +141,72 @@ def default_agents(split: str) -> str:
     return "scored" if split == "train" else "focal"
 
 
-def plan_cache(args: argparse.Namespace) -> CachePlan:
+@dataclass(frozen=True)
+class CacheSpec:
+    """One query cache: ``<out>/<variant>/<split>.zarr`` of ``base_ckpt`` over ``shards``."""
+
+    variant: str
+    split: str
+    base_ckpt: Path
+    shards: Path
+    out: Path
+    agents: str | None = None  # None: scored on train, focal elsewhere
+    dtype: str = "float16"  # of the embeddings and mode queries
+    device: str = "auto"  # resolved by each worker
+    scenarios_per_part: int = 128
+    batch_edges: int = DEFAULT_BATCH_EDGES
+    windows_per_batch: int | None = None
+    build: str = "shared"
+    limit: int | None = None
+    overwrite: bool = False
+    cluster: ClusterSpec = ClusterSpec()
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> CacheSpec:
+        names = [f.name for f in dataclasses.fields(cls) if f.name != "cluster"]
+        return cls(**{n: getattr(args, n) for n in names}, cluster=ClusterSpec.from_args(args))
+
+
+def plan_cache(spec: CacheSpec) -> CachePlan:
     """Check the inputs, open or create the store, and plan one task per part."""
-    variant = get_variant(args.variant)
-    check_split(variant, args.split)
-    agents = args.agents or default_agents(args.split)
+    variant = get_variant(spec.variant)
+    check_split(variant, spec.split)
+    agents = spec.agents or default_agents(spec.split)
     # First, before the shards and the cluster: a base that cannot run the variant's windows
     # would otherwise fail in every task, after its forwards.
-    base = load_base(args.base_ckpt, variant=variant)
-    shards = ShardStore(args.shards, args.split)
-    sha = sha256_file(args.base_ckpt)
-    plan = plan_parts(shards, variant, args.scenarios_per_part, args.limit)
+    base = load_base(spec.base_ckpt, variant=variant)
+    shards = ShardStore(spec.shards, spec.split)
+    sha = sha256_file(spec.base_ckpt)
+    plan = plan_parts(shards, variant, spec.scenarios_per_part, spec.limit)
     for name in ("batch_edges", "windows_per_batch"):
-        if getattr(args, name) is not None and getattr(args, name) < 1:
+        if getattr(spec, name) is not None and getattr(spec, name) < 1:
             raise InputError(f"--{name.replace('_', '-')} must be positive, got "
-                             f"{getattr(args, name)}")
-    shapes = field_shapes(variant, base.config, args.split != "test")
-    block = sample_block({k: field_dtype(k, args.dtype).itemsize * math.prod(shapes[k])
+                             f"{getattr(spec, name)}")
+    shapes = field_shapes(variant, base.config, spec.split != "test")
+    block = sample_block({k: field_dtype(k, spec.dtype).itemsize * math.prod(shapes[k])
                           for k in shapes if k in SAMPLE_FIELDS})
     attrs = {
         "kind": KIND,
-        **provenance(variant, args.split, sha, base.config, shards.fingerprint),
+        **provenance(variant, spec.split, sha, base.config, shards.fingerprint),
         "agents": agents,
-        "dtype": args.dtype,
-        "limit": args.limit,
-        "scenarios_per_part": args.scenarios_per_part,
-        "windows_per_batch": args.windows_per_batch,
-        "batch_edges": args.batch_edges,
-        "build": args.build,
+        "dtype": spec.dtype,
+        "limit": spec.limit,
+        "scenarios_per_part": spec.scenarios_per_part,
+        "windows_per_batch": spec.windows_per_batch,
+        "batch_edges": spec.batch_edges,
+        "build": spec.build,
         "sample_block": block,
         "num_parts": len(plan),
         "complete": False,
     }
-    path = cache_path(args.out, variant, args.split)
+    path = cache_path(spec.out, variant, spec.split)
     path.parent.mkdir(parents=True, exist_ok=True)
-    root = open_root(path, attrs, args.overwrite)
+    root = open_root(path, attrs, spec.overwrite)
     shutil.rmtree(path / ".tmp", ignore_errors=True)  # parts of a killed run
-    tasks = [PartTask(i, scenarios, str(args.shards), args.split, variant.name, str(path),
-                      str(args.base_ckpt), sha, agents, args.dtype, args.device,
-                      args.windows_per_batch, block, args.threads_per_worker,
-                      args.batch_edges, args.build)
+    tasks = [PartTask(i, scenarios, str(spec.shards), spec.split, variant.name, str(path),
+                      str(spec.base_ckpt), sha, agents, spec.dtype, spec.device,
+                      spec.windows_per_batch, block, spec.cluster.threads_per_worker,
+                      spec.batch_edges, spec.build)
              for i, scenarios in enumerate(plan)]
     first = [shards.scenario_ids[scenarios[0]] for scenarios in plan]
     return CachePlan(path, root, attrs, tasks, first)
@@ -266,8 +293,9 @@ def print_summary(plan: CachePlan, attrs: dict, ordered: list[dict], seconds: fl
 
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
-    plan = plan_cache(args)
-    with dask_client(args) as client:
+    spec = CacheSpec.from_args(args)
+    plan = plan_cache(spec)
+    with dask_client(spec.cluster, spec.device) as client:
         [(attrs, ordered)] = build_caches(client, [plan])
     print_summary(plan, attrs, ordered, time.perf_counter() - started)
     return 0

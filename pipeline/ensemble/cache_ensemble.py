@@ -12,6 +12,7 @@ Like ``cache-queries``, a rerun resumes: finished parts are reused.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from model.checkpoint import check_base_variant, read_base_config
 from model.errors import InputError
 from model.variant import get_variant
 from pipeline.cache import command as cache_queries
-from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.ensemble.members import forwarded, member_cache_root
 from pipeline.options import data_path
 from pipeline.shards.layout import SHARD_SPLITS
@@ -40,33 +41,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(--variant, --shards, --limit, ...)")
 
 
-def member_args(args: argparse.Namespace) -> list[argparse.Namespace]:
-    """One ``cache-queries`` namespace per (member, split), members in the given order."""
+def member_specs(args: argparse.Namespace) -> list[cache_queries.CacheSpec]:
+    """One cache spec per (member, split), members in the given order."""
     shared = forwarded(args.cache_args, OWNED, "cache-ensemble")
     parser = argparse.ArgumentParser(prog="tempens cache-ensemble -- (cache-queries options)")
     cache_queries.add_arguments(parser)
+    # The shared options once, with placeholders for what each member and split sets.
+    common = cache_queries.CacheSpec.from_args(parser.parse_args(
+        [*shared, "--base-ckpt", "-", "--split", args.splits[0]]))
     roots = [member_cache_root(args.out, ckpt) for ckpt in args.base_ckpts]
     if len(set(roots)) < len(roots):
         raise InputError(f"a base is listed twice ({[r.name for r in roots]})")
-    out = []
-    for ckpt, root in zip(args.base_ckpts, roots, strict=True):
-        for split in args.splits:
-            ns = parser.parse_args([*shared, "--base-ckpt", str(ckpt), "--split", split,
-                                    "--out", str(root)])
-            ns.threads_per_worker = args.threads_per_worker  # the workers' torch threads
-            out.append(ns)
-    return out
+    cluster = ClusterSpec.from_args(args)  # the workers' torch threads among them
+    return [dataclasses.replace(common, base_ckpt=ckpt, split=split, out=root, cluster=cluster)
+            for ckpt, root in zip(args.base_ckpts, roots, strict=True) for split in args.splits]
 
 
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
-    members = member_args(args)
+    members = member_specs(args)
     # Every base before any plan: planning one member opens its store and reads the shards.
-    for ns in members:
-        check_base_variant(read_base_config(ns.base_ckpt), get_variant(ns.variant),
-                           ns.base_ckpt)
-    plans = [cache_queries.plan_cache(ns) for ns in members]
-    with dask_client(args) as client:
+    for spec in members:
+        check_base_variant(read_base_config(spec.base_ckpt), get_variant(spec.variant),
+                           spec.base_ckpt)
+    plans = [cache_queries.plan_cache(spec) for spec in members]
+    with dask_client(members[0].cluster, members[0].device) as client:
         results = cache_queries.build_caches(client, plans)
     seconds = time.perf_counter() - started
     for plan, (attrs, ordered) in zip(plans, results, strict=True):

@@ -16,6 +16,7 @@ GPU, ``--workers 1`` trains them one after the other.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from distributed import as_completed
 
 from model.errors import InputError
 from model.variant import get_variant
-from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.ensemble.members import forwarded
 from pipeline.options import data_path
 from pipeline.train import command as train_base
@@ -56,37 +57,35 @@ def member_specs(seeds: list[int], epochs: list[int] | None) -> list[tuple[int, 
     return specs
 
 
-def member_args(args: argparse.Namespace) -> list[argparse.Namespace]:
-    """One ``train-base`` namespace per member, parsed (and so checked) here in the driver."""
+def member_runs(args: argparse.Namespace) -> list[train_base.TrainBaseSpec]:
+    """One ``train-base`` spec per member, parsed (and so checked) here in the driver."""
     owned = ("--seed", "--out", *(("--epochs",) if args.epochs else ()))
     shared = forwarded(args.base_args, owned, "train-bases")
     parser = argparse.ArgumentParser(prog="tempens train-bases -- (train-base options)")
     train_base.add_arguments(parser)
-    common = parser.parse_args(shared)
+    common = train_base.TrainBaseSpec.from_args(parser.parse_args(shared))
     prefix = f"base-{get_variant(common.variant).name}-{common.config}"
     out = []
     for seed, epochs in member_specs(args.seeds, args.epochs):
         name = f"{prefix}-s{seed}" + (f"-e{epochs}" if epochs else "")
-        own = ["--seed", str(seed), "--out", str(args.out_root / name)]
-        out.append(parser.parse_args([*shared, *own, *(["--epochs", str(epochs)] if epochs
-                                                       else [])]))
+        out.append(dataclasses.replace(common, seed=seed, out=args.out_root / name,
+                                       epochs=epochs or common.epochs))
     return out
 
 
-def train_member(args: argparse.Namespace, threads: int) -> str:
+def train_member(spec: train_base.TrainBaseSpec, threads: int) -> str:
     """The Dask task: one member's ``train-base`` in this worker process -> its base.ckpt."""
     torch.set_num_threads(threads)
-    train_base.run(args)
-    return str(args.out / "base.ckpt")
+    return str(train_base.train_base(spec))
 
 
 def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
-    members = member_args(args)
+    members = member_runs(args)
     failed = []
-    with dask_client(args) as client:
-        futures = {client.submit(train_member, ns, args.threads_per_worker, pure=False):
-                   ns.out.name for ns in members}
+    with dask_client(ClusterSpec.from_args(args)) as client:
+        futures = {client.submit(train_member, spec, args.threads_per_worker, pure=False):
+                   spec.run_folder.name for spec in members}
         for future in as_completed(list(futures)):
             try:
                 print(f"train-bases: {futures[future]} -> {future.result()}")

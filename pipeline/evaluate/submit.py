@@ -24,8 +24,9 @@ from pipeline.options import add_base_ckpt, add_cache, add_shards, add_variant
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    # The test split has steps 0-49 only: 40_70 is the one variant that needs no more.
-    add_variant(parser, default="40_70", choices=["40_70"])
+    # The test split has steps 0-49 only: 40_70 is the one variant that needs no more (the
+    # command says so in one line for the others).
+    add_variant(parser, default="40_70")
     add_cache(parser)
     add_shards(parser)
     add_base_ckpt(parser)

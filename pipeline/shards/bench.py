@@ -54,6 +54,7 @@ from av2.datasets.motion_forecasting.scenario_serialization import (
 from av2.map.map_api import ArgoverseStaticMap
 
 from model.variant import V40_70, V50_60
+from pipeline.cluster import ClusterSpec
 from pipeline.options import data_path
 from pipeline.shards import schema
 from pipeline.shards.scenario import ScenarioRecord, load_scenario, scenario_paths
@@ -248,14 +249,12 @@ def _memory_scaling(folders: list[Path], sizes: list[int], batch_size: int) -> l
             _replicate(folders, root / "val", n)
             [pid] = client.run(os.getpid).values()  # a builtin: imports nothing there
             before = _memory_mb(pid)
-            args = argparse.Namespace(
-                root=root, out=Path(tmp) / "shards", splits=["val"], batch_size=batch_size,
-                limit=None, strict=False, scheduler=cluster.scheduler_address, workers=None,
-                threads_per_worker=1)
+            spec = command.ShardSpec(root, Path(tmp) / "shards", ("val",), batch_size,
+                                     cluster=ClusterSpec(cluster.scheduler_address))
             start = time.perf_counter()
             with contextlib.redirect_stdout(io.StringIO()), \
                     contextlib.redirect_stderr(io.StringIO()):
-                command.run(args)
+                command.build_shards(spec)
             wall = time.perf_counter() - start
             after = _memory_mb(pid)
             shards = sorted((root.parent / "shards" / "val").glob("shard-*.parquet"))

@@ -6,6 +6,7 @@ import argparse
 import hashlib
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import polars as pl
@@ -14,7 +15,7 @@ from tqdm import tqdm
 
 from model.errors import InputError
 from model.variant import VARIANTS
-from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.options import data_path
 from pipeline.shards.layout import (
     SCHEMA_VERSION,
@@ -112,33 +113,59 @@ def failure_table(failures: list[dict]) -> pl.DataFrame:
                                           "reason": pl.String})
 
 
+@dataclass(frozen=True)
+class ShardSpec:
+    """What ``build_shards`` converts: the AV2 folder, the shard root, and how."""
+
+    root: Path
+    out: Path
+    splits: tuple[str, ...] = SPLITS
+    batch_size: int = 256  # scenarios per shard (one Dask task each)
+    limit: int | None = None  # the first N scenarios of each split
+    select_fraction: float = 0.0  # share of train carved into the select split
+    cluster: ClusterSpec = ClusterSpec()
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> ShardSpec:
+        return cls(args.root, args.out, tuple(args.splits), args.batch_size, args.limit,
+                   args.select_fraction, ClusterSpec.from_args(args))
+
+
 def run(args: argparse.Namespace) -> int:
+    failures = build_shards(ShardSpec.from_args(args))
+    return 1 if args.strict and failures else 0
+
+
+def build_shards(spec: ShardSpec) -> list[dict]:
+    """Convert ``spec.root``'s present splits into shards and manifests under ``spec.out``;
+    -> the skipped scenarios and variant exclusions (also in each split's manifest)."""
     started = time.perf_counter()
-    splits = present_splits(args.root, tuple(args.splits))
+    splits = present_splits(spec.root, spec.splits)
     if not splits:
-        raise InputError(f"no split folder ({', '.join(args.splits)}) under {args.root}")
-    if not 0.0 <= args.select_fraction < 1.0:
-        raise InputError(f"--select-fraction must be in [0, 1), got {args.select_fraction}")
-    tasks = plan(args.root, args.out, splits, args.batch_size, args.limit, args.select_fraction)
-    if args.select_fraction and "train" in splits:
+        raise InputError(f"no split folder ({', '.join(spec.splits)}) under {spec.root}")
+    if not 0.0 <= spec.select_fraction < 1.0:
+        raise InputError(f"--select-fraction must be in [0, 1), got {spec.select_fraction}")
+    tasks = plan(spec.root, spec.out, splits, spec.batch_size, spec.limit, spec.select_fraction)
+    if spec.select_fraction and "train" in splits:
         splits.insert(splits.index("train") + 1, SELECT_SPLIT)
     for split in splits:
-        split_dir = args.out / split
+        split_dir = spec.out / split
         split_dir.mkdir(parents=True, exist_ok=True)
         for stale in split_dir.glob(".*.tmp*"):  # left by a killed run
             stale.unlink()
     entries: dict[str, list[dict]] = {s: [] for s in splits}
     total = sum(len(t.scenario_dirs) for t in tasks)
-    with dask_client(args) as client, tqdm(total=total, unit="scenario", desc="shards") as bar:
+    with dask_client(spec.cluster) as client, \
+            tqdm(total=total, unit="scenario", desc="shards") as bar:
         futures = client.map(process_shard, tasks, retries=2, pure=False)
         for future in as_completed(futures):
             entry = future.result()
             entries[entry["split"]].append(entry)
             bar.update(len(entry["planned"]))
             future.release()
-    carved = ({"from": "train", "into": SELECT_SPLIT, "fraction": args.select_fraction}
+    carved = ({"from": "train", "into": SELECT_SPLIT, "fraction": spec.select_fraction}
               if SELECT_SPLIT in splits else None)
-    manifests = [write_manifest(args.out / s, s, entries[s],
+    manifests = [write_manifest(spec.out / s, s, entries[s],
                                 carved if s in ("train", SELECT_SPLIT) else None)
                  for s in splits]
     n_ok = sum(m["num_scenarios"] for m in manifests)
@@ -157,6 +184,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {count:6d} x {f'variant {variant}' if variant else 'scenario'}: {reason}")
     print(f"shards: {n_ok + n_skipped} scenarios -> {len(tasks)} shards, {n_skipped} skipped, "
           f"{len(failures) - n_skipped} variant exclusions "
-          f"({time.perf_counter() - started:.1f} s) -> {args.out}")
-    return 1 if args.strict and failures else 0
+          f"({time.perf_counter() - started:.1f} s) -> {spec.out}")
+    return failures
 

@@ -21,7 +21,7 @@ from pathlib import Path
 from distributed import as_completed
 from tqdm import tqdm
 
-from pipeline.cluster import add_cluster_arguments, dask_client
+from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.options import data_path
 from pipeline.synth.scenario import SPLITS
 from pipeline.synth.writer import run_batch
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     total = sum(counts.values())
     started = time.perf_counter()
     written = skipped = 0
-    with dask_client(args) as client:
+    with dask_client(ClusterSpec.from_args(args)) as client:
         futures = [client.submit(run_batch, str(args.out), args.seed, split, start,
                                  min(start + args.batch_size, count), pure=False)
                    for split, count in counts.items()

@@ -7,6 +7,7 @@ import csv
 import dataclasses
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import lightning as L
@@ -72,27 +73,63 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_select_argument(parser)
     add_trainer_arguments(parser)
 
+@dataclass(frozen=True)
+class TrainBaseSpec:
+    """One base training run; None fields take the configuration's recipe (``RECIPES``)."""
+
+    shards: Path
+    variant: str = "50_60"
+    config: str = "small"
+    out: Path | None = None  # default <data>/checkpoints/base-<variant>-<config>-s<seed>
+    seed: int = 2023
+    epochs: int | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    max_train_windows: int | None = None
+    max_val_windows: int | None = None
+    train_agents: str | None = None
+    warmup: float | None = None
+    clip: float | None = None
+    open_shards: int = 8
+    overrides: tuple[str, ...] = ()  # NAME=VALUE architecture changes (--set)
+    select_split: str = "val"
+    resume: bool = False
+    resume_from: Path | None = None
+    num_workers: int = 0
+    accelerator: str = "auto"
+    devices: str = "auto"
+    num_nodes: int = 1
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> TrainBaseSpec:
+        names = [f.name for f in dataclasses.fields(cls) if f.name != "overrides"]
+        return cls(**{n: getattr(args, n) for n in names}, overrides=tuple(args.set))
+
+    @property
+    def run_folder(self) -> Path:
+        name = f"base-{get_variant(self.variant).name}-{self.config}-s{self.seed}"
+        return self.out or data_path("checkpoints") / name
+
+
 def pick(given, default):
     """The option when given, else the recipe's value (0 is a value, not a default)."""
     return default if given is None else given
 
 
-def hparams_for(args: argparse.Namespace) -> dict:
-    variant = get_variant(args.variant)
-    recipe = RECIPES[args.config]
-    epochs = args.epochs or recipe["epochs"]
-    config = QCNetConfig.for_variant(variant, size=args.config).with_overrides(args.set)
-    config = dataclasses.replace(config, lr=args.lr or recipe["lr"], T_max=epochs)
+def hparams_for(spec: TrainBaseSpec) -> dict:
+    variant = get_variant(spec.variant)
+    recipe = RECIPES[spec.config]
+    epochs = spec.epochs or recipe["epochs"]
+    config = QCNetConfig.for_variant(variant, size=spec.config).with_overrides(spec.overrides)
+    config = dataclasses.replace(config, lr=spec.lr or recipe["lr"], T_max=epochs)
     return dataclasses.asdict(config)
 
-def recipe_of(args: argparse.Namespace) -> dict:
+
+def recipe_of(spec: TrainBaseSpec) -> dict:
     """The training recipe a run used: its configuration's defaults with the options given."""
-    recipe = RECIPES[args.config]
-    given = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
-             "max_train_windows": args.max_train_windows, "train_agents": args.train_agents,
-             "warmup": args.warmup, "clip": args.clip}
-    return {**{k: pick(given[k], v) for k, v in recipe.items()}, "config": args.config,
-            "seed": args.seed, "open_shards": args.open_shards, "devices": args.devices}
+    recipe = RECIPES[spec.config]
+    return {**{k: pick(getattr(spec, k), v) for k, v in recipe.items()}, "config": spec.config,
+            "seed": spec.seed, "open_shards": spec.open_shards, "devices": spec.devices}
 
 
 def epoch_curve(out: Path) -> list[dict[str, float]]:
@@ -124,45 +161,54 @@ def check_resumable(path: Path, hparams: dict) -> None:
                               f"{', '.join(differ)}")
 
 
-def resume_point(args: argparse.Namespace, out: Path) -> str | None:
+def resume_point(spec: TrainBaseSpec, out: Path) -> str | None:
     """The checkpoint training continues from: the run's own last.ckpt with ``--resume``,
     else ``--resume-from``, else none (a fresh run)."""
     last = out / "checkpoints" / "last.ckpt"
-    if args.resume and last.exists():
+    if spec.resume and last.exists():
         return str(last)
-    if args.resume_from is not None:
-        return str(args.resume_from)
+    if spec.resume_from is not None:
+        return str(spec.resume_from)
     return None
 
 
 def run(args: argparse.Namespace) -> int:
+    train_base(TrainBaseSpec.from_args(args))
+    return 0
+
+
+def train_base(spec: TrainBaseSpec) -> Path:
+    """Train (or resume) one base; -> its ``base.ckpt`` (the best epoch on the select split).
+
+    A run whose ``base.ckpt`` exists is left alone unless ``spec.resume``.
+    """
     started = time.perf_counter()
-    variant = get_variant(args.variant)
-    recipe = RECIPES[args.config]
-    out = args.out or data_path("checkpoints") / f"base-{variant.name}-{args.config}-s{args.seed}"
+    variant = get_variant(spec.variant)
+    recipe = RECIPES[spec.config]
+    out = spec.run_folder
     final = out / "base.ckpt"
-    hparams = hparams_for(args)
-    if args.resume_from is not None:
-        check_resumable(args.resume_from, hparams)
-    if final.exists() and not args.resume:
+    hparams = hparams_for(spec)
+    if spec.resume_from is not None:
+        check_resumable(spec.resume_from, hparams)
+    if final.exists() and not spec.resume:
         print(f"train-base: {final} exists, nothing to do (delete it or pass --resume)")
-        return 0
-    L.seed_everything(args.seed, workers=True)
+        return final
+    L.seed_everything(spec.seed, workers=True)
     data = WindowDataModule(
-        args.shards, variant, args.batch_size or recipe["batch_size"], args.num_workers,
-        args.max_train_windows or recipe["max_train_windows"], args.max_val_windows, args.seed,
-        args.select_split, args.open_shards)
+        spec.shards, variant, spec.batch_size or recipe["batch_size"], spec.num_workers,
+        spec.max_train_windows or recipe["max_train_windows"], spec.max_val_windows, spec.seed,
+        spec.select_split, spec.open_shards)
     checkpoints, loggers = run_outputs(out)
     memory = MemoryMonitor()
-    trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=args.accelerator,
-                        devices=args.devices, num_nodes=args.num_nodes,
+    trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=spec.accelerator,
+                        devices=spec.devices, num_nodes=spec.num_nodes,
                         callbacks=[checkpoints, memory],
                         logger=loggers, deterministic=True,
-                        gradient_clip_val=pick(args.clip, recipe["clip"]),
+                        gradient_clip_val=pick(spec.clip, recipe["clip"]),
                         log_every_n_steps=10)
-    module = BaseModule(hparams, train_agents=args.train_agents or recipe["train_agents"],
-                        warmup=pick(args.warmup, recipe["warmup"]))
-    trainer.fit(module, datamodule=data, ckpt_path=resume_point(args, out))
+    module = BaseModule(hparams, train_agents=spec.train_agents or recipe["train_agents"],
+                        warmup=pick(spec.warmup, recipe["warmup"]))
+    trainer.fit(module, datamodule=data, ckpt_path=resume_point(spec, out))
     if trainer.is_global_zero:  # the other DDP processes only trained
         # A run resumed from a copied checkpoint may name a best file it never had here.
         best = checkpoints.best_model_path
@@ -177,11 +223,11 @@ def run(args: argparse.Namespace) -> int:
         best_score = checkpoints.best_model_score
         summary = {**metrics, "best_val_minFDE": None if best_score is None else float(best_score),
                    "memory_per_epoch": memory.history, "wall_s": elapsed,
-                   "select_split": args.select_split, "recipe": recipe_of(args),
+                   "select_split": spec.select_split, "recipe": recipe_of(spec),
                    "per_epoch": epoch_curve(out)}
         (out / "metrics.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
-        print(f"train-base: {variant.name}/{args.config} {hparams['T_max']} epochs in "
-              f"{elapsed:.0f} s; last-epoch {args.select_split} minFDE "
+        print(f"train-base: {variant.name}/{spec.config} {hparams['T_max']} epochs in "
+              f"{elapsed:.0f} s; last-epoch {spec.select_split} minFDE "
               f"{metrics.get('val_minFDE', 0):.3f} "
               f"(constant velocity {metrics.get('val_cv_minFDE', 0):.3f}) -> {final}")
-    return 0
+    return final

@@ -33,7 +33,7 @@ def test_a_deterministic_error_is_not_retried(tmp_path: Path, shards: Path,
     args = parser.parse_args(["--variant", "50_60", "--split", "val", "--base-ckpt", str(ckpt),
                               "--shards", str(shards), "--out", str(tmp_path / "cache"),
                               "--limit", "2", *PLAN])
-    plan = cache_queries.plan_cache(args)
+    plan = cache_queries.plan_cache(cache_queries.CacheSpec.from_args(args))
     ckpt.write_bytes(ckpt.read_bytes()[:1000])
     with Client(scheduler) as client:
         before = processing(client)

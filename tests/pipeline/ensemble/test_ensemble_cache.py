@@ -144,14 +144,15 @@ def test_cache_ensemble_refuses_per_member_options_and_a_base_twice(base_ckpt, t
     twice = parser.parse_args(["--base-ckpts", str(base_ckpt), str(base_ckpt), "--",
                                "--variant", "50_60"])
     with pytest.raises(InputError, match="listed twice"):
-        cache_ensemble.member_args(twice)
+        cache_ensemble.member_specs(twice)
     owned = parser.parse_args(["--base-ckpts", str(base_ckpt), "--", "--split", "train"])
     with pytest.raises(InputError, match="--split is set per member"):
-        cache_ensemble.member_args(owned)
+        cache_ensemble.member_specs(owned)
     args = parser.parse_args(["--base-ckpts", str(base_ckpt), "--out", str(tmp_path),
                               "--threads-per-worker", "2", "--", "--variant", "50_60",
                               "--limit", "3"])
-    [train, val] = cache_ensemble.member_args(args)
-    assert (train.split, val.split, train.limit, train.threads_per_worker) == (
+    [train, val] = cache_ensemble.member_specs(args)
+    assert (train.split, val.split, train.limit, train.cluster.threads_per_worker) == (
         "train", "val", 3, 2)
+    assert train.base_ckpt == val.base_ckpt == base_ckpt
     assert train.out == val.out == member_cache_root(tmp_path, base_ckpt)

@@ -33,22 +33,22 @@ def parsed(*argv: str) -> argparse.Namespace:
 def test_members_get_their_own_seed_epochs_and_run_folder(tmp_path):
     args = parsed("--seeds", "7", "--epochs", "2", "3", "--out-root", str(tmp_path), "--",
                   "--variant", "40_70", "--lr", "0.01")
-    members = train_bases.member_args(args)
+    members = train_bases.member_runs(args)
     assert [(m.seed, m.epochs, m.lr, m.variant) for m in members] == [
         (7, 2, 0.01, "40_70"), (7, 3, 0.01, "40_70")]
     assert [m.out for m in members] == [tmp_path / "base-40_70-small-s7-e2",
                                         tmp_path / "base-40_70-small-s7-e3"]
     # Without per-member epochs, --epochs is a shared option like any other.
-    members = train_bases.member_args(parsed("--seeds", "1", "2", "--", "--epochs", "4"))
+    members = train_bases.member_runs(parsed("--seeds", "1", "2", "--", "--epochs", "4"))
     assert [(m.seed, m.epochs, m.out.name) for m in members] == [
         (1, 4, "base-50_60-small-s1"), (2, 4, "base-50_60-small-s2")]
 
 
 def test_member_options_are_refused_after_the_separator():
     with pytest.raises(InputError, match="--seed is set per member"):
-        train_bases.member_args(parsed("--seeds", "1", "--", "--seed=3"))
+        train_bases.member_runs(parsed("--seeds", "1", "--", "--seed=3"))
     with pytest.raises(InputError, match="--epochs is set per member"):
-        train_bases.member_args(parsed("--seeds", "1", "--epochs", "2", "--", "--epochs", "3"))
+        train_bases.member_runs(parsed("--seeds", "1", "--epochs", "2", "--", "--epochs", "3"))
     with pytest.raises(InputError, match="one value or one per member"):
         train_bases.member_specs([1, 2, 3], [4, 5])
     with pytest.raises(InputError, match="repeat"):

@@ -174,11 +174,13 @@ def test_set_changes_the_trained_configuration():
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)
     args = parser.parse_args(["--set", "pl2a_radius=35", "--set", "num_freq_bands=12"])
-    config = QCNetConfig.from_hparams(command.hparams_for(args))
+    spec = command.TrainBaseSpec.from_args(args)
+    assert spec.overrides == ("pl2a_radius=35", "num_freq_bands=12")
+    config = QCNetConfig.from_hparams(command.hparams_for(spec))
     small = QCNetConfig.for_variant(V50_60, "small")
     assert config.differences(small) == ["num_freq_bands", "pl2a_radius"]
     with pytest.raises(ValueError, match="cannot set"):
-        command.hparams_for(parser.parse_args(["--set", "num_modes=3"]))
+        command.hparams_for(command.TrainBaseSpec(Path("s"), overrides=("num_modes=3",)))
 
 
 def test_warmup_rises_linearly_then_follows_a_cosine_to_zero():
