@@ -1,25 +1,26 @@
-"""``tempens bench-shards`` smoke test: one pass over the fixtures, a small shard task, no
-memory runs."""
+"""``tempens bench-shards`` end to end through the console script: one pass over the
+fixtures, a small shard task, one small memory run."""
 
 from __future__ import annotations
 
-import argparse
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
-from pipeline.shards import bench
 
-
-def test_bench_shards_writes_json(tmp_path, fixtures_dir, capsys):
-    parser = argparse.ArgumentParser()
-    bench.add_arguments(parser)
+def test_bench_shards_writes_json(tmp_path, fixtures_dir):
     out = tmp_path / "shards.json"
-    args = parser.parse_args(["--fixtures", str(fixtures_dir), "--out", str(out),
-                              "--repeat", "1", "--av2-repeat", "1", "--reader-repeat", "1",
-                              "--pipeline-copies", "8", "--pipeline-passes", "2",
-                              "--memory-sizes"])
-    assert bench.run(args) == 0
+    done = subprocess.run(
+        [str(Path(sys.executable).with_name("tempens")), "bench-shards", "--fixtures",
+         str(fixtures_dir), "--out", str(out), "--repeat", "1", "--av2-repeat", "1",
+         "--reader-repeat", "1", "--pipeline-copies", "8", "--pipeline-passes", "2",
+         "--memory-sizes", "6", "--batch-size", "4"],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr[-3000:]
     result = json.loads(out.read_text())
     assert len(result["per_fixture"]) == 4
     for f in result["per_fixture"].values():
@@ -34,4 +35,8 @@ def test_bench_shards_writes_json(tmp_path, fixtures_dir, capsys):
     assert result["pipeline"]["scenarios"] == 8 and len(result["pipeline"]["passes_ms"]) == 2
     assert result["pipeline"]["ms_per_scenario"] > 0
     assert set(result["targets"]) >= {"ms_met", "ms_met_pipeline", "bytes_met", "memory_flat"}
-    assert "bench-shards:" in capsys.readouterr().out
+    # The memory run: `tempens shards` in a one-worker cluster on 6 replicas, 2 shards.
+    [memory] = result["memory"]["runs"]
+    assert memory["scenarios"] == 6 and memory["shards"] == 2
+    assert memory["worker_peak_rss_mb"] > 0
+    assert "bench-shards:" in done.stdout
