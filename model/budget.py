@@ -22,7 +22,7 @@ from model.config import QCNetConfig
 from model.graph import MAX_NEIGHBORS
 
 #: Default edges per base forward. Keeps one CPU worker with the ``full`` base under about
-#: 4 GiB on the densest AV2 scenes (190 agents, 169 polygons): see the README's "Memory".
+#: 4 GiB on the densest AV2 scenes (190 agents, 169 polygons): see docs/design.md, "Memory".
 DEFAULT_BATCH_EDGES = 1_500_000
 
 

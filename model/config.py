@@ -170,7 +170,7 @@ class QCNetConfig:
             # Widths, depths and especially the edge counts (radii, spans) shrink: the
             # per-edge Fourier embeddings and attention dominate the cost. The map radii and
             # frequencies are kept large enough for the base to follow lanes through a
-            # junction (the README's demo section compares smaller ones).
+            # junction (reports/README.md's demo section compares smaller ones).
             return cls(
                 **timing,
                 hidden_dim=64,

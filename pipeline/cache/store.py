@@ -43,7 +43,7 @@ is chunked by the same ``sample_block`` samples (~1 MB or more of the largest ar
 stay chunk-aligned; each array of a part is a single Zarr shard written in one call by the
 part's one task. Sharding keeps a train split at ~35k files instead of ~1.1M chunk files,
 at the cost of slower block reads that stay far above what the aggregation decoder trains on
-(the README's "Measured figures"). Scenes are pruned to the rows
+(docs/design.md, "Measured figures"). Scenes are pruned to the rows
 the decoder's radius searches can reach from their targets (exact, ``writer.prune_scene``):
 with the full model's 150 m radii that drops ~45 % of the neighbours and no polygon of the
 fixture scenes.

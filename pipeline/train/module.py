@@ -87,7 +87,7 @@ class BaseModule(L.LightningModule):
         """``batch`` with only the agents training predicts and scores left in its predict mask.
 
         The decoder skips agents with nothing to predict, so leaving out AV2's unscored
-        agents and track fragments makes a step faster (the README's "Training on GPUs" has
+        agents and track fragments makes a step faster (docs/running.md, "Training on GPUs", has
         the figures); the encoder still sees every agent.
         """
         if self.min_category == TRAIN_AGENTS["all"]:

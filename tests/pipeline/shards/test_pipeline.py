@@ -133,7 +133,7 @@ def test_shards_store_each_map_once(built):
 
 
 def test_shards_are_plain_parquet(built):
-    """Any Parquet reader opens a shard; the README's one-liners run; the schema is the
+    """Any Parquet reader opens a shard; docs/running.md's one-liners run; the schema is the
     documented one; the failure table is a frame too."""
     _, out = built
     manifest = json.loads((out / "val" / "manifest.json").read_text())
@@ -154,15 +154,15 @@ def test_shards_are_plain_parquet(built):
     assert failures.height == 1 and failures["reason"][0].startswith("not a readable parquet")
 
 
-def test_the_readme_one_liners_run(built):
+def test_the_documented_one_liners_run(built):
     _, out = built
-    readme = (REPO / "README.md").read_text()
+    readme = (REPO / "docs" / "running.md").read_text()
     section = readme[readme.index("### Shards"):]
     code = section[section.index("```python") + len("```python"):]
     code = code[:code.index("```")].replace("data/shards", str(out))
     lines = code.strip().splitlines()
     assert "polars" in lines[0]
-    exec(compile(code, "README.md", "exec"), {})  # noqa: S102 (our own README)
+    exec(compile(code, "docs/running.md", "exec"), {})  # noqa: S102 (our own docs)
 
 
 def test_store_random_access_and_errors(built, tmp_path):
