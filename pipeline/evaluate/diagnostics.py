@@ -20,7 +20,7 @@ from torch import nn
 from model.metrics import collapse_flag, displacement_metrics, mode_coverage, win_shares
 from model.metrics import constant_velocity as cv_extrapolation
 from model.variant import Variant
-from pipeline.evaluate.aggregation import softmax
+from pipeline.evaluate.baselines import softmax
 from pipeline.evaluate.metrics import agent_metrics, kept_agents, summarise
 from pipeline.evaluate.submission import agent_to_world
 

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from model.metrics import COLLAPSE_MAX_FDE_RATIO, COLLAPSE_MIN_EFFECTIVE_MODES_SHARE
 from model.variant import Variant
-from pipeline.evaluate.aggregation import AGGREGATIONS, softmax
+from pipeline.evaluate.baselines import BASELINES, softmax
 from pipeline.evaluate.bootstrap import (
     LEVEL,
     N_RESAMPLES,
@@ -63,7 +63,7 @@ BASELINE = "single_frame"
 LEARNED_ADD = learned_row("temporal", "add")
 LEARNED_CROSS_ATTN = learned_row("temporal", "cross_attn")
 LEARNED_MEAN = learned_row("temporal", "mean")
-TRAJECTORY_METHODS: tuple[str, ...] = tuple(AGGREGATIONS)
+TRAJECTORY_METHODS: tuple[str, ...] = tuple(BASELINES)
 #: Trajectory-level model ensembling: the R bases' latest-frame modes pooled, then K-means
 #: (QCNet's ensembling); the paper describes its K-means as confidence-weighted.
 ENSEMBLE_TRAJECTORY_METHODS: tuple[str, ...] = ("kmeans", "weighted_kmeans")
@@ -228,9 +228,9 @@ def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray
     if ensemble is not None:
         check_shape("ensemble candidates", ensemble[0], (s, None, k, h, 2))
         check_shape("ensemble logits", ensemble[1], ensemble[0].shape[:3])
-        ensemble_rows = {MODEL_ENS + m: AGGREGATIONS[m] for m in ENSEMBLE_TRAJECTORY_METHODS}
+        ensemble_rows = {MODEL_ENS + m: BASELINES[m] for m in ENSEMBLE_TRAJECTORY_METHODS}
     for name, (traj, lg) in learned.items():
-        if name == BASELINE or name in AGGREGATIONS or name in ensemble_rows:
+        if name == BASELINE or name in BASELINES or name in ensemble_rows:
             raise EvaluationError(f"learned row {name!r} clashes with a built-in row")
         check_shape(f"{name} trajectories", traj, (s, k, h, 2))
         check_shape(f"{name} logits", lg, (s, k))
@@ -251,7 +251,7 @@ def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray
             check_finite(f"{name} trajectories {where}", traj[sl])
             check_finite(f"{name} logits {where}", lg[sl])
         preds = {BASELINE: (candidates[sl, -1], softmax(logits[sl, -1]))}
-        for name, method in AGGREGATIONS.items():
+        for name, method in BASELINES.items():
             preds[name] = method(candidates[sl], logits[sl])
         for name, method in ensemble_rows.items():
             # The R models take the place of the M frames: each model's softmax, pooled.

@@ -16,7 +16,7 @@ from model.checkpoint import sha256_file
 from model.variant import get_variant
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
-from pipeline.evaluate.aggregation import softmax
+from pipeline.evaluate.baselines import softmax
 from pipeline.evaluate.command import check_base, collect, focal_indices, load_decoders
 from pipeline.evaluate.errors import EvaluationError
 from pipeline.evaluate.submission import agent_to_world, write_submission

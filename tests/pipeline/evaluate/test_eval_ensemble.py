@@ -21,7 +21,7 @@ from pipeline.cache.store import cache_path
 from pipeline.cli import main
 from pipeline.ensemble.members import member_cache_root, member_name
 from pipeline.evaluate import DatasetInfo, EvaluationError, evaluate, write_report
-from pipeline.evaluate.aggregation import kmeans, softmax
+from pipeline.evaluate.baselines import kmeans, softmax
 from pipeline.evaluate.metrics import METRICS, agent_metrics
 from pipeline.evaluate.report import BASELINE, LEARNED_ADD, MODEL_ENS, learned_row
 

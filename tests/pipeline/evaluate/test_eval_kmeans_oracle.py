@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from sklearn.cluster import KMeans
 
-from pipeline.evaluate.aggregation import _greedy_init, _lloyd
+from pipeline.evaluate.baselines import _greedy_init, _lloyd
 
 AGENTS, CANDIDATES, CLUSTERS = 40, 60, 6  # M*K = 10 frames x 6 modes -> 6 clusters
 

@@ -5,7 +5,7 @@ import pytest
 
 from model.variant import V40_70, V50_60
 from pipeline.evaluate import DatasetInfo, EvaluationError, build_report, evaluate, write_report
-from pipeline.evaluate.aggregation import AGGREGATIONS, softmax
+from pipeline.evaluate.baselines import BASELINES, softmax
 from pipeline.evaluate.metrics import METRICS, agent_metrics
 from pipeline.evaluate.report import BASELINE, LEARNED_ADD, LEARNED_CROSS_ATTN, LEARNED_MEAN
 
@@ -33,11 +33,11 @@ def test_evaluate_scores_every_row_and_the_baseline_is_the_latest_frame():
     mask[5] = False
     ev = evaluate(V50_60, cand, logits, gt, mask, learned, ids, DATASET, n_resamples=200,
                   chunk=10)
-    assert set(ev.rows) == {BASELINE, *AGGREGATIONS, *learned}
+    assert set(ev.rows) == {BASELINE, *BASELINES, *learned}
     assert ev.scenario_ids == ids[:5] + ids[6:] and ev.kept.sum() == 23
     keep = ev.kept
     base = agent_metrics(cand[keep, -1], softmax(logits[keep, -1]), gt[keep])
-    nms_traj, nms_prob = AGGREGATIONS["nms"](cand[keep], logits[keep])
+    nms_traj, nms_prob = BASELINES["nms"](cand[keep], logits[keep])
     nms = agent_metrics(nms_traj, nms_prob, gt[keep])
     for name in METRICS:
         np.testing.assert_allclose(ev.rows[BASELINE][name], base[name])
@@ -47,7 +47,7 @@ def test_evaluate_scores_every_row_and_the_baseline_is_the_latest_frame():
     assert r["methods"][BASELINE]["means"]["minFDE6"] == pytest.approx(base["minFDE6"].mean())
     assert r["tables"]["main"]["rows"] == [BASELINE, LEARNED_ADD]
     assert r["tables"]["learned_aggregation"]["rows"] == [BASELINE, *learned]
-    assert r["tables"]["trajectory_aggregation"]["rows"] == [BASELINE, *AGGREGATIONS]
+    assert r["tables"]["trajectory_aggregation"]["rows"] == [BASELINE, *BASELINES]
 
 
 def test_report_files_hold_every_row_and_the_papers_labelled_figures(tmp_path):

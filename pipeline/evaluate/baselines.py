@@ -1,4 +1,6 @@
-"""Trajectory-level aggregation of the M frames' candidates into N final modes.
+"""The trajectory-level baselines (the paper's Table I): the M frames' candidates aggregated into
+N final modes by Top-K, NMS or K-means, as opposed to the learned aggregation of
+``model/aggregation``.
 
 Every function takes ``traj [..., M, K, H, 2]`` (the M frames' K candidates, already sliced to
 the evaluation interval and expressed in one common frame) and ``logits [..., M, K]`` and
@@ -179,7 +181,7 @@ def weighted_kmeans(traj: NDArray, logits: NDArray, num_modes: int | None = None
 
 
 #: The trajectory-level methods, by the row names the report uses.
-AGGREGATIONS: dict[str, Callable[[NDArray, NDArray], Aggregated]] = {
+BASELINES: dict[str, Callable[[NDArray, NDArray], Aggregated]] = {
     "top_k": top_k,
     "nms": nms,
     "kmeans": kmeans,

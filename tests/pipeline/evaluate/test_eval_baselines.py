@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from pipeline.evaluate.aggregation import (
-    AGGREGATIONS,
+from pipeline.evaluate.baselines import (
+    BASELINES,
     kmeans,
     nms,
     pooled_probabilities,
@@ -120,12 +120,12 @@ def test_kmeans_with_identical_candidates_still_gives_six_modes():
         np.testing.assert_allclose(prob, [1, 0, 0, 0, 0, 0])
 
 
-@pytest.mark.parametrize("name", list(AGGREGATIONS))
+@pytest.mark.parametrize("name", list(BASELINES))
 def test_batched_equals_per_agent_and_is_deterministic(name):
     rng = np.random.default_rng(2)
     traj = rng.normal(size=(4, 10, 6, H, 2)).cumsum(axis=-2)
     logits = rng.normal(size=(4, 10, 6))
-    method = AGGREGATIONS[name]
+    method = BASELINES[name]
     out, prob = method(traj.astype(np.float32), logits)
     assert out.shape == (4, 6, H, 2) and out.dtype == np.float64
     np.testing.assert_allclose(prob.sum(axis=1), 1.0)
@@ -139,9 +139,9 @@ def test_batched_equals_per_agent_and_is_deterministic(name):
     np.testing.assert_array_equal(prob_again, prob)
 
 
-@pytest.mark.parametrize("name", list(AGGREGATIONS))
+@pytest.mark.parametrize("name", list(BASELINES))
 def test_bad_inputs_raise(name):
-    method = AGGREGATIONS[name]
+    method = BASELINES[name]
     traj = np.zeros((10, 6, H, 2))
     with pytest.raises(EvaluationError, match="do not match"):
         method(traj, np.zeros((10, 5)))
