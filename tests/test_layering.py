@@ -65,3 +65,46 @@ def test_checker_reports_one_added_edge():
     # Relative: from model/online/predictor.py, ``...pipeline`` climbs to the top level.
     relative = "from ...pipeline.errors import InputError\nfrom ..config import X\n"
     assert forbidden_imports(relative, "model.online.predictor") == [(1, "pipeline.errors")]
+
+
+def subpackage_graph(package: str) -> dict[str, set[str]]:
+    """Which subpackages of ``package`` (e.g. ``pipeline.cache``) each one imports from."""
+    graph: dict[str, set[str]] = {}
+    for path, module, is_package in package_files(package):
+        parts = module.split(".")
+        if len(parts) < 3 and not (is_package and len(parts) == 2):
+            continue  # a top-level module (cli.py, options.py) is no subpackage
+        source = ".".join(parts[:2])
+        for _, name in imported_modules(path.read_text(), module, is_package):
+            target = ".".join(name.split(".")[:2])
+            if target.startswith(package + ".") and target != source and \
+                    (REPO / Path(*target.split("."))).is_dir():
+                graph.setdefault(source, set()).add(target)
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every cycle found by a depth-first walk, as a list of nodes (first repeated last)."""
+    found, path = [], []
+
+    def walk(node: str) -> None:
+        if node in path:
+            found.append(path[path.index(node):] + [node])
+            return
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            walk(nxt)
+        path.pop()
+
+    for start in sorted(graph):
+        walk(start)
+    return found
+
+
+def test_pipeline_subpackages_import_without_loops():
+    """e.g. ensemble/ and aggregation/ once imported each other; shared pieces live below
+    both (``pipeline.cache.dataset``)."""
+    graph = subpackage_graph("pipeline")
+    assert "pipeline.cache" in graph.get("pipeline.aggregation", set())
+    assert cycles(graph) == []
+    assert cycles({"a": {"b"}, "b": {"a"}}) == [["a", "b", "a"], ["b", "a", "b"]]

@@ -36,7 +36,7 @@ from model.config import QCNetConfig
 from model.qcnet import QCNet
 from model.variant import Variant, get_variant
 from pipeline.aggregation.frames import assemble, frame_batches
-from pipeline.aggregation.module import RankedCacheDataset
+from pipeline.cache.dataset import RankedCacheDataset
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.cache.writer import TARGET_CATEGORIES

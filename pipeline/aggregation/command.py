@@ -42,7 +42,8 @@ from model.checkpoint import check_base_variant, read_checkpoint, sha256_file
 from model.config import QCNetConfig
 from model.errors import InputError
 from model.variant import Variant, get_variant
-from pipeline.aggregation.module import AggregationModule, CacheDataModule, RankedCacheDataset
+from pipeline.aggregation.module import AggregationModule, CacheDataModule
+from pipeline.cache.dataset import RankedCacheDataset
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import open_ensemble
@@ -107,15 +108,17 @@ def open_split(root: Path, variant: Variant, split: str, base_sha: str, batch_si
     """
     path = cache_path(root, variant, split)
     expect = {"variant": variant.name, "split": split, "base_sha256": base_sha}
-    paths = [cache_path(m, variant, split) for m in members]
-    ensemble = open_ensemble(path, expect, paths, member_shas)
-    fingerprints = [cache_fingerprint(c) for c in ensemble.caches]
     train = split == "train"
     options = dict(shuffle=train, seed=seed, expect=expect, num_workers=num_workers,
                    equalize=train,
                    max_batches=None if max_samples is None else math.ceil(max_samples / batch_size))
-    if input == "temporal":
-        return RankedCacheDataset(path, batch_size, **options), fingerprints
+    if input == "temporal":  # the paper's path: the base's own cache, read directly
+        return (RankedCacheDataset(path, batch_size, **options),
+                [cache_fingerprint(QueryCache(path, expect))])
+    # An ensemble wraps it: the members' caches, checked and aligned with the primary's.
+    paths = [cache_path(m, variant, split) for m in members]
+    fingerprints = [cache_fingerprint(c)
+                    for c in open_ensemble(path, expect, paths, member_shas).caches]
     return EnsembleCacheDataset(path, batch_size, input=input, members=paths,
                                 member_shas=member_shas, **options), fingerprints
 

@@ -15,6 +15,8 @@ epoch's sample count).
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -90,3 +92,45 @@ def _group(items: list[tuple[Block, int]]) -> list[tuple[Block, np.ndarray]]:
     for blk, s in items:
         out.setdefault(id(blk), (blk, []))[1].append(s)
     return [(blk, np.asarray(idx, dtype=np.int64)) for blk, idx in out.values()]
+
+
+class RankedCacheDataset(CacheDataset):
+    """``CacheDataset`` dealt over DDP ranks, with equal batch counts and a length in batches.
+
+    Blocks go round-robin to the ``world_size * num_workers`` (rank, worker) streams. Ranks
+    must run the same number of steps, so with ``equalize`` each worker stream stops at the
+    shortest rank's count (at most ``world_size - 1`` batches per stream are left out of an
+    epoch; validation keeps them). ``max_batches`` caps the batches of each rank per epoch.
+    """
+
+    def __init__(self, path: Path | str, batch_size: int, shuffle: bool, seed: int = 0,
+                 expect: dict | None = None, num_workers: int = 0, equalize: bool = True,
+                 max_batches: int | None = None):
+        super().__init__(path, batch_size, shuffle=shuffle, seed=seed, expect=expect)
+        self.num_workers, self.equalize, self.max_batches = num_workers, equalize, max_batches
+        self.rank, self.world_size = 0, 1
+
+    def worker_blocks(self, worker: int, num_workers: int) -> list[tuple[int, int, int]]:
+        return super().worker_blocks(self.rank * num_workers + worker,
+                                     self.world_size * num_workers)
+
+    def _stream_batches(self, rank: int, worker: int, num_workers: int) -> int:
+        stream = super().worker_blocks(rank * num_workers + worker, self.world_size * num_workers)
+        return math.ceil(sum(stop - start for _, start, stop in stream) / self.batch_size)
+
+    def worker_batches(self, worker: int, num_workers: int) -> int:
+        """Batches one worker of this rank yields in this epoch."""
+        ranks = range(self.world_size) if self.equalize else (self.rank,)
+        count = min(self._stream_batches(r, worker, num_workers) for r in ranks)
+        if self.max_batches is not None:
+            count = min(count, math.ceil(self.max_batches / num_workers))
+        return count
+
+    def __len__(self) -> int:
+        workers = max(1, self.num_workers)
+        return sum(self.worker_batches(w, workers) for w in range(workers))
+
+    def __iter__(self) -> Iterator[CacheBatch]:
+        info = torch.utils.data.get_worker_info()
+        worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
+        return itertools.islice(super().__iter__(), self.worker_batches(worker, workers))

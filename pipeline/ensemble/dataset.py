@@ -12,7 +12,7 @@ from pathlib import Path
 
 from model.aggregation.batch import CacheBatch
 from model.aggregation.checkpoint import INPUTS
-from pipeline.aggregation.module import RankedCacheDataset
+from pipeline.cache.dataset import RankedCacheDataset
 from pipeline.ensemble.cache import QUERY_FIELDS, EnsembleCache, open_ensemble
 
 

@@ -10,11 +10,8 @@ from model.aggregation.losses import aggregation_loss
 from model.checkpoint import save_base, sha256_file
 from model.modules import encoder as encoder_module
 from pipeline.aggregation.command import fit
-from pipeline.aggregation.module import (
-    AggregationModule,
-    CacheDataModule,
-    RankedCacheDataset,
-)
+from pipeline.aggregation.module import AggregationModule, CacheDataModule
+from pipeline.cache.dataset import RankedCacheDataset
 from pipeline.cache.reader import take
 from pipeline.train.module import parameter_groups
 
