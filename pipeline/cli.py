@@ -90,6 +90,15 @@ def error_message(err: BaseException) -> str:
     return "\n".join(text.splitlines()[:_MESSAGE_LINES])
 
 
+def command_parser(name: str) -> argparse.ArgumentParser:
+    """The parser of one subcommand: its module's options, then ``--debug``."""
+    parser = OneLineParser(prog=f"tempens {name}", description=COMMANDS[name][1])
+    importlib.import_module(COMMANDS[name][0]).add_arguments(parser)
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error (or set TEMPENS_DEBUG=1)")
+    return parser
+
+
 def leading_options(argv: list[str]) -> tuple[bool, list[str]]:
     """The options before the command: ``--debug``, and ``--data DIR``, which sets the data
     root (``pipeline.options``) in the environment so that child processes inherit it;
@@ -120,11 +129,7 @@ def main(argv: list[str] | None = None, report_errors: bool | None = None) -> in
         return 2
     name, rest = argv[0], argv[1:]
     module = importlib.import_module(COMMANDS[name][0])
-    parser = OneLineParser(prog=f"tempens {name}", description=COMMANDS[name][1])
-    module.add_arguments(parser)
-    parser.add_argument("--debug", action="store_true",
-                        help="show the traceback of an error (or set TEMPENS_DEBUG=1)")
-    args = parser.parse_args(rest)
+    args = command_parser(name).parse_args(rest)
     debug = debug or args.debug or os.environ.get("TEMPENS_DEBUG", "") not in ("", "0")
     raw = debug or not report_errors
     try:

@@ -9,8 +9,10 @@ Makefile's ``DATA`` sets too.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 from pathlib import Path
+from typing import Any
 
 from model.variant import VARIANTS
 
@@ -77,3 +79,55 @@ def add_device(parser: argparse.ArgumentParser, default: str = "cpu",
                         type=str if per_worker else resolve_device,
                         help=f"{help}: cpu, cuda[:i] or auto (cuda when present; default "
                              f"{default})")
+
+
+def spec_fields(spec: Any) -> dict[str, Any]:
+    """A stage spec's values by option dest: nested specs (a ``ClusterSpec``) flattened, a
+    field renamed by its ``dest`` metadata (``TrainBaseSpec.overrides`` is ``--set``)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(spec):
+        value = getattr(spec, f.name)
+        if dataclasses.is_dataclass(value):
+            out.update(spec_fields(value))
+        else:
+            out[f.metadata.get("dest", f.name)] = value
+    return out
+
+
+def spec_argv(parser: argparse.ArgumentParser, spec: Any) -> list[str]:
+    """The command line that ``parser`` (a command's) parses back into ``spec``, every
+    value spelled out (so a changed default cannot change a recorded stage), under the
+    option declared for it: the command's own parser is the one place its flags are spelled.
+    None (an option's "not given") and False (a flag not set) are left out."""
+    actions = {a.dest: a for a in parser._actions if a.option_strings}
+    argv: list[str] = []
+    for dest, value in spec_fields(spec).items():
+        if dest not in actions:
+            raise KeyError(f"{type(spec).__name__}.{dest} is no option of {parser.prog}")
+        action = actions[dest]
+        if value is None or value is False:
+            continue
+        flag = max(action.option_strings, key=len)
+        if isinstance(action, argparse._StoreTrueAction):
+            argv.append(flag)
+        elif isinstance(action, argparse._AppendAction):
+            for item in value:
+                argv += [flag, str(item)]
+        elif action.nargs in ("+", "*"):
+            argv += [flag, *map(str, value)] if value or action.nargs == "*" else []
+        else:
+            argv += [flag, str(value)]
+    return argv
+
+
+def spec_from_args(cls: type, args: argparse.Namespace) -> Any:
+    """``cls`` (a stage spec) from a command's parsed options, by the same names
+    ``spec_argv`` uses; lists become tuples, so that specs compare and hash."""
+    values = {}
+    for f in dataclasses.fields(cls):
+        if isinstance(f.default, type) or (dataclasses.is_dataclass(f.default)):
+            values[f.name] = spec_from_args(type(f.default), args)
+            continue
+        value = getattr(args, f.metadata.get("dest", f.name))
+        values[f.name] = tuple(value) if isinstance(value, list) else value
+    return cls(**values)

@@ -21,6 +21,7 @@ import json
 import math
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import lightning as L
@@ -49,7 +50,7 @@ from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import open_ensemble
 from pipeline.ensemble.dataset import EnsembleCacheDataset
 from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
-from pipeline.options import add_base_ckpt, add_cache, add_variant, data_path
+from pipeline.options import add_base_ckpt, add_cache, add_variant, data_path, spec_from_args
 from pipeline.train.module import add_select_argument, add_trainer_arguments, run_outputs
 
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
@@ -160,7 +161,34 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
     return metrics
 
 
-def check_input(args: argparse.Namespace) -> None:
+@dataclass(frozen=True)
+class TrainAggSpec:
+    """One aggregation decoder trained from a base's query caches (train and select)."""
+
+    cache: Path
+    variant: str = "50_60"
+    agg: str = "add"
+    base_ckpt: Path | None = None  # default <data>/checkpoints/base-<variant>-small-s2023
+    out: Path | None = None
+    input: str = "temporal"
+    ensemble_base_ckpts: tuple[Path, ...] = ()
+    ensemble_cache: Path | None = None
+    seed: int = 2023
+    epochs: int = DEFAULTS["epochs"]
+    batch_size: int = DEFAULTS["batch_size"]
+    lr: float = DEFAULTS["lr"]
+    weight_decay: float = DEFAULTS["weight_decay"]
+    max_train_samples: int | None = None
+    agg_init: str = "standard"
+    select_split: str = "val"
+    resume: bool = False
+    num_workers: int = 0
+    accelerator: str = "auto"
+    devices: str = "auto"
+    num_nodes: int = 1
+
+
+def check_input(args: TrainAggSpec) -> None:
     """An ensemble input needs other bases; the temporal one takes none."""
     if args.input not in ENSEMBLE_INPUTS and args.ensemble_base_ckpts:
         raise InputError("--ensemble-base-ckpts needs --input model or dual")
@@ -169,6 +197,12 @@ def check_input(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    train_agg(spec_from_args(TrainAggSpec, args))
+    return 0
+
+
+def train_agg(args: TrainAggSpec) -> Path:
+    """Train (or resume) the decoder; -> its ``agg.ckpt`` (the best epoch on select)."""
     started = time.perf_counter()
     check_input(args)
     variant = get_variant(args.variant)
@@ -177,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
     final = out / "agg.ckpt"
     if final.exists() and not args.resume:
         print(f"train-agg: {final} exists, nothing to do (delete it or pass --resume)")
-        return 0
+        return final
     base_ckpt = args.base_ckpt or (
         data_path("checkpoints") / f"base-{variant.name}-small-s2023" / "base.ckpt")
     L.seed_everything(args.seed, workers=True, verbose=False)  # keeps stderr for errors
@@ -211,4 +245,4 @@ def run(args: argparse.Namespace) -> int:
           f"{time.perf_counter() - started:.0f} s; {args.select_split} minFDE "
           f"{metrics.get('val_minFDE_best', float('nan')):.3f} (single frame "
           f"{metrics.get('val_single_minFDE', float('nan')):.3f}) -> {final}")
-    return 0
+    return final

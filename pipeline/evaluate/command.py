@@ -50,7 +50,14 @@ from pipeline.evaluate.report import (
     write_report,
 )
 from pipeline.evaluate.submission import agent_to_world
-from pipeline.options import add_base_ckpt, add_cache, add_device, add_shards, add_variant
+from pipeline.options import (
+    add_base_ckpt,
+    add_cache,
+    add_device,
+    add_shards,
+    add_variant,
+    spec_from_args,
+)
 from pipeline.shards.reader import ShardStore
 
 FOCAL = 3  # AV2 TrackCategory.FOCAL_TRACK: the benchmark scores focal agents only
@@ -80,6 +87,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_device(parser, help="where the decoders run")
     parser.add_argument("--num-figures", type=int, default=4)
     parser.add_argument("--n-resamples", type=int, default=2000)
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """Every method on one split of a base's query cache, and the report."""
+
+    base_ckpt: Path
+    cache: Path
+    shards: Path
+    variant: str = "50_60"
+    split: str = "val"
+    agg_ckpts: tuple[Path, ...] = ()
+    ensemble_base_ckpts: tuple[Path, ...] = ()
+    ensemble_cache: Path | None = None
+    previous_cache: Path | None = None
+    name: str | None = None
+    av2_root: Path | None = None
+    out: Path = Path("reports")
+    batch_size: int = 256
+    device: str = "cpu"
+    num_figures: int = 4
+    n_resamples: int = 2000
 
 
 def focal_indices(cache: QueryCache, batch_size: int) -> np.ndarray:
@@ -190,7 +219,7 @@ def draw_cases(out: Path, arrays: dict, evaluation, store: ShardStore, variant: 
     return paths
 
 
-def open_val(args: argparse.Namespace, variant: Variant) -> tuple[EnsembleCache, list[dict]]:
+def open_val(args: EvalSpec, variant: Variant) -> tuple[EnsembleCache, list[dict]]:
     """The primary's cache and the ensemble members' (checked against their bases and the
     shards), and the R bases' names and sha256s, the primary first."""
     expect = expected_provenance(args.base_ckpt, args.shards, args.split, variant)
@@ -221,7 +250,7 @@ def selection(base_ckpt: Path, decoders: dict[str, Learned], scored: str) -> dic
             "decoders": {name: d.select_split for name, d in decoders.items()}}
 
 
-def previous_consistency(args: argparse.Namespace, variant: Variant,
+def previous_consistency(args: EvalSpec, variant: Variant,
                          decoders: dict[str, Learned], arrays: dict, device: str
                          ) -> dict[str, float]:
     """Each row's consistency between t-1 and t (``diagnostics.consistency_across``): the
@@ -265,6 +294,12 @@ def previous_consistency(args: argparse.Namespace, variant: Variant,
 
 
 def run(args: argparse.Namespace) -> int:
+    evaluate_split(spec_from_args(EvalSpec, args))
+    return 0
+
+
+def evaluate_split(args: EvalSpec) -> Path:
+    """Score every method, write ``<out>/<name>.{md,json}`` and the figures; -> the JSON."""
     started = time.perf_counter()
     variant = get_variant(args.variant)
     base = check_base(args.base_ckpt, variant)
@@ -306,4 +341,4 @@ def run(args: argparse.Namespace) -> int:
     print(to_markdown(report, link_base=args.out))
     print(f"eval-val: {variant.name}/{args.split}: {len(indices)} focal agents, "
           f"{len(means)} methods in {time.perf_counter() - started:.0f} s -> {md}, {js}")
-    return 0
+    return js

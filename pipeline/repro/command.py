@@ -18,24 +18,40 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from model.checkpoint import sha256_file
 from model.errors import InputError, StageError
-from pipeline.options import data_path
+from pipeline.aggregation.command import TrainAggSpec
+from pipeline.cache.command import CacheSpec
+from pipeline.cli import command_parser
+from pipeline.evaluate.command import EvalSpec
+from pipeline.options import data_path, spec_argv
 from pipeline.repro.profiles import PROFILES, Profile, VariantRun
+from pipeline.shards.command import ShardSpec
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.shards.writer import atomic_write
+from pipeline.synth.command import SynthSpec
+from pipeline.train.command import TrainBaseSpec
 
 SCORED_SPLIT = "val"
 
 
 @dataclass(frozen=True)
 class Stage:
+    """One ``tempens`` command of the study, given as its typed spec."""
+
     name: str
-    argv: tuple[str, ...]  # the tempens command line
+    command: str
+    spec: Any  # the command's stage spec (SynthSpec, ShardSpec, TrainBaseSpec, ...)
     output: Path  # exists once the stage is done
     # One single-threaded process: consecutive such stages run side by side (--jobs).
     single_process: bool = False
+
+    @property
+    def argv(self) -> tuple[str, ...]:
+        """The command line (its flags come from the command's own parser)."""
+        return (self.command, *spec_argv(command_parser(self.command), self.spec))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,17 +74,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--list", action="store_true", help="print the stages and exit")
 
 
-def decoder_runs(run: VariantRun) -> list[tuple[str, str, tuple[str, ...]]]:
-    """(name suffix, aggregation, extra train-agg options) of each decoder of a run."""
+def decoder_runs(run: VariantRun) -> list[tuple[str, str, dict[str, str]]]:
+    """(name suffix, aggregation, the TrainAggSpec fields it sets) of each decoder of a run."""
     out = []
     for agg in run.aggs:
         inits = run.cross_attn_inits if agg == "cross_attn" else ("standard",)
         for init in inits:
             # The zero-init cross_attn run keeps the protocol's first name.
             suffix = agg if agg != "cross_attn" or init == "zero" else f"{agg}-{init}"
-            out.append((suffix, agg, ("--agg-init", init)))
+            out.append((suffix, agg, {"agg_init": init}))
     if run.control_agg is not None:
-        out.append((f"latest-{run.control_agg}", run.control_agg, ("--input", "latest")))
+        out.append((f"latest-{run.control_agg}", run.control_agg, {"input": "latest"}))
     return out
 
 
@@ -95,64 +111,52 @@ def check_shipped(runs: list[VariantRun]) -> None:
                              f"{run.shipped.sha256[:12]}... (restore it, or pass --retrain-base)")
 
 
-def base_recipe(profile: Profile) -> tuple[str, ...]:
-    """train-base options for the profile's recipe fields that are set."""
-    options = {"--train-agents": profile.base_train_agents, "--warmup": profile.base_warmup,
-               "--clip": profile.base_clip, "--open-shards": profile.base_open_shards}
-    return tuple(x for flag, value in options.items() if value is not None
-                 for x in (flag, str(value)))
-
-
 def stages(profile: Profile, work: Path, out: Path, variants: list[str],
            retrain: bool = False) -> list[Stage]:
     """Every stage of the study in order, for the runs whose variant is in ``variants``;
     a shipped base is used as it is unless ``retrain``."""
     root, shards, cache = work / "av2-synth", work / "shards", work / "cache"
     plan = [
-        Stage("synth", ("synth", "--out", str(root), "--seed", str(profile.world_seed),
-                        "--train", str(profile.train), "--val", str(profile.val),
-                        "--test", "0"), root / "synth.json"),
-        Stage("shards", ("shards", "--root", str(root), "--out", str(shards),
-                         "--select-fraction", str(profile.select_fraction)),
+        Stage("synth", "synth", SynthSpec(root, profile.world_seed, profile.train, profile.val,
+                                          0), root / "synth.json"),
+        Stage("shards", "shards", ShardSpec(root, shards, select_fraction=profile.select_fraction),
               shards / SCORED_SPLIT / "manifest.json"),
     ]
     for run in (r for r in profile.runs if r.variant in variants):
         v = run.variant
         base = base_folder(run, work, retrain) / "base.ckpt"
-        windows = ("--max-train-windows", str(run.base_windows)) if run.base_windows else ()
         if run.shipped is None or retrain:
-            plan.append(Stage(f"train-base-{v}", (
-                "train-base", "--variant", v, "--config", profile.base_config, "--shards",
-                str(shards), "--out", str(base.parent), "--seed", str(profile.base_seed),
-                "--epochs", str(run.base_epochs), "--batch-size", str(profile.base_batch_size),
-                *windows, *base_recipe(profile), "--select-split", SELECT_SPLIT,
-                "--accelerator", profile.accelerator, "--devices", str(profile.base_devices),
-                "--resume"),  # an interrupted stage continues from its last epoch
+            plan.append(Stage(f"train-base-{v}", "train-base", TrainBaseSpec(
+                shards, variant=v, config=profile.base_config, out=base.parent,
+                seed=profile.base_seed, epochs=run.base_epochs,
+                batch_size=profile.base_batch_size, max_train_windows=run.base_windows,
+                train_agents=profile.base_train_agents, warmup=profile.base_warmup,
+                clip=profile.base_clip, open_shards=profile.base_open_shards or 8,
+                select_split=SELECT_SPLIT, accelerator=profile.accelerator,
+                devices=str(profile.base_devices),
+                resume=True),  # an interrupted stage continues from its last epoch
                 base))
-        for split in ("train", SELECT_SPLIT, SCORED_SPLIT):
-            limit = (("--limit", str(run.train_cache_limit))
-                     if split == "train" and run.train_cache_limit else ())
-            plan.append(Stage(f"cache-{v}-{split}", (
-                "cache-queries", "--variant", v, "--split", split, "--base-ckpt", str(base),
-                "--shards", str(shards), "--out", str(cache), "--device", profile.cache_device,
-                *limit), cache / v / f"{split}.zarr"))
+        lagged = (f"{v}-lag1",) if profile.consistency else ()
+        for name, split in [*((v, s) for s in ("train", SELECT_SPLIT, SCORED_SPLIT)),
+                            *((lag, SCORED_SPLIT) for lag in lagged)]:
+            limit = run.train_cache_limit if split == "train" else None
+            plan.append(Stage(f"cache-{name}-{split}", "cache-queries", CacheSpec(
+                name, split, base, shards, cache, device=profile.cache_device, limit=limit),
+                cache / name / f"{split}.zarr"))
         decoders = [(f"train-agg-{v}-{suffix}", agg,
                      work / "checkpoints" / f"agg-{v}-{suffix}" / "agg.ckpt", extra)
                     for suffix, agg, extra in decoder_runs(run)]
         for name, agg, ckpt, extra in decoders:
-            plan.append(Stage(name, (
-                "train-agg", "--variant", v, "--agg", agg, "--cache", str(cache),
-                "--base-ckpt", str(base), "--out", str(ckpt.parent),
-                "--seed", str(profile.agg_seed), "--epochs", str(profile.agg_epochs),
-                "--select-split", SELECT_SPLIT, *extra, "--accelerator", profile.accelerator,
-                "--devices", "1"),
+            plan.append(Stage(name, "train-agg", TrainAggSpec(
+                cache, variant=v, agg=agg, base_ckpt=base, out=ckpt.parent,
+                seed=profile.agg_seed, epochs=profile.agg_epochs, select_split=SELECT_SPLIT,
+                accelerator=profile.accelerator, devices="1", **extra),
                 ckpt, single_process=True))
-        plan.append(Stage(f"eval-{v}", (
-            "eval-val", "--variant", v, "--split", SCORED_SPLIT, "--cache", str(cache),
-            "--shards", str(shards), "--base-ckpt", str(base), "--agg-ckpts",
-            *(str(ckpt) for _, _, ckpt, _ in decoders), "--av2-root", str(root), "--out",
-            str(out), "--name", f"{v}-{SCORED_SPLIT}", "--n-resamples",
-            str(profile.n_resamples), "--device", profile.cache_device),
+        plan.append(Stage(f"eval-{v}", "eval-val", EvalSpec(
+            base, cache, shards, variant=v, split=SCORED_SPLIT,
+            agg_ckpts=tuple(ckpt for _, _, ckpt, _ in decoders),
+            previous_cache=cache if lagged else None, name=f"{v}-{SCORED_SPLIT}", av2_root=root,
+            out=out, n_resamples=profile.n_resamples, device=profile.cache_device),
             out / f"{v}-{SCORED_SPLIT}.json"))
     return plan
 

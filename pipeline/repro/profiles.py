@@ -65,6 +65,8 @@ class Profile:
     cache_device: str = "cpu"
     n_resamples: int = 2000
     protocol: str = "docs/repro.md"  # the protocol the profile carries out
+    # Also cache val one frame back and measure each row's consistency between t-1 and t.
+    consistency: bool = False
 
 
 CPU = Profile(
@@ -91,7 +93,7 @@ V2 = Profile(
           VariantRun("40_70", base_epochs=24, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"))),
     base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,
-    protocol="docs/repro-v2.md")
+    protocol="docs/repro-v2.md", consistency=True)
 
 #: For the test suite only: every stage on a handful of scenarios; its numbers mean nothing.
 TINY = Profile(

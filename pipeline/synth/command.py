@@ -16,6 +16,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from distributed import as_completed
@@ -92,25 +93,48 @@ def prepare_output(out: Path, seed: int, counts: dict[str, int]) -> None:
         raise ValueError(f"cannot write to {out}: {error}") from error
 
 
+@dataclass(frozen=True)
+class SynthSpec:
+    """A synthetic world: its root, seed and split sizes (a scenario is a function of seed,
+    split and index, so two worlds with one seed share scenarios)."""
+
+    out: Path
+    seed: int = 2024
+    train: int = DEFAULT_COUNTS["train"]
+    val: int = DEFAULT_COUNTS["val"]
+    test: int = DEFAULT_COUNTS["test"]
+    batch_size: int = 50  # scenarios per Dask task
+    cluster: ClusterSpec = ClusterSpec()
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> SynthSpec:
+        return cls(args.out, args.seed, *(getattr(args, s) for s in SPLITS), args.batch_size,
+                   ClusterSpec.from_args(args))
+
+
 def run(args: argparse.Namespace) -> int:
-    counts = {split: getattr(args, split) for split in SPLITS}
-    if args.batch_size < 1:
-        print(f"tempens synth: error: --batch-size must be >= 1, got {args.batch_size}",
-              file=sys.stderr)
-        return 2
     try:
-        prepare_output(args.out, args.seed, counts)
+        generate(SynthSpec.from_args(args))
     except ValueError as error:
         print(f"tempens synth: error: {error}", file=sys.stderr)
         return 2
+    return 0
+
+
+def generate(spec: SynthSpec) -> None:
+    """Write the world under ``spec.out`` (resuming one of the same parameters)."""
+    counts = {split: getattr(spec, split) for split in SPLITS}
+    if spec.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {spec.batch_size}")
+    prepare_output(spec.out, spec.seed, counts)
     total = sum(counts.values())
     started = time.perf_counter()
     written = skipped = 0
-    with dask_client(ClusterSpec.from_args(args)) as client:
-        futures = [client.submit(run_batch, str(args.out), args.seed, split, start,
-                                 min(start + args.batch_size, count), pure=False)
+    with dask_client(spec.cluster) as client:
+        futures = [client.submit(run_batch, str(spec.out), spec.seed, split, start,
+                                 min(start + spec.batch_size, count), pure=False)
                    for split, count in counts.items()
-                   for start in range(0, count, args.batch_size)]
+                   for start in range(0, count, spec.batch_size)]
         with tqdm(total=total, unit="scenario", desc="synth", file=sys.stderr) as bar:
             for future in as_completed(futures):
                 result = future.result()
@@ -121,5 +145,4 @@ def run(args: argparse.Namespace) -> int:
     split_text = ", ".join(f"{split} {count}" for split, count in counts.items())
     resumed = f", {skipped} already there" if skipped else ""
     print(f"synth: {total} scenarios ({split_text}) in {elapsed:.1f} s, "
-          f"{written / max(elapsed, 1e-9):.1f} scenarios/s{resumed} -> {args.out}")
-    return 0
+          f"{written / max(elapsed, 1e-9):.1f} scenarios/s{resumed} -> {spec.out}")

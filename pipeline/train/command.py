@@ -7,7 +7,7 @@ import csv
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import lightning as L
@@ -91,7 +91,7 @@ class TrainBaseSpec:
     warmup: float | None = None
     clip: float | None = None
     open_shards: int = 8
-    overrides: tuple[str, ...] = ()  # NAME=VALUE architecture changes (--set)
+    overrides: tuple[str, ...] = field(default=(), metadata={"dest": "set"})  # NAME=VALUE
     select_split: str = "val"
     resume: bool = False
     resume_from: Path | None = None

@@ -107,7 +107,7 @@ def test_the_gpu_profile_runs_every_stage_on_the_gpu(tmp_path):
     plan = stages(GPU, tmp_path, tmp_path / "out", ["50_60", "40_70"])
     by_name = {s.name: s.argv for s in plan}
     assert "gpu" in by_name["train-base-50_60"] and "gpu" in by_name["train-agg-40_70-add"]
-    assert by_name["cache-40_70-val"][-2:] == ("--device", "cuda")
+    assert "--device cuda" in " ".join(by_name["cache-40_70-val"])
     assert "--max-train-windows" not in by_name["train-base-50_60"]
 
 
@@ -148,8 +148,12 @@ def test_the_v2_profile_is_protocol_v2():
     others = {p.world_seed for p in PROFILES.values() if p is not V2}
     assert V2.world_seed == 6113 and V2.world_seed not in others
     assert V2.protocol == "docs/repro-v2.md" and {r.variant for r in V2.runs} == {"50_60", "40_70"}
-    plan = {s.name: " ".join(s.argv) for s in stages(V2, Path("w"), Path("o"), ["50_60"], True)}
-    for option in ("--train-agents all", "--warmup 0.05", "--clip 5.0", "--open-shards 8",
-                   "--epochs 24", "--max-train-windows 2600", "--seed 2023"):
-        assert option in plan["train-base-50_60"]
-    assert "train-agg-50_60-latest-add" in plan and "--seed 6113" in plan["synth"]
+    plan = {s.name: s for s in stages(V2, Path("w"), Path("o"), ["50_60"], True)}
+    base = plan["train-base-50_60"].spec
+    assert (base.train_agents, base.warmup, base.clip, base.open_shards, base.epochs,
+            base.max_train_windows, base.seed) == ("all", 0.05, 5.0, 8, 24, 2600, 2023)
+    assert "--warmup 0.05 --clip 5.0" in " ".join(plan["train-base-50_60"].argv)
+    assert "train-agg-50_60-latest-add" in plan and "--seed 6113" in " ".join(plan["synth"].argv)
+    # The consistency diagnostic: val cached one frame back, and read by eval-val.
+    assert plan["cache-50_60-lag1-val"].spec.variant == "50_60-lag1"
+    assert plan["eval-50_60"].spec.previous_cache == Path("w") / "cache"
