@@ -17,8 +17,8 @@ ROOT = Path(__file__).resolve().parents[2]
 #: cache benchmark's --shards means "shards to time, default: built from the fixtures" and
 #: diagnose-base's --base-ckpt takes several: both keep their own.)
 SHARED = ("--variant", "--base-ckpt", "--shards", "--cache", "--device")
-OWN = {("pipeline/cache/bench.py", "--shards"), ("pipeline/train/diagnose.py", "--base-ckpt"),
-       ("pipeline/aggregation/bench.py", "--cache")}
+OWN = {("pipeline/bench/cache.py", "--shards"), ("pipeline/train/diagnose.py", "--base-ckpt"),
+       ("pipeline/bench/agg.py", "--cache")}
 
 
 def test_shared_options_are_declared_once():

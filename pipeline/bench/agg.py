@@ -17,10 +17,6 @@ forward serves all of its scene's samples); the cache's shuffled batches mix sce
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -36,15 +32,24 @@ from model.config import QCNetConfig
 from model.qcnet import QCNet
 from model.variant import Variant, get_variant
 from pipeline.aggregation.frames import assemble, frame_batches
+from pipeline.bench.harness import (
+    AV2_VAL,
+    Host,
+    add_out,
+    check_counts,
+    load_average,
+    print_summary,
+    timed,
+    write_result,
+)
 from pipeline.cache.dataset import RankedCacheDataset
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import cache_path
 from pipeline.cache.writer import TARGET_CATEGORIES
-from pipeline.options import add_device, add_variant, data_path
+from pipeline.options import add_device, add_variant
 from pipeline.shards.scenario import load_scenario
 from pipeline.train.module import parameter_groups
 
-_FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "av2-fixtures" / "val"
 TARGET_SPEEDUP = 20.0
 
 
@@ -53,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agg", default="add", choices=AGGREGATIONS)
     parser.add_argument("--size", choices=["full", "small"], default="full",
                         help="model configuration of the step comparison (random weights)")
-    parser.add_argument("--scenarios", type=Path, default=_FIXTURES,
+    parser.add_argument("--scenarios", type=Path, default=AV2_VAL,
                         help="folder of AV2 scenario folders (default: the real fixtures)")
     parser.add_argument("--agents", choices=sorted(TARGET_CATEGORIES), default="scored",
                         help="which tracks are samples (the cache's training default)")
@@ -64,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="query cache root: also time one training epoch on its train split")
     parser.add_argument("--batch-size", type=int, default=32, help="batch of the epoch timing")
     add_device(parser)
-    parser.add_argument("--out", type=Path, default=data_path("bench", "agg.json"))
+    add_out(parser, "agg")
 
 
 def _decoder(base: QCNet, agg: str, variant: Variant
@@ -86,18 +91,11 @@ def train_step(decoder: AggregationDecoder, optimizer: torch.optim.Optimizer,
     return loss.item()
 
 
-def _timed(fn, *args) -> tuple[Any, float]:
-    start = time.perf_counter()
-    result = fn(*args)
-    if torch.cuda.is_initialized():
-        torch.cuda.synchronize()  # the kernels queued by ``fn`` belong to its time
-    return result, time.perf_counter() - start
-
-
 def compare_steps(base: QCNet, frames: Sequence[list[dict]], scenario_ids: Sequence[str],
                   variant: Variant, agg: str, categories: Sequence[int], repeats: int
                   ) -> dict[str, Any]:
     """Time both sides on the same batches (one per scenario), alternating which goes first."""
+    device = next(base.parameters()).device
     batches = [assemble(base, f, variant, [s], categories)
                for f, s in zip(frames, scenario_ids, strict=True)]
     cached, cached_opt = _decoder(base, agg, variant)
@@ -109,7 +107,9 @@ def compare_steps(base: QCNet, frames: Sequence[list[dict]], scenario_ids: Seque
         train_step(cached, cached_opt, batches[i])
 
     def on_the_fly_step(i: int) -> None:
-        batch, seconds = _timed(assemble, base, frames[i], variant, [scenario_ids[i]], categories)
+        batch, seconds = timed(
+            lambda: assemble(base, frames[i], variant, [scenario_ids[i]], categories),
+            device=device)
         rows[i]["on_the_fly_base_s"] += seconds
         train_step(fly, fly_opt, batch)
 
@@ -120,7 +120,7 @@ def compare_steps(base: QCNet, frames: Sequence[list[dict]], scenario_ids: Seque
         for i in range(len(batches)):
             order = [("cached_s", cached_step), ("on_the_fly_s", on_the_fly_step)]
             for key, step in order if (r + i) % 2 == 0 else order[::-1]:
-                rows[i][key] += _timed(step, i)[1]
+                rows[i][key] += timed(lambda step=step, i=i: step(i), device=device)[1]
     samples = repeats * sum(row["samples"] for row in rows)
     out: dict[str, Any] = {"batches": rows, "timed_samples": samples}
     for key in ("cached", "on_the_fly"):
@@ -140,18 +140,22 @@ def time_epoch(path: Path, variant: Variant, agg: str, batch_size: int,
     decoder = decoder.to(device).train()
     optimizer = torch.optim.AdamW(parameter_groups(decoder, 1e-4), lr=2.5e-4)
     dataset = RankedCacheDataset(path, batch_size, shuffle=True)
-    start = time.perf_counter()
-    samples = batches = 0
-    for batch in dataset:
-        train_step(decoder, optimizer, batch.to(device))
-        samples += len(batch.track_id)
-        batches += 1
-    seconds = time.perf_counter() - start
+
+    def epoch() -> tuple[int, int]:
+        samples = batches = 0
+        for batch in dataset:
+            train_step(decoder, optimizer, batch.to(device))
+            samples += len(batch.track_id)
+            batches += 1
+        return samples, batches
+
+    (samples, batches), seconds = timed(epoch, device=device)
     return {"cache": str(path), "samples": samples, "batches": batches,
             "seconds": seconds, "samples_per_s": samples / seconds}
 
 
 def run(args: argparse.Namespace) -> int:
+    check_counts(args.repeats)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     variant = get_variant(args.variant)
@@ -160,14 +164,15 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(0)
     base = QCNet(QCNetConfig.for_variant(variant, args.size)).eval().to(args.device)
     frames = [[to_device(b, args.device) for b in frame_batches([r], variant)] for r in records]
-    load_before = os.getloadavg()
+    load_before = load_average()
     steps = compare_steps(base, frames, [d.name for d in dirs], variant, args.agg,
                           TARGET_CATEGORIES[args.agents], args.repeats)
+    host = Host.capture()
     result: dict[str, Any] = {
         "variant": variant.name, "agg": args.agg, "size": args.size, "agents": args.agents,
         "repeats": args.repeats, "threads": torch.get_num_threads(), "device": args.device,
-        "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
-                    "loadavg_before": load_before, "loadavg_after": os.getloadavg()},
+        "machine": {"cpus": host.cpu_count, "processor": host.cpu,
+                    "loadavg_before": load_before, "loadavg_after": load_average()},
         **steps, "target_speedup": TARGET_SPEEDUP,
         "meets_target": steps["speedup"] >= TARGET_SPEEDUP,
     }
@@ -179,8 +184,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         result["epoch"] = time_epoch(train_cache, variant, args.agg, args.batch_size,
                                      args.device)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    write_result(args.out, result)
     print(f"bench-agg: {variant.name}/{args.agg} {args.size}, {torch.get_num_threads()} threads, "
           f"{steps['timed_samples']} samples: cached {steps['cached']['samples_per_s']:.1f} "
           f"samples/s, on the fly {steps['on_the_fly']['samples_per_s']:.2f} samples/s -> "
@@ -191,5 +195,5 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"bench-agg: one epoch on {epoch['cache']}: {epoch['samples']} samples in "
               f"{epoch['seconds']:.1f} s ({epoch['samples_per_s']:.1f} samples/s)")
-    print(f"bench-agg: -> {args.out}")
+    print_summary("bench-agg", args.out)
     return 0

@@ -32,9 +32,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
-import platform
 import random
 import statistics
 import subprocess
@@ -45,7 +43,6 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-import psutil
 import pyarrow.parquet as pq
 import torch
 from av2.datasets.motion_forecasting.scenario_serialization import (
@@ -54,13 +51,25 @@ from av2.datasets.motion_forecasting.scenario_serialization import (
 from av2.map.map_api import ArgoverseStaticMap
 
 from model.variant import V40_70, V50_60
+from pipeline.bench.harness import (
+    AV2_VAL,
+    REPO,
+    THREAD_CPU,
+    Host,
+    add_out,
+    high_water_mib,
+    load_average,
+    print_summary,
+    rss_mib,
+    timed,
+    write_result,
+)
 from pipeline.cluster import ClusterSpec
-from pipeline.options import data_path
 from pipeline.shards import schema
 from pipeline.shards.scenario import ScenarioRecord, load_scenario, scenario_paths
 from pipeline.shards.windows import check_variant, cut_window
 
-DEFAULT_FIXTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "av2-fixtures" / "val"
+DEFAULT_FIXTURES = AV2_VAL
 AV2_SCENARIOS = 250_000  # train + val + test of the AV2 motion-forecasting dataset
 TARGET_MS = 10.0
 TARGET_BYTES = 150_000
@@ -87,7 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "16 full shards; none to skip them")
     parser.add_argument("--batch-size", type=int, default=256,
                         help="scenarios per shard in the memory runs (as `tempens shards`)")
-    parser.add_argument("--out", type=Path, default=data_path("bench", "shards.json"))
+    add_out(parser, "shards")
 
 
 def _windows(record: ScenarioRecord) -> None:
@@ -123,18 +132,14 @@ def _fresh_process(folder: Path) -> float:
     code = ("import sys, tempfile; from pipeline.shards.writer import ShardTask, process_shard; "
             "d = tempfile.mkdtemp(); "
             "process_shard(ShardTask('val', 0, (sys.argv[1],), d, ('50_60', '40_70')))")
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-c", code, str(folder)], check=True,
-                   cwd=Path(__file__).resolve().parents[2])
-    return time.perf_counter() - start
+    return timed(lambda: subprocess.run([sys.executable, "-c", code, str(folder)], check=True,
+                                        cwd=REPO))[1]
 
 
-def _timed(fn: Callable[[], object]) -> tuple[float, object]:
-    """CPU seconds of this thread spent in ``fn``: unlike wall time, not inflated by other
+def _cpu_seconds(fn: Callable[[], object]) -> float:
+    """This thread's CPU seconds in ``fn``: unlike wall time, not inflated by other
     processes sharing the core (the benchmark machine is shared)."""
-    start = time.thread_time()
-    out = fn()
-    return time.thread_time() - start, out
+    return timed(fn, THREAD_CPU)[1]
 
 
 def _pin_one_core() -> int | None:
@@ -177,7 +182,7 @@ def _disk_and_reader(folders: list[Path], repeat: int) -> dict:
                 per_window = []
                 for _ in range(repeat):
                     fresh = WindowDataset(Path(tmp), "val", variant)  # no record kept yet
-                    per_window.append(_timed(lambda f=fresh, ix=indices: [f[i] for i in ix])[0]
+                    per_window.append(_cpu_seconds(lambda f=fresh, ix=indices: [f[i] for i in ix])
                                       / len(indices))
                 reader[f"{variant.name}_{name}_ms"] = round(1e3 * statistics.median(per_window),
                                                             4)
@@ -201,7 +206,8 @@ def _pipeline(folders: list[Path], copies: int, passes: int) -> dict:
         out.mkdir()
         for index in range(passes):  # a new shard each pass: a complete one would be skipped
             task = ShardTask("val", index, dirs, str(out), command.variants_for("val"))
-            per_scenario.append(1e3 * _timed(lambda task=task: process_shard(task))[0] / copies)
+            per_scenario.append(1e3 * _cpu_seconds(lambda task=task: process_shard(task))
+                                / copies)
     return {"scenarios": copies, "passes_ms": [round(v, 3) for v in per_scenario],
             "ms_per_scenario": round(statistics.median(per_scenario), 3)}
 
@@ -219,17 +225,14 @@ def _replicate(fixtures: list[Path], split_dir: Path, count: int) -> None:
 
 
 def _memory_mb(pid: int) -> dict[str, float | None]:
-    """Current and peak RSS of process ``pid`` in MB.
+    """Current and peak RSS of process ``pid`` in MB (MiB).
 
     The peak is the kernel's high-water mark of the process's current address space
     (``VmHWM``, Linux only): ``getrusage``'s ``ru_maxrss`` would also count the parent's
     memory that a spawned Dask worker carried over fork and exec.
     """
-    status = Path(f"/proc/{pid}/status")
-    fields = dict(line.split(":", 1) for line in status.read_text().splitlines()) \
-        if status.exists() else {}
-    peak = int(fields["VmHWM"].split()[0]) / 1024 if "VmHWM" in fields else None  # kB
-    return {"rss_mb": round(psutil.Process(pid).memory_info().rss / 2**20, 1),
+    peak = high_water_mib(pid)
+    return {"rss_mb": round(rss_mib(pid), 1),
             "peak_rss_mb": None if peak is None else round(peak, 1)}
 
 
@@ -251,11 +254,9 @@ def _memory_scaling(folders: list[Path], sizes: list[int], batch_size: int) -> l
             before = _memory_mb(pid)
             spec = command.ShardSpec(root, Path(tmp) / "shards", ("val",), batch_size,
                                      cluster=ClusterSpec(cluster.scheduler_address))
-            start = time.perf_counter()
             with contextlib.redirect_stdout(io.StringIO()), \
                     contextlib.redirect_stderr(io.StringIO()):
-                command.build_shards(spec)
-            wall = time.perf_counter() - start
+                wall = timed(lambda spec=spec: command.build_shards(spec))[1]
             after = _memory_mb(pid)
             shards = sorted((root.parent / "shards" / "val").glob("shard-*.parquet"))
             out.append({"scenarios": n, "shards": len(shards), "wall_s": round(wall, 1),
@@ -274,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
     core = _pin_one_core()
     torch.set_num_threads(1)  # one core: torch's thread pool would only spin
     fresh_s = _fresh_process(folders[0])
-    warm, _ = _timed(lambda: [_windows(load_scenario(f)) for f in folders])  # imports
+    warm = _cpu_seconds(lambda: [_windows(load_scenario(f)) for f in folders])  # imports
     wall = time.perf_counter()
     stages = ("load", "check", "encode", "windows", "decode", "decoded_windows")
     times: dict[str, dict[str, list[float]]] = {f.name: {s: [] for s in stages} for f in folders}
@@ -284,26 +285,26 @@ def run(args: argparse.Namespace) -> int:
     for _ in range(args.repeat):
         for folder in folders:
             t = times[folder.name]
-            elapsed, record = _timed(lambda folder=folder: load_scenario(folder))
+            record, elapsed = timed(lambda folder=folder: load_scenario(folder), THREAD_CPU)
             t["load"].append(elapsed)
-            t["check"].append(_timed(lambda record=record: [
-                check_variant(record, v) for v in _VARIANTS])[0])
-            elapsed, rows = _timed(lambda record=record: _rows(record))
+            t["check"].append(_cpu_seconds(lambda record=record: [
+                check_variant(record, v) for v in _VARIANTS]))
+            rows, elapsed = timed(lambda record=record: _rows(record), THREAD_CPU)
             t["encode"].append(elapsed)
             size = _write(work, rows)
-            t["windows"].append(_timed(lambda record=record: _windows(record))[0])
-            elapsed, decoded = _timed(lambda: _read(work))
+            t["windows"].append(_cpu_seconds(lambda record=record: _windows(record)))
+            decoded, elapsed = timed(lambda: _read(work), THREAD_CPU)
             t["decode"].append(elapsed)
-            t["decoded_windows"].append(_timed(lambda decoded=decoded: _windows(decoded))[0])
+            t["decoded_windows"].append(_cpu_seconds(lambda decoded=decoded: _windows(decoded)))
             sizes[folder.name] = size
     scratch.cleanup()
     av2_times: dict[str, list[float]] = {f.name: [] for f in folders}
     for _ in range(args.av2_repeat):
         for folder in folders:
             parquet, map_json = scenario_paths(folder)
-            av2_times[folder.name].append(_timed(lambda parquet=parquet, map_json=map_json: (
+            av2_times[folder.name].append(_cpu_seconds(lambda parquet=parquet, map_json=map_json: (
                 load_argoverse_scenario_parquet(parquet),
-                ArgoverseStaticMap.from_json(map_json)))[0])
+                ArgoverseStaticMap.from_json(map_json))))
 
     wall = time.perf_counter() - wall
     disk = _disk_and_reader(folders, args.reader_repeat)
@@ -330,10 +331,11 @@ def run(args: argparse.Namespace) -> int:
     mean = {key: round(statistics.fmean(f[key] for f in per_fixture.values()), 3)
             for key in next(iter(per_fixture.values()))}
     hours = AV2_SCENARIOS * mean["ours_ms"] / 1e3 / args.cores / 3600
+    host = Host.capture()
     result = {
-        "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                    "cpu_count": os.cpu_count(), "pinned_core": core,
-                    "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
+        "machine": {"platform": host.platform, "python": host.python,
+                    "cpu_count": host.cpu_count, "pinned_core": core,
+                    "load_average": load_average()},
         "method": {"repeat": args.repeat, "av2_repeat": args.av2_repeat,
                    "clock": "thread CPU time", "wall_s": round(wall, 3),
                    "statistic": "median per fixture, mean over fixtures",
@@ -376,8 +378,7 @@ def run(args: argparse.Namespace) -> int:
                        "hours": round(hours, 3),
                        "encoded_gb": round(AV2_SCENARIOS * mean["encoded_bytes"] / 1e9, 2)},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    write_result(args.out, result)
 
     header = (f"{'scenario':10} {'load':>6} {'check':>6} {'encode':>6} {'ours':>6} "
               f"{'best':>6} {'windows':>7} {'av2':>7} {'reader':>6} {'bytes':>7} {'raw':>8}")
@@ -397,14 +398,15 @@ def run(args: argparse.Namespace) -> int:
               f"(idle {m['worker_rss_before_mb']:.0f}, after {m['worker_rss_after_mb']:.0f}), "
               f"client {m['client_rss_mb']:.0f} MB")
     print(f"fresh process, first scenario: {fresh_s:.1f} s")
-    print(f"bench-shards: {mean['ours_ms']:.2f} ms/scenario on one core, median "
-          f"({mean['ours_min_ms']:.2f} best; target {TARGET_MS}; "
-          f"{mean['ours_with_windows_ms']:.2f} with all 20 windows cut; "
-          f"{pipeline['ms_per_scenario']:.2f} for a whole shard task), "
-          f"{mean['av2_loaders_ms'] / mean['ours_ms']:.0f}x faster than av2's loaders alone; "
-          f"{disk['bytes_per_scenario'] / 1e3:.1f} KB/scenario on disk, "
-          f"{mean['encoded_bytes'] / 1e3:.1f} without shared maps (target "
-          f"{TARGET_BYTES / 1e3:.0f}); worker peak RSS growth {growth} MB; "
-          f"AV2 ({AV2_SCENARIOS} scenarios) on {args.cores} cores: {hours * 60:.1f} min -> "
-          f"{args.out}")
+    print_summary("bench-shards", args.out,
+                  f"{mean['ours_ms']:.2f} ms/scenario on one core, median "
+                  f"({mean['ours_min_ms']:.2f} best; target {TARGET_MS}; "
+                  f"{mean['ours_with_windows_ms']:.2f} with all 20 windows cut; "
+                  f"{pipeline['ms_per_scenario']:.2f} for a whole shard task), "
+                  f"{mean['av2_loaders_ms'] / mean['ours_ms']:.0f}x faster than av2's loaders "
+                  f"alone; {disk['bytes_per_scenario'] / 1e3:.1f} KB/scenario on disk, "
+                  f"{mean['encoded_bytes'] / 1e3:.1f} without shared maps (target "
+                  f"{TARGET_BYTES / 1e3:.0f}); worker peak RSS growth {growth} MB; "
+                  f"AV2 ({AV2_SCENARIOS} scenarios) on {args.cores} cores: "
+                  f"{hours * 60:.1f} min")
     return 0

@@ -29,9 +29,6 @@ on trained weights, except float16 compressibility a little.
 from __future__ import annotations
 
 import argparse
-import json
-import multiprocessing
-import resource
 import shutil
 import tempfile
 import time
@@ -47,6 +44,16 @@ from model.checkpoint import save_base
 from model.config import QCNetConfig
 from model.qcnet import QCNet
 from model.variant import VARIANTS, Variant, get_variant
+from pipeline.bench.harness import (
+    add_out,
+    fixture_shards,
+    in_fresh_process,
+    peak_rss_mib,
+    print_summary,
+    time_calls,
+    timed,
+    write_result,
+)
 from pipeline.cache import writer
 from pipeline.cache.command import CacheSpec, finish_cache, plan_cache
 from pipeline.cache.dataset import CacheDataset
@@ -60,11 +67,8 @@ from pipeline.cache.store import (
 )
 from pipeline.cluster import ClusterSpec
 from pipeline.online.scenes import dense_windows
-from pipeline.options import data_path
-from pipeline.shards.command import ShardSpec, build_shards
 from pipeline.shards.windows import cut_window
 
-FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "av2-fixtures" / "val"
 #: Scenarios of the AV2 motion-forecasting train split.
 AV2_TRAIN_SCENARIOS = 199_908
 CODECS = {
@@ -109,18 +113,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mean of the benchmarked shards)")
     parser.add_argument("--work", type=Path, default=None,
                         help="folder for shards, bases and caches (default: a temporary one)")
-    parser.add_argument("--out", type=Path, default=data_path("bench", "cache.json"))
-
-
-def fixture_shards(work: Path) -> Path:
-    """Shards of the AV2 fixtures, read in place through a link."""
-    root, out = work / "av2", work / "shards"
-    if not (out / "val" / "manifest.json").is_file():
-        root.mkdir(parents=True, exist_ok=True)
-        if not (root / "val").exists():
-            (root / "val").symlink_to(FIXTURES, target_is_directory=True)
-        build_shards(ShardSpec(root, out, ("val",), cluster=ClusterSpec(workers=1)))
-    return out
+    add_out(parser, "cache")
 
 
 def cache_spec(args: argparse.Namespace, variant: Variant, shards: Path, ckpt: Path,
@@ -159,9 +152,7 @@ class PlainForwards:
 
     @torch.inference_mode()
     def _run(self, windows: list[dict]) -> None:
-        start = time.perf_counter()
-        self.model(to_device(collate(windows), "cpu"))
-        self.seconds += time.perf_counter() - start
+        self.seconds += timed(lambda: self.model(to_device(collate(windows), "cpu")))[1]
         self.windows += len(windows)
 
 
@@ -174,9 +165,9 @@ def warm_up(model: QCNet, task: writer.PartTask, variant: Variant) -> None:
 
 
 def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
-          timed: bool, kind: str = "shared") -> dict:
+          with_plain: bool, kind: str = "shared") -> dict:
     """Build one variant's store in process (``kind``: the cache's ``--build``); with
-    ``timed``, plain forwards alongside."""
+    ``with_plain``, plain forwards alongside, timed apart."""
     torch.manual_seed(0)
     ckpt = save_base(QCNet(QCNetConfig.for_variant(variant, args.size)),
                      work / f"base-{variant.name}.ckpt")
@@ -186,15 +177,20 @@ def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
     model = writer.load_model(str(ckpt), plan.attrs["base_sha256"], "cpu")  # loaded once
     warm_up(model, plan.tasks[0], variant)
     plain = PlainForwards(model)
-    start = time.perf_counter()
-    summaries = [writer.build_part(task, plain if timed else None) for task in plan.tasks]
-    plain.finish()
-    cache_s = time.perf_counter() - start - plain.seconds
+
+    def build_parts() -> list[dict]:
+        summaries = [writer.build_part(task, plain if with_plain else None)
+                     for task in plan.tasks]
+        plain.finish()
+        return summaries
+
+    summaries, seconds = timed(build_parts)
+    cache_s = seconds - plain.seconds
     attrs = finish_cache(plan, summaries)
     out = {"path": str(plan.path), "num_samples": attrs["num_samples"],
            "num_scenes": attrs["num_scenes"], "cache_s": cache_s,
            "stages_s": {k: sum(s["timing"][k] for s in summaries) for k in summaries[0]["timing"]}}
-    if timed:
+    if with_plain:
         # The cache's decoder only works for its targets (``writer.decode_targets``), so its
         # forwards are cheaper than the plain ones; the rest is the caching machinery.
         machinery = cache_s - out["stages_s"]["forward_s"]
@@ -212,12 +208,14 @@ def scene_ratio(model: QCNet, variant: Variant, windows: list[dict], agents: str
     plain = PlainForwards(model)
     builder = writer.PartBuilder(model, variant, agents, True, "cpu", None, plain,
                                  batch_edges, build="shared")
-    start = time.perf_counter()
-    for i in range(repeats):
-        builder.add_windows(f"scene{i}", lambda: windows)
-    builder.finish()
-    plain.finish()
-    shared_s = time.perf_counter() - start - plain.seconds
+
+    def build_scene() -> None:
+        for i in range(repeats):
+            builder.add_windows(f"scene{i}", lambda: windows)
+        builder.finish()
+        plain.finish()
+
+    shared_s = timed(build_scene)[1] - plain.seconds
     return {"agents": int(windows[-1]["agent__num_nodes"]),
             "polygons": int(len(windows[-1]["map_polygon__position"])),
             "windows": plain.windows, "shared_s": shared_s, "plain_s": plain.seconds,
@@ -303,7 +301,7 @@ def codec_table(part: Path, work: Path, repeats: int = 3) -> dict:
             array = group.create_array(key, data=data, compressors=codec, fill_value=0,
                                        chunks=data.shape if data.size else "auto")
             stored += array.nbytes_stored()
-            decode_s += min(_timed(lambda a=array: a[...]) for _ in range(repeats))
+            decode_s += time_calls(lambda a=array: a[...], repeats).min
         table[name] = {"ratio": stored / raw, "decode_MBps": raw / decode_s / 1e6}
     chunking = {}
     big = {k: arrays[k] for k in ("mode_queries", "traj", "x_hist")}
@@ -323,20 +321,14 @@ def codec_table(part: Path, work: Path, repeats: int = 3) -> dict:
 
             chunking[f"{rows}{'' if sharded else '-unsharded'}"] = {
                 "chunk_bytes": int(big["traj"][:rows].nbytes),
-                "us_per_sample": min(_timed(read_blocks) for _ in range(repeats)) / n * 1e6}
+                "us_per_sample": time_calls(read_blocks, repeats).min / n * 1e6}
     return {"raw_bytes": raw, "codecs": table, "chunk_samples": chunking}
 
 
-def _timed(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
-
-
-def _worker_peak(result: multiprocessing.Queue, variant_name: str, size: str, threads: int,
-                 windows: list[dict], batch_edges: int | None,
-                 windows_per_batch: int | None) -> None:
-    """In a fresh process: the cache task's forwards over one scene -> its peak RSS."""
+def worker_peak(variant_name: str, size: str, threads: int, windows: list[dict],
+                batch_edges: int | None, windows_per_batch: int | None) -> dict:
+    """The cache task's forwards over one scene -> this process's peak RSS (run it in a
+    fresh process: ``harness.in_fresh_process``)."""
     torch.set_num_threads(threads)
     variant = get_variant(variant_name)
     torch.manual_seed(0)
@@ -344,11 +336,13 @@ def _worker_peak(result: multiprocessing.Queue, variant_name: str, size: str, th
     batches: list[int] = []
     builder = writer.PartBuilder(model, variant, "scored", True, "cpu", windows_per_batch,
                                  lambda ws: batches.append(len(ws)), batch_edges)
-    start = time.perf_counter()
-    builder.add_windows("scene", lambda: windows)
-    builder.finish()
-    result.put({"peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-                "batches": batches, "seconds": time.perf_counter() - start})
+
+    def build_scene() -> None:
+        builder.add_windows("scene", lambda: windows)
+        builder.finish()
+
+    seconds = timed(build_scene)[1]
+    return {"peak_rss_gib": peak_rss_mib() / 1024, "batches": batches, "seconds": seconds}
 
 
 def densest_fixture(shards: Path, split: str, variant: Variant) -> tuple[str, list[dict]]:
@@ -383,19 +377,14 @@ def memory(args: argparse.Namespace, variant: Variant, scenes: dict[str, list[di
         batchings[f"fixed_{args.memory_windows}_windows"] = (None, args.memory_windows)
     config = QCNetConfig.for_variant(variant, args.size)
     out: dict = {}
-    context = multiprocessing.get_context("spawn")
     for name, windows in scenes.items():
         edges = [window_edges(w, config) for w in windows]
         out[name] = {"agents": int(windows[-1]["agent__num_nodes"]),
                      "polygons": int(len(windows[-1]["map_polygon__position"])),
                      "edges_per_window_max": max(edges)}
         for label, (budget, cap) in batchings.items():
-            result = context.Queue()
-            proc = context.Process(target=_worker_peak, args=(
-                result, variant.name, args.size, args.threads, windows, budget, cap))
-            proc.start()
-            out[name][label] = result.get()
-            proc.join()
+            out[name][label] = in_fresh_process(worker_peak, variant.name, args.size,
+                                                args.threads, windows, budget, cap)
             print(f"bench-cache memory {name} ({out[name]['agents']} agents, "
                   f"{out[name]['polygons']} polygons), {label}: peak RSS "
                   f"{out[name][label]['peak_rss_gib']:.2f} GiB, batches "
@@ -408,7 +397,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-cache-") as tmp:
         work = args.work or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        shards = args.shards or fixture_shards(work)
+        shards = args.shards or fixture_shards(work / "shards")
         report: dict = {"shards": str(shards), "split": args.split, "size": args.size,
                         "agents": args.agents, "threads": args.threads, "variants": {}}
         timing_variant = get_variant(args.timing_variant)
@@ -418,14 +407,14 @@ def run(args: argparse.Namespace) -> int:
             report["scenes"] = scene_ratios(args, timing_variant, scenes)
         for name in [] if args.memory_only else args.variants:
             variant = get_variant(name)
-            timed = name == args.timing_variant
-            built = build(args, variant, shards, work, timed)
+            timing = name == args.timing_variant
+            built = build(args, variant, shards, work, timing)
             path = Path(built.pop("path"))
             entry = {"build": built, "bytes": store_bytes(path, built["num_samples"],
                                                           built["num_scenes"],
                                                           args.train_scenarios,
                                                           args.targets_per_scenario)}
-            if timed:
+            if timing:
                 # The reference build on the same scenarios, timed the same way, beside it.
                 entry["build_plain"] = build(args, variant, shards, work, True, "plain")
                 del entry["build_plain"]["path"]
@@ -449,7 +438,6 @@ def run(args: argparse.Namespace) -> int:
             if "read" in entry:
                 line += f"; read {entry['read']['samples_per_s']:.0f} samples/s"
             print(line)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1))
-    print(f"bench-cache -> {args.out}")
+    write_result(args.out, report)
+    print_summary("bench-cache", args.out)
     return 0

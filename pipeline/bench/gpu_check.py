@@ -19,13 +19,8 @@ scenario, a small dense scene); its figures measure nothing but that the path wo
 from __future__ import annotations
 
 import argparse
-import contextlib
-import json
-import platform
 import sys
 import tempfile
-import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -37,19 +32,25 @@ from model.checkpoint import save_base
 from model.config import QCNetConfig
 from model.qcnet import QCNet
 from model.variant import get_variant
-from pipeline.aggregation.bench import time_epoch
+from pipeline.bench import online
+from pipeline.bench.agg import time_epoch
+from pipeline.bench.harness import (
+    AV2_FIXTURES,
+    PARITY,
+    Host,
+    Timings,
+    add_out,
+    fixture_shards,
+    measure,
+    timed,
+    write_result,
+)
+from pipeline.bench.model import REFERENCE_SCENARIO, measure_setting
 from pipeline.cache import command as cache_command
 from pipeline.cache.reader import QueryCache
-from pipeline.cluster import ClusterSpec
-from pipeline.online import bench as online
 from pipeline.online.scenes import synthetic_drive, synthetic_map
-from pipeline.options import add_device, data_path
-from pipeline.shards.command import ShardSpec, build_shards
-from pipeline.train.bench import REFERENCE_SCENARIO, _measure
+from pipeline.options import add_device
 
-_SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-AV2_FIXTURES = _SHARED / "av2-fixtures"
-PARITY = _SHARED / "qcnet-parity"
 VARIANT = "50_60"  # the parity checkpoint's
 CACHE_TOLERANCE = 1e-3
 PAPER_GPU = "RTX 4090"
@@ -64,42 +65,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parity", type=Path, default=PARITY,
                         help="folder of features_<id>.npz and qcnet_av2_random.ckpt")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--out", type=Path, default=data_path("bench", "gpu-check.json"))
-
-
-@contextlib.contextmanager
-def peak_memory(device: torch.device, into: dict[str, Any]) -> Iterator[None]:
-    """Time the block and record the device's peak allocation over it (MiB; None on CPU)."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-        torch.cuda.reset_peak_memory_stats(device)
-    start = time.perf_counter()
-    yield
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    into["seconds"] = time.perf_counter() - start
-    into["peak_gpu_mib"] = (torch.cuda.max_memory_allocated(device) / 2**20
-                            if device.type == "cuda" else None)
+    add_out(parser, "gpu-check")
 
 
 def part_bench_model(device: torch.device, parity: Path, tiny: bool) -> dict[str, Any]:
     size = "small" if tiny else "full"
     out: dict[str, Any] = {"size": size, "scenario": REFERENCE_SCENARIO}
     for mode in ("eval", "train"):
-        entry: dict[str, Any] = {}
-        with peak_memory(device, entry):
-            res = _measure({"scenario": REFERENCE_SCENARIO, "threads": torch.get_num_threads(),
-                            "mode": mode, "size": size, "fixtures": str(parity),
-                            "repeats": 1 if tiny else 5, "warmup": 1, "device": str(device)})
-        entry.update(median_ms=1e3 * res["median_s"], min_ms=1e3 * res["min_s"],
-                     agents=res["agents"], polygons=res["polygons"])
-        out["eval_forward" if mode == "eval" else "train_step"] = entry
+        with measure(device) as m:
+            res = measure_setting({
+                "scenario": REFERENCE_SCENARIO, "threads": torch.get_num_threads(),
+                "mode": mode, "size": size, "fixtures": str(parity),
+                "repeats": 1 if tiny else 5, "warmup": 1, "device": str(device)})
+        out["eval_forward" if mode == "eval" else "train_step"] = {
+            "seconds": m.seconds, "peak_gpu_mib": m.peak_gpu_mib,
+            "median_ms": 1e3 * res["median_s"], "min_ms": 1e3 * res["min_s"],
+            "agents": res["agents"], "polygons": res["polygons"]}
     return out
-
-
-def fixture_shards(root: Path, out: Path, limit: int | None) -> None:
-    """The fixtures' val split as shards under ``out``."""
-    build_shards(ShardSpec(root, out, ("val",), limit=limit, cluster=ClusterSpec(workers=1)))
 
 
 def build_cache(shards: Path, out: Path, ckpt: Path, device: str, limit: int | None,
@@ -108,9 +90,7 @@ def build_cache(shards: Path, out: Path, ckpt: Path, device: str, limit: int | N
     plan = cache_command.plan_cache(cache_command.CacheSpec(
         VARIANT, "val", ckpt, shards, out, dtype="float32", device=device,
         scenarios_per_part=1, build=build, limit=limit))
-    start = time.perf_counter()
-    [(attrs, _)] = cache_command.build_caches(client, [plan])
-    seconds = time.perf_counter() - start
+    [(attrs, _)], seconds = timed(lambda: cache_command.build_caches(client, [plan]))
     windows = attrs["num_scenes"] * get_variant(VARIANT).num_frames
     return {"path": str(plan.path), "samples": attrs["num_samples"], "windows": windows,
             "seconds": seconds, "windows_per_s": windows / seconds}
@@ -129,8 +109,7 @@ def cache_difference(a: Path, b: Path) -> dict[str, float]:
 def part_cache(device: torch.device, fixtures: Path, parity: Path, work: Path, tiny: bool
                ) -> tuple[dict[str, Any], Path]:
     limit = 1 if tiny else None
-    shards = work / "shards"
-    fixture_shards(fixtures, shards, limit)
+    shards = fixture_shards(work / "shards", limit, av2_root=fixtures)
     ckpt = parity / "qcnet_av2_random.ckpt"
     if tiny:
         torch.manual_seed(0)
@@ -143,11 +122,10 @@ def part_cache(device: torch.device, fixtures: Path, parity: Path, work: Path, t
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
                       dashboard_address=None) as cluster, Client(cluster) as client:
         out["cpu"] = build_cache(shards, work / "cache-cpu", ckpt, "cpu", limit, client)
-        entry: dict[str, Any] = {}
-        with peak_memory(device, entry):
+        with measure(device) as m:
             out["device"] = build_cache(shards, work / "cache-device", ckpt, str(device),
                                         limit, client)
-        out["device"]["peak_gpu_mib"] = entry["peak_gpu_mib"]
+        out["device"]["peak_gpu_mib"] = m.peak_gpu_mib
         # The reference build on the device, for the shared build's ratio there.
         out["device_plain"] = build_cache(shards, work / "cache-device-plain", ckpt,
                                           str(device), limit, client, build="plain")
@@ -160,10 +138,9 @@ def part_cache(device: torch.device, fixtures: Path, parity: Path, work: Path, t
 
 
 def part_train_agg(device: torch.device, cache: Path) -> dict[str, Any]:
-    entry: dict[str, Any] = {}
-    with peak_memory(device, entry):
+    with measure(device) as m:
         res = time_epoch(cache, get_variant(VARIANT), "add", 32, device)
-    return {**res, "peak_gpu_mib": entry["peak_gpu_mib"]}
+    return {**res, "peak_gpu_mib": m.peak_gpu_mib}
 
 
 def part_online(device: torch.device, tiny: bool) -> dict[str, Any]:
@@ -176,17 +153,16 @@ def part_online(device: torch.device, tiny: bool) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     map_features = synthetic_map(rng, polygons)
     stream = list(synthetic_drive(rng, agents, first + warmup + frames))
-    entry: dict[str, Any] = {}
-    with peak_memory(device, entry):
+    with measure(device) as m:
         predictors = online.make_predictors(base, agg, variant, map_features, device)
         times, _ = online.run_streams(predictors, stream, first, warmup)
     out: dict[str, Any] = {"size": size, "weights": weights, "agents": agents,
                            "polygons": polygons, "timed_frames": frames}
     for setting, _, _ in online.SETTINGS:
-        out[f"{setting}_ms"] = 1e3 * float(np.median(times[setting]))
+        out[f"{setting}_ms"] = 1e3 * Timings(tuple(times[setting])).median
     out["paper_ms"] = {"single": online.PAPER_SINGLE_MS, "te": online.PAPER_TE_MS,
                        "card": PAPER_GPU}
-    out["peak_gpu_mib"] = entry["peak_gpu_mib"]
+    out["peak_gpu_mib"] = m.peak_gpu_mib
     return out
 
 
@@ -218,23 +194,24 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     torch.set_num_threads(args.threads)
-    started = time.perf_counter()
+    host = Host.capture()
     report: dict[str, Any] = {
         "device": str(device),
         "card": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
-        "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
+        "torch": host.torch, "machine": host.cpu,
         "tiny": args.tiny, "threads": args.threads,
     }
-    report["bench_model"] = part_bench_model(device, args.parity, args.tiny)
-    with tempfile.TemporaryDirectory(prefix="gpu-check-") as tmp:
-        report["cache_queries"], cache = part_cache(device, args.av2_fixtures, args.parity,
-                                                    Path(tmp), args.tiny)
-        report["train_agg_epoch"] = part_train_agg(device, cache)
-    report["bench_online"] = part_online(device, args.tiny)
-    report["goals"] = goals(report)
-    report["wall_s"] = time.perf_counter() - started
-    text = json.dumps(report, indent=1)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
-    print(text)
+
+    def parts() -> None:
+        report["bench_model"] = part_bench_model(device, args.parity, args.tiny)
+        with tempfile.TemporaryDirectory(prefix="gpu-check-") as tmp:
+            report["cache_queries"], cache = part_cache(device, args.av2_fixtures, args.parity,
+                                                        Path(tmp), args.tiny)
+            report["train_agg_epoch"] = part_train_agg(device, cache)
+        report["bench_online"] = part_online(device, args.tiny)
+        report["goals"] = goals(report)
+
+    report["wall_s"] = timed(parts)[1]
+    # The JSON is the whole output (the last thing printed), so no closing line after it.
+    print(write_result(args.out, report))
     return 0

@@ -1,4 +1,5 @@
-"""``tempens bench-online`` on tiny settings: the report's keys and sane values (no timing)."""
+"""``tempens bench-online`` on tiny settings, through the console script: the report's keys
+and sane values (no timing); and ``compare`` on a receptive field wider than the window."""
 
 from __future__ import annotations
 
@@ -8,30 +9,31 @@ from pathlib import Path
 
 import pytest
 import torch
-from av2_testing import FIXTURES, tiny_base_config
-from shared_fixtures import require
+from av2_testing import tiny_base_config
+from online_testing import SMALLEST
 
 from model.aggregation.checkpoint import init_from_base
 from model.aggregation.decoder import AggregationDecoder
+from model.errors import InputError
 from model.online.predictor import OnlinePredictor
 from model.qcnet import QCNet
 from model.variant import Variant
+from pipeline.bench.online import SETTINGS, compare, run_streams
 from pipeline.cli import main
-from pipeline.online.bench import SETTINGS, compare, run_streams
 from pipeline.online.scenes import record_frames
 from pipeline.shards.scenario import ScenarioRecord
 
-SMALLEST = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 
-
-def test_bench_online_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    scenario = FIXTURES / SMALLEST
-    require("av2-fixtures")
+def test_bench_online_report(tmp_path: Path, fixtures_dir: Path, tempens) -> None:
     out = tmp_path / "online.json"
-    assert main(["bench-online", "--size", "small", "--frames", "2", "--warmup", "0",
-                 "--threads", "1", "--dense-agents", "12", "--dense-polygons", "10",
-                 "--scenarios", str(scenario), "--out", str(out)]) == 0
+    done = tempens("bench-online", "--size", "small", "--frames", "2", "--warmup", "0",
+                   "--threads", "1", "--dense-agents", "12", "--dense-polygons", "10",
+                   "--scenarios", fixtures_dir / SMALLEST, "--out", out)
     report = json.loads(out.read_text())
+    assert set(report) == {"variant", "size", "weights", "threads", "device", "frames",
+                           "warmup", "first_predicted_step", "machine", "load_average_start",
+                           "load_average_end", "paper", "receptive_field_steps", "scenes",
+                           "incremental_vs_full"}
     assert report["paper"] == {"single_ms": 80.0, "te_ms": 108.0, "ratio": 1.35}
     assert set(report["scenes"]) == {"dense_12x10", SMALLEST}
     for row in report["scenes"].values():
@@ -51,7 +53,15 @@ def test_bench_online_report(tmp_path: Path, capsys: pytest.CaptureFixture[str])
             if name == SMALLEST:
                 assert entry["samples"] > 0 and entry["minFDE_full"] > 0
                 assert entry["minADE_diff"]["max_abs"] < 1e-4
-    assert "bench-online ->" in capsys.readouterr().out
+    assert done.stdout.rstrip().endswith(f"bench-online -> {out}")
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--frames", "0"], "--frames must be >= 1, got 0"),
+    (["--warmup", "-1"], "--warmup must be >= 0, got -1")])
+def test_bench_online_refuses_nothing_to_time(tmp_path: Path, argv, message) -> None:
+    with pytest.raises(InputError, match=message):
+        main(["bench-online", *argv, "--out", str(tmp_path / "online.json")])
 
 
 def test_first_step_rule_effect_is_measured(record: ScenarioRecord, variant: Variant) -> None:

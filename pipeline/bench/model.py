@@ -1,37 +1,46 @@
 """``tempens bench-model``: forward and training-step timings of the base model.
 
-Each (scenario, threads, mode) setting runs in its own subprocess so that its peak
-resident memory (``ru_maxrss``) and thread count are its own.
+Each (scenario, threads, mode) setting runs in its own fresh process
+(``harness.in_fresh_process``) so that its peak resident memory (``ru_maxrss``) and thread
+count are its own.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import platform
-import resource
-import statistics
-import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from pipeline.options import add_device, data_path
+from model.errors import InputError
+from pipeline.bench.harness import (
+    PARITY,
+    Host,
+    add_out,
+    check_counts,
+    cuda_peak_mib,
+    in_fresh_process,
+    peak_rss_mib,
+    print_summary,
+    rss_mib,
+    time_calls,
+    timed,
+    write_result,
+)
+from pipeline.options import add_device
 
 # The reference implementation's eval forward on the austin fixture, 2 threads, this machine.
 REFERENCE_FORWARD_S = 0.48
 REFERENCE_SCENARIO = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
-_DEFAULT_FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "qcnet-parity"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--fixtures", type=Path, default=_DEFAULT_FIXTURES,
+    parser.add_argument("--fixtures", type=Path, default=PARITY,
                         help="folder of features_<id>.npz (and qcnet_av2_random.ckpt)")
-    parser.add_argument("--out", type=Path, default=data_path("bench", "model.json"))
+    add_out(parser, "model")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per setting")
     parser.add_argument("--warmup", type=int, default=1)
@@ -57,14 +66,15 @@ def _build_model(fixtures: Path, size: str) -> torch.nn.Module:
     return QCNet(QCNetConfig.for_variant(V50_60, size=size))
 
 
-def _sync(device: torch.device) -> None:
-    """Wait for the device: CUDA calls return before their kernels finish."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+def _scene(fixtures: Path, scenario: str) -> dict[str, np.ndarray]:
+    """A parity scene's model inputs (its ``vocab_*`` entries are the reference's labels)."""
+    with np.load(fixtures / f"features_{scenario}.npz") as data:
+        return {k: data[k] for k in data.files if not k.startswith("vocab_")}
 
 
-def _measure(setting: dict[str, Any]) -> dict[str, Any]:
-    """Run one setting in this process and return its timings."""
+def measure_setting(setting: dict[str, Any]) -> dict[str, Any]:
+    """Run one setting (scenario, threads, mode, size, fixtures, repeats, warmup, device) in
+    this process and return its timings."""
     from model.batch import collate, to_device
     from model.losses import qcnet_loss
 
@@ -72,49 +82,36 @@ def _measure(setting: dict[str, Any]) -> dict[str, Any]:
     device = torch.device(setting.get("device", "cpu"))
     fixtures = Path(setting["fixtures"])
     model = _build_model(fixtures, setting["size"]).to(device)
-    with np.load(fixtures / f"features_{setting['scenario']}.npz") as data:
-        scene = {k: data[k] for k in data.files if not k.startswith("vocab_")}
-    batch = to_device(collate([scene]), device)
-    times = []
+    batch = to_device(collate([_scene(fixtures, setting["scenario"])]), device)
+    loops = {"repeats": setting["repeats"], "warmup": setting["warmup"], "device": device}
     if setting["mode"] == "eval":
         model.eval()
         with torch.inference_mode():
-            for n in range(setting["warmup"] + setting["repeats"]):
-                _sync(device)
-                start = time.perf_counter()
-                model(batch)
-                _sync(device)
-                if n >= setting["warmup"]:
-                    times.append(time.perf_counter() - start)
+            times = time_calls(lambda: model(batch), **loops)
     else:
         model.train()
         optimizer = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
-        for n in range(setting["warmup"] + setting["repeats"]):
-            _sync(device)
-            start = time.perf_counter()
+
+        def train_step() -> None:
             optimizer.zero_grad(set_to_none=True)
-            loss = qcnet_loss(model(batch), batch, model.config)["total"]
-            loss.backward()
+            qcnet_loss(model(batch), batch, model.config)["total"].backward()
             optimizer.step()
-            _sync(device)
-            if n >= setting["warmup"]:
-                times.append(time.perf_counter() - start)
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+
+        times = time_calls(train_step, **loops)
     return {
         **{k: setting[k] for k in ("scenario", "threads", "mode", "size")},
         "agents": int(batch["agent__position"].shape[0]),
         "polygons": int(batch["map_polygon__position"].shape[0]),
-        "median_s": statistics.median(times),
-        "min_s": min(times),
-        "times_s": times,
-        "peak_rss_mib": peak_kib / 1024,
+        "median_s": times.median,
+        "min_s": times.min,
+        "times_s": list(times.seconds),
+        "peak_rss_mib": peak_rss_mib(),
         "device": str(device),
-        "peak_gpu_mib": (torch.cuda.max_memory_allocated(device) / 2**20
-                         if device.type == "cuda" else None),
+        "peak_gpu_mib": cuda_peak_mib(device),
     }
 
 
-def _memory_growth(setting: dict[str, Any]) -> dict[str, Any]:
+def memory_growth(setting: dict[str, Any]) -> dict[str, Any]:
     """Train on every fixture scene for some epochs; resident memory after each epoch.
 
     Scenes of different sizes in a shuffled order are what fragments an allocator, so each
@@ -122,43 +119,33 @@ def _memory_growth(setting: dict[str, Any]) -> dict[str, Any]:
     """
     from model.batch import collate
     from model.losses import qcnet_loss
-    from pipeline.train.memory import peak_resident_mib, resident_mib
 
     torch.set_num_threads(setting["threads"])
     fixtures = Path(setting["fixtures"])
     model = _build_model(fixtures, setting["size"]).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
-    batches = []
-    for scenario in setting["scenarios"]:
-        with np.load(fixtures / f"features_{scenario}.npz") as data:
-            batches.append(collate([{k: data[k] for k in data.files
-                                     if not k.startswith("vocab_")}]))
+    batches = [collate([_scene(fixtures, scenario)]) for scenario in setting["scenarios"]]
     rng = np.random.default_rng(0)
-    rss, times = [], []
-    for _ in range(setting["epochs"]):
-        start = time.perf_counter()
+
+    def epoch() -> None:
         for i in rng.permutation(len(batches)):
             optimizer.zero_grad(set_to_none=True)
             qcnet_loss(model(batches[i]), batches[i], model.config)["total"].backward()
             optimizer.step()
-        times.append(time.perf_counter() - start)
-        rss.append(resident_mib())
+
+    rss, times = [], []
+    for _ in range(setting["epochs"]):
+        times.append(timed(epoch)[1])
+        rss.append(rss_mib())
     return {"mode": "memory", "size": setting["size"], "threads": setting["threads"],
             "scenarios": len(batches), "epoch_s": times, "rss_mib_per_epoch": rss,
-            "peak_rss_mib": peak_resident_mib()}
-
-
-def _run_subprocess(setting: dict[str, Any]) -> dict[str, Any]:
-    proc = subprocess.run(
-        [sys.executable, "-m", "pipeline.train.bench", "--worker", json.dumps(setting)],
-        capture_output=True, text=True, check=False, cwd=Path(__file__).resolve().parents[2],
-    )
-    if proc.returncode != 0:
-        raise RuntimeError(f"bench worker failed for {setting}:\n{proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+            "peak_rss_mib": peak_rss_mib()}
 
 
 def run(args: argparse.Namespace) -> int:
+    check_counts(args.repeats, args.warmup)
+    if args.memory_epochs < 0:
+        raise InputError(f"--memory-epochs must be >= 0, got {args.memory_epochs}")
     fixtures: Path = args.fixtures
     scenarios = args.scenarios or sorted(
         p.name.removeprefix("features_").removesuffix(".npz")
@@ -177,16 +164,16 @@ def run(args: argparse.Namespace) -> int:
                            "size": args.size, "fixtures": str(fixtures),
                            "repeats": args.repeats, "warmup": args.warmup,
                            "device": args.device}
-                res = _run_subprocess(setting)
+                res = in_fresh_process(measure_setting, setting)
                 results.append(res)
                 print(f"{scenario[:8]:10} {res['agents']:4} {res['polygons']:4} {mode:5} "
                       f"{threads:3} {res['median_s']:9.3f} {res['min_s']:7.3f} "
                       f"{res['peak_rss_mib']:9.0f}", flush=True)
     summary: dict[str, Any] = {"reference_forward_s": REFERENCE_FORWARD_S}
     if args.memory_epochs:
-        memory = _run_subprocess({"mode": "memory", "size": args.size, "threads": 1,
-                                  "fixtures": str(fixtures), "scenarios": scenarios,
-                                  "epochs": args.memory_epochs})
+        memory = in_fresh_process(memory_growth, {
+            "mode": "memory", "size": args.size, "threads": 1, "fixtures": str(fixtures),
+            "scenarios": scenarios, "epochs": args.memory_epochs})
         rss = memory["rss_mib_per_epoch"]
         # The first epoch allocates the optimiser state and fills the allocator's pools;
         # growth is the trend after it (a least-squares slope: less swayed by one noisy epoch
@@ -205,26 +192,16 @@ def run(args: argparse.Namespace) -> int:
     if ref:
         summary["austin_forward_2threads_s"] = ref[0]["median_s"]
         summary["speedup_vs_reference"] = REFERENCE_FORWARD_S / ref[0]["median_s"]
+    host = Host.capture()
     report = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "torch": torch.__version__, "cpu_count": torch.get_num_threads()},
+        # cpu_count: torch's intra-op threads here, as the key has always held.
+        "machine": {"platform": host.platform, "processor": host.processor,
+                    "torch": host.torch, "cpu_count": torch.get_num_threads()},
         "summary": summary,
         "results": results,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=1))
-    if ref:
-        print(f"bench-model: austin eval forward {ref[0]['median_s']:.3f} s with 2 threads vs "
-              f"reference {REFERENCE_FORWARD_S:.2f} s ({summary['speedup_vs_reference']:.2f}x); "
-              f"wrote {args.out}")
-    else:
-        print(f"bench-model: wrote {args.out}")
+    write_result(args.out, report)
+    print_summary("bench-model", args.out, "" if not ref else (
+        f"austin eval forward {ref[0]['median_s']:.3f} s with 2 threads vs reference "
+        f"{REFERENCE_FORWARD_S:.2f} s ({summary['speedup_vs_reference']:.2f}x)"))
     return 0
-
-
-if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--worker":
-        task = json.loads(sys.argv[2])
-        print(json.dumps(_memory_growth(task) if task["mode"] == "memory" else _measure(task)))
-    else:
-        sys.exit("usage: tempens bench-model [options]")

@@ -29,12 +29,9 @@ tracks fully observed over the horizon).
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -51,16 +48,26 @@ from model.metrics import displacement_metrics
 from model.online.predictor import Encoding, Frame, OnlinePredictor, Prediction
 from model.qcnet import QCNet
 from model.variant import Variant, get_variant
+from pipeline.bench.harness import (
+    AV2_VAL,
+    PARITY_CKPT,
+    Host,
+    Timings,
+    add_out,
+    check_counts,
+    load_average,
+    print_summary,
+    timed,
+    write_result,
+)
 from pipeline.online.scenes import record_frames, synthetic_drive, synthetic_map
-from pipeline.options import add_base_ckpt, add_device, add_variant, data_path
+from pipeline.options import add_base_ckpt, add_device, add_variant
 from pipeline.shards.scenario import ScenarioRecord, load_scenario
 
 PAPER_SINGLE_MS = 80.0
 PAPER_TE_MS = 108.0
 PAPER_RATIO = 1.35  # 108 ms / 80 ms, rounded as the paper's text does
-_SHARED = Path(__file__).resolve().parents[2].parent / "shared"
-FIXTURES = _SHARED / "av2-fixtures" / "val"
-PARITY_CKPT = _SHARED / "qcnet-parity" / "qcnet_av2_random.ckpt"
+FIXTURES = AV2_VAL
 SETTINGS: tuple[tuple[str, bool, Encoding], ...] = (
     ("single_full", False, "full"), ("te_full", True, "full"),
     ("te_incremental", True, "incremental"))
@@ -83,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="AV2 scenario folders (default: the real fixtures)")
     parser.add_argument("--dense-agents", type=int, default=190)
     parser.add_argument("--dense-polygons", type=int, default=169)
-    parser.add_argument("--out", type=Path, default=data_path("bench", "online.json"))
+    add_out(parser, "online")
 
 
 @dataclass
@@ -148,9 +155,7 @@ def run_streams(predictors: dict[str, OnlinePredictor], frames: Sequence[Frame],
             continue
         shift = index % len(names)
         for name in names[shift:] + names[:shift]:
-            start = time.perf_counter()
-            preds[name][frame.step] = predictors[name].step(frame)
-            elapsed = time.perf_counter() - start
+            preds[name][frame.step], elapsed = timed(partial(predictors[name].step, frame))
             if frame.step >= first + warmup:
                 times[name].append(elapsed)
     return times, preds
@@ -268,15 +273,15 @@ def load_scenes(args: argparse.Namespace, last: int) -> list[Scene]:
 
 def _ms(times: list[float]) -> tuple[float, float]:
     """Median and p90 of per-frame seconds, in milliseconds."""
-    return 1e3 * float(np.median(times)), 1e3 * float(np.percentile(times, 90))
+    timings = Timings(tuple(times))
+    return 1e3 * timings.median, 1e3 * timings.percentile(90)
 
 
 @torch.no_grad()
 def run(args: argparse.Namespace) -> int:
-    if args.frames < 1 or args.warmup < 0:
-        raise InputError("--frames must be >= 1 and --warmup >= 0")
+    check_counts(args.frames, args.warmup, names=("--frames", "--warmup"))
     torch.set_num_threads(args.threads)
-    load_start = os.getloadavg()
+    load_start = load_average()
     variant = get_variant(args.variant)
     base, agg, weights = build_models(variant, args.size, args.base_ckpt)
     first = variant.num_historical_steps - 1  # the first full window
@@ -307,17 +312,16 @@ def run(args: argparse.Namespace) -> int:
               f"{row['te_incremental_median_ms']:.0f} ms (x{row['ratio_te_incremental']:.2f}); "
               f"paper x{PAPER_RATIO} | incremental vs full: max "
               f"{ens['displacement_max_m'] or 0.0:.3g} m", flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({
+    write_result(args.out, {
         "variant": variant.name, "size": args.size, "weights": weights,
         "threads": args.threads, "device": args.device, "frames": args.frames,
         "warmup": args.warmup,
-        "first_predicted_step": first, "machine": platform.processor() or platform.machine(),
-        "load_average_start": load_start, "load_average_end": os.getloadavg(),
+        "first_predicted_step": first, "machine": Host.capture().cpu,
+        "load_average_start": load_start, "load_average_end": load_average(),
         "paper": {"single_ms": PAPER_SINGLE_MS, "te_ms": PAPER_TE_MS, "ratio": PAPER_RATIO},
         "receptive_field_steps": base.config.num_agent_layers * base.config.span
         + base.config.t2m_steps,
         "scenes": report, "incremental_vs_full": comparison,
-    }, indent=2))
-    print(f"bench-online -> {args.out}")
+    })
+    print_summary("bench-online", args.out)
     return 0
