@@ -27,7 +27,7 @@ from pipeline.cache.command import CacheSpec
 from pipeline.cli import command_parser
 from pipeline.evaluate.command import EvalSpec
 from pipeline.options import data_path, spec_argv
-from pipeline.repro.profiles import PROFILES, Profile, VariantRun
+from pipeline.repro.profiles import PROFILES, REPO_ROOT, Profile, VariantRun
 from pipeline.shards.command import ShardSpec
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.shards.writer import atomic_write
@@ -134,7 +134,9 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
                 clip=profile.base_clip, open_shards=profile.base_open_shards or 8,
                 select_split=SELECT_SPLIT, accelerator=profile.accelerator,
                 devices=str(profile.base_devices),
-                resume=True),  # an interrupted stage continues from its last epoch
+                # An interrupted stage continues from its last epoch, a bare machine from
+                # the committed checkpoint.
+                resume=True, resume_from=REPO_ROOT / run.resume_from if run.resume_from else None),
                 base))
         lagged = (f"{v}-lag1",) if profile.consistency else ()
         for name, split in [*((v, s) for s in ("train", SELECT_SPLIT, SCORED_SPLIT)),

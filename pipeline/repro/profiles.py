@@ -40,6 +40,10 @@ class VariantRun:
     cross_attn_inits: tuple[str, ...] = ("standard",)
     # The base the study starts from; None trains one (so does `repro --retrain-base`).
     shipped: ShippedBase | None = None
+    # A committed Lightning last.ckpt (relative to the repository root) that the base's
+    # training continues from when its run folder has none: a base that takes longer than
+    # one sitting is trained across machines from what is committed.
+    resume_from: str | None = None
 
 
 @dataclass(frozen=True)

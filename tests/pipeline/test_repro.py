@@ -157,3 +157,17 @@ def test_the_v2_profile_is_protocol_v2():
     # The consistency diagnostic: val cached one frame back, and read by eval-val.
     assert plan["cache-50_60-lag1-val"].spec.variant == "50_60-lag1"
     assert plan["eval-50_60"].spec.previous_cache == Path("w") / "cache"
+
+
+def test_a_committed_checkpoint_resumes_the_base_on_a_bare_machine(tmp_path):
+    import dataclasses
+
+    from pipeline.repro.profiles import REPO_ROOT
+    run = dataclasses.replace(TINY.runs[0], resume_from="data/weights/run/last.ckpt")
+    plan = {s.name: s for s in stages(dataclasses.replace(TINY, runs=(run,)), tmp_path,
+                                      tmp_path / "out", ["50_60"])}
+    argv = " ".join(plan["train-base-50_60"].argv)
+    # Its own last.ckpt first (--resume), else the committed one.
+    assert f"--resume --resume-from {REPO_ROOT}/data/weights/run/last.ckpt" in argv
+    plain = {s.name: s for s in stages(TINY, tmp_path, tmp_path / "out", ["50_60"])}
+    assert "--resume-from" not in " ".join(plain["train-base-50_60"].argv)
