@@ -93,7 +93,8 @@ GPU = Profile(
 V2 = Profile(
     name="v2", train=2240, val=1000, select_fraction=0.1, world_seed=6113,
     runs=(VariantRun("50_60", base_epochs=24, base_windows=2600, train_cache_limit=None,
-                     aggs=("add", "mean", "cross_attn")),
+                     aggs=("add", "mean", "cross_attn"),
+                     resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt"),
           VariantRun("40_70", base_epochs=24, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"))),
     base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,

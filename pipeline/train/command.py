@@ -6,6 +6,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +17,7 @@ from model.checkpoint import CheckpointError, read_checkpoint, save_base
 from model.config import QCNetConfig
 from model.variant import get_variant
 from pipeline.options import add_shards, add_variant, data_path
+from pipeline.shards.writer import atomic_write
 from pipeline.train.data import WindowDataModule
 from pipeline.train.memory import MemoryMonitor
 from pipeline.train.module import (
@@ -172,6 +174,21 @@ def resume_point(spec: TrainBaseSpec, out: Path) -> str | None:
     return None
 
 
+def adopt_logs(checkpoint: Path, out: Path) -> int:
+    """Copy the CSV logs of the run folder that ``checkpoint`` (``<run>/checkpoints/x.ckpt``)
+    came from into ``out/logs`` (versions ``out`` lacks); -> how many. A run continued on
+    another machine from a committed checkpoint so keeps its whole learning curve."""
+    adopted = 0
+    for path in sorted((checkpoint.parent.parent / "logs").glob("version_*/metrics.csv")):
+        target = out / "logs" / path.parent.name / path.name
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            # Atomic: under DDP every process runs this before the processes meet.
+            atomic_write(target, lambda tmp, src=path: shutil.copyfile(src, tmp))
+            adopted += 1
+    return adopted
+
+
 def run(args: argparse.Namespace) -> int:
     train_base(TrainBaseSpec.from_args(args))
     return 0
@@ -208,11 +225,16 @@ def train_base(spec: TrainBaseSpec) -> Path:
                         log_every_n_steps=10)
     module = BaseModule(hparams, train_agents=spec.train_agents or recipe["train_agents"],
                         warmup=pick(spec.warmup, recipe["warmup"]))
-    trainer.fit(module, datamodule=data, ckpt_path=resume_point(spec, out))
+    start = resume_point(spec, out)
+    if start is not None and spec.resume_from is not None and start == str(spec.resume_from):
+        adopt_logs(spec.resume_from, out)
+    trainer.fit(module, datamodule=data, ckpt_path=start)
     if trainer.is_global_zero:  # the other DDP processes only trained
-        # A run resumed from a copied checkpoint may name a best file it never had here.
         best = checkpoints.best_model_path
         if not best or not Path(best).exists():
+            # A run resumed from a copied checkpoint may name a best file it never had here.
+            print(f"train-base: the best epoch's checkpoint {best or '(none)'} is not here; "
+                  f"the base is the last epoch's")
             best = str(out / "checkpoints" / "last.ckpt")
         best_module = BaseModule.load_from_checkpoint(best, map_location="cpu",
                                                       weights_only=False)

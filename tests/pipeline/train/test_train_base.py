@@ -62,14 +62,17 @@ def test_fit_writes_a_reference_layout_checkpoint(shards, tmp_path, capsys):
     # Resuming for one more epoch loads the optimiser state onto the right parameters.
     assert command.run(train_args(shards, out, resume=True, epochs=2)) == 0
 
-    # A committed copy of last.ckpt continues in a folder of its own (a bare machine): the
-    # run picks up at epoch 2, and its best file from the old folder is not needed.
-    copied = tmp_path / "committed.ckpt"
-    copied.write_bytes((out / "checkpoints" / "last.ckpt").read_bytes())
+    # A committed copy of the run (last.ckpt and the CSV logs) continues in a folder of its
+    # own (a bare machine): the run picks up at epoch 2 and keeps the curve of epochs 0-1.
+    committed = tmp_path / "committed"
+    copied = committed / "checkpoints" / "last.ckpt"
+    for path in [out / "checkpoints" / "last.ckpt", *out.glob("logs/version_*/metrics.csv")]:
+        (committed / path.relative_to(out)).parent.mkdir(parents=True, exist_ok=True)
+        (committed / path.relative_to(out)).write_bytes(path.read_bytes())
     again = tmp_path / "elsewhere"
     assert command.run(train_args(shards, again, resume_from=copied, epochs=3)) == 0
     epochs = [e["epoch"] for e in json.loads((again / "metrics.json").read_text())["per_epoch"]]
-    assert epochs == [2]
+    assert epochs == [0, 1, 2]
     load_base(again / "base.ckpt", expected=QCNetConfig.for_variant(V50_60, "small"))
 
     # Weights alone, or another model, cannot be resumed: one line each, before training.
