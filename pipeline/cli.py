@@ -21,7 +21,7 @@ from model.errors import InputError, TempensError
 from pipeline.options import DATA_ENV
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "synth": ("pipeline.synth.command", "generate the synthetic AV2 world"),
+    "synth": ("pipeline.synth.command", "generate the synthetic AV2 (or AV1) world"),
     "synth-report": ("pipeline.synth.report", "statistics and gallery of the synthetic world"),
     "shards": ("pipeline.shards.command", "convert AV2 scenarios into streaming shards"),
     "bench-shards": ("pipeline.bench.shards", "benchmark shard preprocessing"),

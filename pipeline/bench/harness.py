@@ -36,8 +36,8 @@ import psutil
 import torch
 
 from model.errors import InputError
+from pipeline.files import atomic_write
 from pipeline.options import data_path
-from pipeline.shards.writer import atomic_write
 
 T = TypeVar("T")
 

@@ -26,11 +26,11 @@ from pipeline.aggregation.command import TrainAggSpec
 from pipeline.cache.command import CacheSpec
 from pipeline.cli import command_parser
 from pipeline.evaluate.command import EvalSpec
+from pipeline.files import atomic_write
 from pipeline.options import data_path, spec_argv
 from pipeline.repro.profiles import PROFILES, REPO_ROOT, Profile, VariantRun
 from pipeline.shards.command import ShardSpec
 from pipeline.shards.layout import SELECT_SPLIT
-from pipeline.shards.writer import atomic_write
 from pipeline.synth.command import SynthSpec
 from pipeline.train.command import TrainBaseSpec
 

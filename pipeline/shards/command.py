@@ -16,6 +16,7 @@ from tqdm import tqdm
 from model.errors import InputError
 from model.variant import VARIANTS
 from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
+from pipeline.files import atomic_write
 from pipeline.options import data_path
 from pipeline.shards.layout import (
     SCHEMA_VERSION,
@@ -25,7 +26,7 @@ from pipeline.shards.layout import (
     list_scenarios,
     present_splits,
 )
-from pipeline.shards.writer import ShardTask, atomic_write, process_shard
+from pipeline.shards.writer import ShardTask, process_shard
 
 _LISTED = 10  # failures printed one by one
 

@@ -10,13 +10,11 @@ a rerun skips exactly the finished ones.
 from __future__ import annotations
 
 import json
-import os
-import uuid
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from model.variant import get_variant
+from pipeline.files import atomic_write
 from pipeline.shards import schema
 from pipeline.shards.errors import ScenarioError
 from pipeline.shards.layout import SCHEMA_VERSION, shard_name
@@ -69,16 +67,6 @@ def read_sidecar(task: ShardTask) -> dict | None:
                 for kind, path in (("scenes", task.shard_path), ("maps", task.maps_path)))
     )
     return entry if complete else None
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """``write(tmp)`` then rename ``tmp`` to ``path``: readers never see a partial file."""
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def process_shard(task: ShardTask) -> dict:

@@ -1,8 +1,10 @@
-"""``tempens synth``: generate the synthetic AV2 world on Dask.
+"""``tempens synth``: generate the synthetic AV2 (or AV1) world on Dask.
 
-Writes ``<out>/{train,val,test}/<scenario_id>/`` in the AV2 motion-forecasting layout and
-``<out>/synth.json`` with the generation parameters. Rerunning with the same parameters
-resumes (finished scenarios are skipped); other parameters on an existing output are refused.
+Writes ``<out>/{train,val,test}/<scenario_id>/`` in the AV2 motion-forecasting layout, or with
+``--format av1`` ``<out>/{train,val,test_obs}/data/<seq_id>.csv`` and ``<out>/map_files/`` in
+AV1's (``pipeline.synth.av1``), and ``<out>/synth.json`` with the generation parameters.
+Rerunning with the same parameters resumes (finished scenarios are skipped); other parameters
+on an existing output are refused.
 
 Default size: 4000 training scenarios, enough for the small base model of the training stage,
 plus 500 validation and 500 test scenarios; at about 25 scenarios/s on two cores that takes a
@@ -16,6 +18,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,33 +27,65 @@ from tqdm import tqdm
 
 from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.options import data_path
+from pipeline.synth.av1 import sequence as av1_sequence
+from pipeline.synth.av1 import writer as av1_writer
 from pipeline.synth.scenario import SPLITS
-from pipeline.synth.writer import run_batch
+from pipeline.synth.writer import BatchResult, run_batch
 
 #: Bump when the generator changes what it writes for a given seed.
 SYNTH_VERSION = 1
 DEFAULT_COUNTS = {"train": 4000, "val": 500, "test": 500}
 
 
+@dataclass(frozen=True)
+class WorldFormat:
+    """What differs between the worlds of the two formats."""
+
+    record: str  # synth.json's "format"
+    splits: tuple[str, ...]  # the splits the --train, --val, --test counts are for
+    folders: tuple[str, ...]  # created under the root, relative to it
+    unit: str  # what one file set is called in the summary
+    batch: Callable[[str, int, str, int, int], BatchResult]  # (root, seed, split, start, stop)
+
+
+FORMATS: dict[str, WorldFormat] = {
+    "av2": WorldFormat("av2-motion-forecasting", SPLITS, SPLITS, "scenarios", run_batch),
+    "av1": WorldFormat("av1-motion-forecasting", av1_sequence.SPLITS, av1_writer.folders(),
+                       "sequences", av1_writer.run_batch),
+}
+
+
+def default_out(format: str) -> Path:
+    return data_path(f"{format}-synth")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=data_path("av2-synth"),
-                        help="output root (default: data/av2-synth)")
+    parser.add_argument("--format", choices=list(FORMATS), default="av2",
+                        help="file format of the world: av2 (scenario parquet and map JSON per "
+                             "scenario) or av1 (sequence CSVs and one map per city; --test "
+                             "counts test_obs sequences) (default: av2)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output root (default: <data>/av2-synth, or <data>/av1-synth "
+                             "with --format av1)")
     for split in SPLITS:
+        av1_split = "test_obs" if split == "test" else split
         parser.add_argument(f"--{split}", type=int, default=DEFAULT_COUNTS[split],
-                            help=f"{split} scenarios (default: {DEFAULT_COUNTS[split]})")
+                            help=f"{split} scenarios, or {av1_split} sequences with --format "
+                                 f"av1 (default: {DEFAULT_COUNTS[split]})")
     parser.add_argument("--seed", type=int, default=2024, help="world seed (default: 2024)")
     parser.add_argument("--batch-size", type=int, default=50,
                         help="scenarios per Dask task (default: 50)")
     add_cluster_arguments(parser)
 
 
-def parameters(seed: int, counts: dict[str, int]) -> dict:
-    """What ``synth.json`` records; an existing output must match it exactly."""
-    return {"format": "av2-motion-forecasting", "generator": "tempens synth",
+def parameters(seed: int, counts: dict[str, int], format: str = "av2") -> dict:
+    """What ``synth.json`` records (``counts`` by the format's split names); an existing
+    output must match it exactly."""
+    return {"format": FORMATS[format].record, "generator": "tempens synth",
             "version": SYNTH_VERSION, "seed": seed, "counts": counts}
 
 
-def prepare_output(out: Path, seed: int, counts: dict[str, int]) -> None:
+def prepare_output(out: Path, seed: int, counts: dict[str, int], format: str = "av2") -> None:
     """Check the arguments and the output root, then record the parameters.
 
     Raises ValueError before anything is written when the counts or seed are invalid, the
@@ -61,7 +96,7 @@ def prepare_output(out: Path, seed: int, counts: dict[str, int]) -> None:
             raise ValueError(f"--{split} must be >= 0, got {count}")
     if seed < 0:
         raise ValueError(f"--seed must be >= 0, got {seed}")
-    wanted = parameters(seed, counts)
+    wanted = parameters(seed, counts, format)
     record = out / "synth.json"
     if out.exists():
         if not out.is_dir():
@@ -71,23 +106,28 @@ def prepare_output(out: Path, seed: int, counts: dict[str, int]) -> None:
             if found != wanted:
                 raise ValueError(
                     f"{out} holds a world generated with seed {found.get('seed')}, counts "
-                    f"{found.get('counts')} (generator version {found.get('version')}), not "
-                    f"seed {seed}, counts {counts} (version {SYNTH_VERSION}); remove it or "
-                    f"choose another --out")
+                    f"{found.get('counts')} ({found.get('format')}, generator version "
+                    f"{found.get('version')}), not seed {seed}, counts {counts} "
+                    f"({wanted['format']}, version {SYNTH_VERSION}); remove it or choose "
+                    f"another --out")
         elif any(out.iterdir()):
             raise ValueError(f"{out} is not empty and holds no synth.json; choose another --out")
     existing = next(p for p in (out, *out.parents) if p.exists())
     if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
         raise ValueError(f"cannot write to {out}: {existing} is not a writable directory")
-    created = [p for p in (out, *out.parents) if not p.exists()]
+    inside = [out / folder for folder in FORMATS[format].folders]
+    inside += [parent for folder in inside for parent in folder.parents
+               if out in parent.parents]  # train/ of train/data
+    created = [p for p in (*inside, out, *out.parents) if not p.exists()]
     try:
-        for split in SPLITS:
-            (out / split).mkdir(parents=True, exist_ok=True)
-        tmp = out / ".synth.json.tmp"
-        tmp.write_text(json.dumps(wanted, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, record)
+        for folder in FORMATS[format].folders:
+            (out / folder).mkdir(parents=True, exist_ok=True)
+        if not record.exists():  # a resumed world keeps its record untouched
+            tmp = out / ".synth.json.tmp"
+            tmp.write_text(json.dumps(wanted, indent=2, sort_keys=True) + "\n")
+            os.replace(tmp, record)
     except OSError as error:
-        for path in [out / split for split in SPLITS] + created:  # undo, deepest first
+        for path in sorted(created, key=lambda p: -len(p.parts)):  # undo, deepest first
             if path.is_dir() and not any(path.iterdir()):
                 path.rmdir()
         raise ValueError(f"cannot write to {out}: {error}") from error
@@ -104,12 +144,14 @@ class SynthSpec:
     val: int = DEFAULT_COUNTS["val"]
     test: int = DEFAULT_COUNTS["test"]
     batch_size: int = 50  # scenarios per Dask task
+    format: str = "av2"  # a key of FORMATS; with "av1", test counts test_obs sequences
     cluster: ClusterSpec = ClusterSpec()
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SynthSpec:
-        return cls(args.out, args.seed, *(getattr(args, s) for s in SPLITS), args.batch_size,
-                   ClusterSpec.from_args(args))
+        out = args.out if args.out is not None else default_out(args.format)
+        return cls(out, args.seed, *(getattr(args, s) for s in SPLITS), args.batch_size,
+                   args.format, ClusterSpec.from_args(args))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -123,26 +165,39 @@ def run(args: argparse.Namespace) -> int:
 
 def generate(spec: SynthSpec) -> None:
     """Write the world under ``spec.out`` (resuming one of the same parameters)."""
-    counts = {split: getattr(spec, split) for split in SPLITS}
+    if spec.format not in FORMATS:
+        raise ValueError(f"--format must be one of {', '.join(FORMATS)}, got {spec.format!r}")
+    world = FORMATS[spec.format]
+    counts = {split: getattr(spec, option)
+              for split, option in zip(world.splits, SPLITS, strict=True)}
     if spec.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {spec.batch_size}")
-    prepare_output(spec.out, spec.seed, counts)
+    prepare_output(spec.out, spec.seed, counts, spec.format)
     total = sum(counts.values())
     started = time.perf_counter()
     written = skipped = 0
+    maps_text = ""
     with dask_client(spec.cluster) as client:
-        futures = [client.submit(run_batch, str(spec.out), spec.seed, split, start,
+        # AV1's city maps are one task beside the sequences: they share no files.
+        maps = (client.submit(av1_writer.write_city_maps, str(spec.out), spec.seed, pure=False)
+                if spec.format == "av1" else None)
+        futures = [client.submit(world.batch, str(spec.out), spec.seed, split, start,
                                  min(start + spec.batch_size, count), pure=False)
                    for split, count in counts.items()
                    for start in range(0, count, spec.batch_size)]
-        with tqdm(total=total, unit="scenario", desc="synth", file=sys.stderr) as bar:
+        with tqdm(total=total, unit=world.unit[:-1], desc="synth", file=sys.stderr) as bar:
             for future in as_completed(futures):
                 result = future.result()
                 written += result.written
                 skipped += result.skipped
                 bar.update(result.written + result.skipped)
+        if maps is not None:
+            cities = maps.result()
+            there = f", {cities.skipped} already there" if cities.skipped else ""
+            maps_text = f"; {cities.written + cities.skipped} city maps{there}"
     elapsed = time.perf_counter() - started
     split_text = ", ".join(f"{split} {count}" for split, count in counts.items())
     resumed = f", {skipped} already there" if skipped else ""
-    print(f"synth: {total} scenarios ({split_text}) in {elapsed:.1f} s, "
-          f"{written / max(elapsed, 1e-9):.1f} scenarios/s{resumed} -> {spec.out}")
+    unit = world.unit
+    print(f"synth: {total} {unit} ({split_text}{maps_text}) in {elapsed:.1f} s, "
+          f"{written / max(elapsed, 1e-9):.1f} {unit}/s{resumed} -> {spec.out}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,11 +46,13 @@ def scenario_rng(seed: int, split: str, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, SPLITS.index(split), index]))
 
 
-def sample_world(rng: np.random.Generator) -> tuple[RoadNetwork, World]:
-    """A road network and traffic whose focal decision lies in the future (resampling the
-    traffic, then the network, until one does)."""
+def sample_world(rng: np.random.Generator,
+                 build: Callable[[np.random.Generator], RoadNetwork] = build_network
+                 ) -> tuple[RoadNetwork, World]:
+    """A road network from ``build`` and traffic whose focal decision lies in the future
+    (resampling the traffic, then the network, until one does)."""
     for _ in range(_NETWORK_TRIES):
-        net = build_network(rng)
+        net = build(rng)
         for _ in range(_TRAFFIC_TRIES):
             try:
                 return net, simulate(net, rng)

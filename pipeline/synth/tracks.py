@@ -70,7 +70,7 @@ def _pandas_metadata(rows: int) -> bytes:
     }).encode()
 
 
-def _ar1(rng: np.random.Generator, shape: tuple[int, ...], rho: float = 0.92) -> np.ndarray:
+def ar1_noise(rng: np.random.Generator, shape: tuple[int, ...], rho: float = 0.92) -> np.ndarray:
     """Stationary AR(1) noise ``shape`` (last axis time) of unit marginal std."""
     e = rng.normal(0.0, 1.0, shape)
     gain = np.sqrt(1 - rho ** 2)
@@ -78,7 +78,15 @@ def _ar1(rng: np.random.Generator, shape: tuple[int, ...], rho: float = 0.92) ->
     return lfilter([gain], [1.0, -rho], e, axis=-1, zi=(1 - gain) * e[..., :1])[0]
 
 
-def _tracked_runs(world: World, rng: np.random.Generator) -> np.ndarray:
+def noise_scales(world: World) -> np.ndarray:
+    """Tracker error scales ``(A, 3)`` of each agent's position, heading and velocity: still
+    objects jitter less, and their velocity is noise alone."""
+    scales = np.array([_NOISE.get(k, _NOISE_DEFAULT) for k in world.kinds])
+    scales[~world.moving] = scales[~world.moving] * [0.5, 0.5, 0.0] + [0.0, 0.0, 0.02]
+    return scales
+
+
+def tracked_runs(world: World, rng: np.random.Generator) -> np.ndarray:
     """First and last tracked step ``(A, 2)`` of each agent (last < first: never tracked)."""
     av = world.positions[world.av]
     visible = (np.linalg.norm(world.positions - av[None], axis=-1) < world.sensor_range)
@@ -121,7 +129,7 @@ def track_table(world: World, scenario_id: str, city: str, rng: np.random.Genera
                 observed_only: bool) -> pa.Table:
     """The scenario's rows in AV2's layout: one block per track, sorted by track id (the AV's
     ``"AV"`` sorts last), steps in order; ``observed_only`` keeps the history (test split)."""
-    runs = _tracked_runs(world, rng)
+    runs = tracked_runs(world, rng)
     category = _categories(world, runs)
     if observed_only:
         runs[:, 1] = np.minimum(runs[:, 1], BENCHMARK_OBSERVED - 1)
@@ -134,9 +142,8 @@ def track_table(world: World, scenario_id: str, city: str, rng: np.random.Genera
     names[world.av] = "AV"
     order = sorted(names, key=names.get)
 
-    scales = np.array([_NOISE.get(k, _NOISE_DEFAULT) for k in world.kinds])
-    scales[~world.moving] = scales[~world.moving] * [0.5, 0.5, 0.0] + [0.0, 0.0, 0.02]
-    noise = _ar1(rng, (len(world.kinds), 5, TOTAL_STEPS))  # x, y, heading, vx, vy
+    scales = noise_scales(world)
+    noise = ar1_noise(rng, (len(world.kinds), 5, TOTAL_STEPS))  # x, y, heading, vx, vy
     fields = ("track", "type", "cat", "t", "x", "y", "h", "vx", "vy")
     columns: dict[str, list[np.ndarray]] = {k: [] for k in fields}
     for a in order:

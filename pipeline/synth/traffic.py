@@ -89,7 +89,9 @@ class World:
     ``positions`` ``(A, T, 2)``, ``headings`` ``(A, T)``, ``velocities`` ``(A, T, 2)``,
     ``present`` ``(A, T)`` (false once a mover has driven off the end of the map), ``kinds``
     the AV2 object types, ``moving`` whether the agent ever moves; ``focal`` and ``av`` index
-    the two special agents and ``manoeuvre`` is the focal's planned decision.
+    the two special agents and ``manoeuvre`` is the focal's planned decision, which starts to
+    show at recorded step ``decision_step`` (``BENCHMARK_OBSERVED + DECISION_DELAY[0]`` or
+    later).
     """
 
     positions: np.ndarray
@@ -102,6 +104,7 @@ class World:
     av: int
     manoeuvre: str
     sensor_range: float
+    decision_step: int
 
 
 class PlanError(RuntimeError):
@@ -743,6 +746,8 @@ def simulate(net: RoadNetwork, rng: np.random.Generator) -> World:
     s_hist, v_hist = _simulate(movers, signals, opposite, ped_pos, ped_vel,
                                _decision_span(paths[0], net)[0], delay)
     start = _check_window(paths[0], s_hist[0], net, delay)
+    # _check_window made sure the focal crosses the start of its decision.
+    decision_step = int(np.argmax(s_hist[0] >= _decision_span(paths[0], net)[0])) - start
     recorded = slice(start, start + TOTAL_STEPS)
     s_rec, v_rec = s_hist[:, recorded], v_hist[:, recorded]
     pos, tan = _sample(movers, s_rec)
@@ -766,4 +771,4 @@ def simulate(net: RoadNetwork, rng: np.random.Generator) -> World:
     present = np.concatenate([present, np.ones((n_peds + len(still), TOTAL_STEPS), dtype=bool)])
     return World(np.concatenate(positions), np.concatenate(headings_),
                  np.concatenate(velocities), present, kinds, moving, 0, av, manoeuvre,
-                 sensor_range)
+                 sensor_range, decision_step)

@@ -16,8 +16,8 @@ import lightning as L
 from model.checkpoint import CheckpointError, read_checkpoint, save_base
 from model.config import QCNetConfig
 from model.variant import get_variant
+from pipeline.files import atomic_write
 from pipeline.options import add_shards, add_variant, data_path
-from pipeline.shards.writer import atomic_write
 from pipeline.train.data import WindowDataModule
 from pipeline.train.memory import MemoryMonitor
 from pipeline.train.module import (
