@@ -154,6 +154,13 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
                 seed=profile.agg_seed, epochs=profile.agg_epochs, select_split=SELECT_SPLIT,
                 accelerator=profile.accelerator, devices="1", **extra),
                 ckpt, single_process=True))
+        control = tuple(ckpt for _, _, ckpt, extra in decoders if extra.get("input") == "latest")
+        if profile.decisive_check and control:
+            plan.append(Stage(f"check-{v}-{SELECT_SPLIT}", "eval-val", EvalSpec(
+                base, cache, shards, variant=v, split=SELECT_SPLIT, agg_ckpts=control,
+                name=f"{v}-{SELECT_SPLIT}", av2_root=root, out=out,
+                n_resamples=profile.n_resamples, device=profile.cache_device),
+                out / f"{v}-{SELECT_SPLIT}.json"))
         plan.append(Stage(f"eval-{v}", "eval-val", EvalSpec(
             base, cache, shards, variant=v, split=SCORED_SPLIT,
             agg_ckpts=tuple(ckpt for _, _, ckpt, _ in decoders),

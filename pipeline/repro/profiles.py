@@ -71,6 +71,9 @@ class Profile:
     protocol: str = "docs/repro.md"  # the protocol the profile carries out
     # Also cache val one frame back and measure each row's consistency between t-1 and t.
     consistency: bool = False
+    # Score single_frame and the latest-only control on the selection split before val:
+    # protocol v2's check that the base is in the paper's regime (the control gains < 5%).
+    decisive_check: bool = False
 
 
 CPU = Profile(
@@ -98,7 +101,7 @@ V2 = Profile(
           VariantRun("40_70", base_epochs=24, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"))),
     base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,
-    protocol="docs/repro-v2.md", consistency=True)
+    protocol="docs/repro-v2.md", consistency=True, decisive_check=True)
 
 #: For the test suite only: every stage on a handful of scenarios; its numbers mean nothing.
 TINY = Profile(

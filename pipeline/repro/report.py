@@ -13,9 +13,24 @@ from model.variant import get_variant
 from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown
 from pipeline.repro.command import elapsed
 from pipeline.repro.profiles import Profile, VariantRun
+from pipeline.shards.layout import SELECT_SPLIT
 
 PRIMARY = ("learned_add", "minFDE6")
 SECONDARY = ("minADE6", "MR6", "brier_minFDE6", "minFDE1")
+#: Protocol v2's decisive check: a base is in the paper's regime when the latest-only
+#: control gains less than this share of minFDE6 over single_frame on the selection split.
+DECISIVE_GAIN = 0.05
+CONTROL = "latest_only_learned_add"
+
+
+def decisive_check(report: dict[str, Any]) -> dict[str, Any]:
+    """The decisive check from eval-val's report on the selection split."""
+    means = {n: report["methods"][n]["means"]["minFDE6"] for n in ("single_frame", CONTROL)}
+    gain = 1 - means[CONTROL] / means["single_frame"]
+    return {**means, "split": report["dataset"]["split"], "gain": gain,
+            "in_regime": gain < DECISIVE_GAIN}
+
+
 #: docs/repro.md's rule: below this RMS the cross-attention branch counts as switched off.
 CLOSED_GAIN_RMS = 0.05
 
@@ -57,6 +72,7 @@ def summarise_run(run: VariantRun, base: Path, out: Path) -> dict[str, Any] | No
         return None
     report = json.loads(path.read_text())
     base_metrics = base / "metrics.json"
+    check = out / f"{run.variant}-{SELECT_SPLIT}.json"
     diffs = report["paired_differences"]
     primary = diffs.get(PRIMARY[0], {}).get(PRIMARY[1])
     gains = report["diagnostics"]["gains"]
@@ -76,6 +92,8 @@ def summarise_run(run: VariantRun, base: Path, out: Path) -> dict[str, Any] | No
         "base": {"path": str(base / "base.ckpt"), "sha256": sha256_file(base / "base.ckpt"),
                  "shipped": run.shipped is not None and run.shipped.path.parent == base},
         "figures": report["figures"],
+        "decisive_check": decisive_check(json.loads(check.read_text())) if check.is_file()
+        else None,
     }
 
 
@@ -95,6 +113,14 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
                   "| Metric | difference [95% CI] |", "|---|---|"]
         lines += [f"| {METRIC_LABELS[m]} | {_diff(d, m)} |" for m, d in s["secondary"].items()]
         lines.append("")
+    check = s.get("decisive_check")
+    if check is not None:
+        verdict = "in" if check["in_regime"] else "**not** in"
+        lines += [f"**Decisive check** (on `{check['split']}`, before val): the latest-only "
+                  f"control's minFDE6 is {check[CONTROL]:.3f} m against `single_frame`'s "
+                  f"{check['single_frame']:.3f} m, a gain of {100 * check['gain']:.1f}% (the "
+                  f"bound: {100 * DECISIVE_GAIN:.0f}%): the base is {verdict} the paper's "
+                  "regime.", ""]
     lines += ["| Method | minADE6 | minFDE6 | MR6 | b-minFDE6 | minFDE1 | minFDE6 vs "
               "single frame [95% CI] |", "|---|---|---|---|---|---|---|"]
     for name, m in s["methods"].items():

@@ -171,3 +171,26 @@ def test_a_committed_checkpoint_resumes_the_base_on_a_bare_machine(tmp_path):
     assert f"--resume --resume-from {REPO_ROOT}/data/weights/run/last.ckpt" in argv
     plain = {s.name: s for s in stages(TINY, tmp_path, tmp_path / "out", ["50_60"])}
     assert "--resume-from" not in " ".join(plain["train-base-50_60"].argv)
+
+
+def test_the_decisive_check_scores_the_control_on_select(tmp_path):
+    import dataclasses
+
+    from pipeline.repro.report import decisive_check
+    profile = dataclasses.replace(TINY, decisive_check=True)
+    plan = [s.name for s in stages(profile, tmp_path, tmp_path / "out", ["50_60"])]
+    check = {s.name: s for s in stages(profile, tmp_path, tmp_path / "out", ["50_60"])}[
+        "check-50_60-select"]
+    # After every decoder (the control among them), before val is scored.
+    assert plan.index("check-50_60-select") == plan.index("eval-50_60") - 1
+    assert check.spec.split == "select" and len(check.spec.agg_ckpts) == 1
+    assert check.spec.agg_ckpts[0].parent.name == "agg-50_60-latest-add"
+    assert "check-50_60-select" not in [s.name for s in stages(TINY, tmp_path, tmp_path, ["50_60"])]
+
+    def report(single: float, control: float) -> dict:
+        return {"dataset": {"split": "select"},
+                "methods": {"single_frame": {"means": {"minFDE6": single}},
+                            "latest_only_learned_add": {"means": {"minFDE6": control}}}}
+    assert decisive_check(report(4.0, 3.9))["in_regime"]  # 2.5% gain
+    far = decisive_check(report(4.0, 2.0))
+    assert not far["in_regime"] and far["gain"] == pytest.approx(0.5)
