@@ -51,13 +51,16 @@ def test_default_paths_derive_from_one_data_root(tmp_path, monkeypatch):
     expected = {"shards": {"out": "shards", "root": "av2-synth"},
                 "cache-queries": {"out": "cache", "shards": "shards"},
                 "train-base": {"shards": "shards"},
-                "eval-val": {"cache": "cache", "shards": "shards"},
-                "synth": {"out": "av2-synth"}}
+                "eval-val": {"cache": "cache", "shards": "shards"}}
     for name, paths in expected.items():
         parser = argparse.ArgumentParser()
         importlib.import_module(COMMANDS[name][0]).add_arguments(parser)
         defaults = {a.dest: a.default for a in parser._actions}
         assert {k: defaults[k] for k in paths} == {k: tmp_path / v for k, v in paths.items()}
+    # synth's root depends on its --format, so it is resolved when the options are read.
+    from pipeline.synth.command import default_out
+    assert default_out("av2") == tmp_path / "av2-synth"
+    assert default_out("av1") == tmp_path / "av1-synth"
 
 
 def test_the_makefile_derives_its_paths_from_data():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import mmap
 import os
 import platform
 from collections.abc import Callable
@@ -59,12 +60,15 @@ def test_bad_repeat_loops_are_refused():
 def test_memory_readings():
     current = harness.rss_mib()
     assert 0 < current <= harness.peak_rss_mib() + 1  # ru_maxrss lags by at most a page
-    block = np.ones(64 * harness.MIB, np.uint8)  # 64 MiB, touched
+    # 64 MiB of fresh pages from the kernel, touched: heap memory freed earlier in a long
+    # test process may be reused without the resident set growing.
+    block = mmap.mmap(-1, 64 * harness.MIB)
+    block.write(b"\1" * (64 * harness.MIB))
     assert harness.peak_rss_mib() >= current + 60
     peak = harness.high_water_mib(os.getpid())
     if peak is not None:  # Linux
         assert peak >= harness.rss_mib() - 1 >= current + 60 - 1
-    del block
+    block.close()
     assert harness.cuda_peak_mib("cpu") is None and harness.cuda_peak_mib(None) is None
 
 
