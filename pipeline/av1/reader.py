@@ -23,7 +23,7 @@ import pyarrow.csv as pa_csv
 
 from model.errors import InputError
 from pipeline.av1 import schema
-from pipeline.shards.errors import ScenarioError
+from pipeline.shards.errors import ScenarioError, read_source
 
 __all__ = ["Av1CityMap", "Av1Sequence", "SplitRead", "iter_split", "list_sequences",
            "read_city_map", "read_sequence", "read_split"]
@@ -88,12 +88,7 @@ def _seq_id(path: Path) -> int:
 
 def _read_table(path: Path) -> pa.Table:
     """The CSV's columns, typed as ``schema.COLUMNS``; checked for presence and empty fields."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ScenarioError(path, "missing sequence CSV") from None
-    except OSError as err:
-        raise ScenarioError(path, f"unreadable sequence CSV ({err})") from err
+    data = read_source(path, "sequence CSV")
     try:
         table = pa_csv.read_csv(pa.BufferReader(data), read_options=_READ_OPTIONS,
                                 convert_options=_CONVERT_OPTIONS)

@@ -22,3 +22,14 @@ class ScenarioError(InputError):
     def __reduce__(self) -> tuple[type[ScenarioError], tuple[Path, str]]:
         # Dask ships errors between processes; the default would pass the message as `path`.
         return type(self), (self.path, self.reason)
+
+
+def read_source(path: Path, what: str) -> bytes:
+    """The bytes of one source file; a missing or unreadable one is a ``ScenarioError``
+    saying so of ``what`` (e.g. "scenario parquet")."""
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise ScenarioError(path, f"missing {what}") from None
+    except OSError as err:
+        raise ScenarioError(path, f"unreadable {what} ({err})") from err

@@ -25,7 +25,7 @@ from av2.datasets.motion_forecasting.data_schema import TrackCategory
 from av2.map.lane_segment import LaneMarkType
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
-from pipeline.shards.errors import ScenarioError
+from pipeline.shards.errors import ScenarioError, read_source
 from pipeline.shards.features import build_map_features, crosswalk_midlines
 from pipeline.shards.vocab import VOCABS
 
@@ -176,12 +176,7 @@ def load_scenario(scenario_dir: Path) -> ScenarioRecord:
 
 def _read_tracks(path: Path) -> tuple[dict, str]:
     """The agent half of a record from the scenario parquet, and the file's fingerprint."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ScenarioError(path, "missing scenario parquet") from None
-    except OSError as err:
-        raise ScenarioError(path, f"unreadable scenario parquet ({err})") from err
+    data = read_source(path, "scenario parquet")
     return _tracks(path, _read_columns(path, data)), fingerprint(data)
 
 
@@ -395,11 +390,7 @@ def _decode_problem(raw: bytes, err: msgspec.MsgspecError) -> str:
 
 def _read_map(path: Path) -> tuple[dict, str]:
     """The map half of a record from ``log_map_archive_*.json``, and the file's fingerprint."""
-    try:
-        raw = path.read_bytes()
-    except OSError as err:
-        reason = "missing map JSON" if not path.exists() else f"unreadable map JSON ({err})"
-        raise ScenarioError(path, reason) from err
+    raw = read_source(path, "map JSON")
     try:
         document = _MAP_DECODER.decode(raw)
     except msgspec.MsgspecError as err:
