@@ -31,13 +31,15 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import hashlib
 import json
 import platform
 import sys
 from pathlib import Path
 
 import numpy as np
+from provenance import git_head  # tools/, beside this script
+
+from model.checkpoint import sha256_file
 
 SEED = 20261219
 REFERENCE_FILE = "argoverse/evaluation/eval_forecasting.py"
@@ -222,24 +224,6 @@ def run_all(ref, cases: dict[str, np.ndarray]) -> list[dict]:
 # ---------------------------------------------------------------------------------------
 
 
-def git_head(git_dir: Path) -> str:
-    """The commit HEAD names in a bare git dir, read from its files (no git command)."""
-    head = (git_dir / "HEAD").read_text().strip()
-    if not head.startswith("ref: "):
-        return head
-    ref = head[5:]
-    if (git_dir / ref).is_file():
-        return (git_dir / ref).read_text().strip()
-    for line in (git_dir / "packed-refs").read_text().splitlines():
-        if line.endswith(" " + ref):
-            return line.split()[0]
-    raise ValueError(f"cannot resolve {ref} in {git_dir}")
-
-
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def write_readme(out: Path, *, commit: str, ref_sha: str, shims: list[str], runs: list[dict],
                  cases: dict[str, np.ndarray], when: str) -> None:
     shapes = "\n".join(f"  - `{name}` {list(a.shape)}" for name, a in sorted(cases.items()))
@@ -302,8 +286,8 @@ Runs (means):
 
 ## sha256
 
-- `cases.npz` `{sha256(out / "cases.npz")}`
-- `expected.json` `{sha256(out / "expected.json")}`
+- `cases.npz` `{sha256_file(out / "cases.npz")}`
+- `expected.json` `{sha256_file(out / "expected.json")}`
 """
     (out / "README.md").write_text(text)
 
@@ -327,7 +311,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "cases.npz", **cases)
     commit = git_head(args.git_dir) if args.git_dir else "unknown (no --git-dir)"
-    ref_sha = sha256(reference / REFERENCE_FILE)
+    ref_sha = sha256_file(reference / REFERENCE_FILE)
     expected = {"reference": {"repo": "argoverse/argoverse-api", "commit": commit,
                               "file": REFERENCE_FILE, "sha256": ref_sha,
                               "function": "get_displacement_errors_and_miss_rate"},

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
-import hashlib
 import io
 import lzma
 import pickle
@@ -45,6 +44,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from provenance import git_head  # tools/, beside this script
+
+from model.checkpoint import sha256_file
 
 SEED = 20261212
 #: The public model's positional-encoding table (5000 x 128, a deterministic function of its
@@ -310,20 +312,6 @@ def writable_frame_values():
         pd.DataFrame.values = original
 
 
-def git_head(git_dir: Path) -> str:
-    """The commit HEAD names in a bare git dir, read from its files (no git command)."""
-    head = (git_dir / "HEAD").read_text().strip()
-    if not head.startswith("ref: "):
-        return head
-    ref = head[5:]
-    if (git_dir / ref).is_file():
-        return (git_dir / ref).read_text().strip()
-    for line in (git_dir / "packed-refs").read_text().splitlines():
-        if line.endswith(" " + ref):
-            return line.split()[0]
-    raise ValueError(f"cannot resolve {ref} in {git_dir}")
-
-
 def randomise(model: torch.nn.Module, seed: int) -> None:
     """Perturb LayerNorms, then round every floating tensor to a 4-bit power-of-two grid.
 
@@ -339,10 +327,6 @@ def randomise(model: torch.nn.Module, seed: int) -> None:
         for param in model.parameters():
             step = 2.0 ** (torch.floor(torch.log2(param.abs().max())).item() - 3)
             param.copy_(torch.round(param / step).clamp(-15, 15) * step)
-
-
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def main() -> None:
@@ -459,7 +443,7 @@ def main() -> None:
     num_params = sum(p.numel() for p in model.parameters())
     write_readme(out, commit=commit, model_cfg=model_cfg, seed=args.seed, items=items,
                  num_params=num_params, num_tensors=len(full), batch_worst=worst,
-                 public_hashes={f: sha256(reference / f) for f in PUBLIC_FILES})
+                 public_hashes={f: sha256_file(reference / f) for f in PUBLIC_FILES})
     print(f"wrote {out}: commit {commit}, {num_params} parameters, "
           f"batched-vs-single (public) {worst:.2e}")
 
@@ -565,7 +549,7 @@ Public model, batched against alone, over valid agents: max abs difference {batc
 
 ## sha256
 
-{chr(10).join(f"- `{f}` `{sha256(out / f)}`" for f in files)}
+{chr(10).join(f"- `{f}` `{sha256_file(out / f)}`" for f in files)}
 """
     (out / "README.md").write_text(text)
 
