@@ -95,7 +95,8 @@ GPU = Profile(
 #: R1/R2 base recipe (all agents, warmup, clipping, 8 open shards) at Stage 2's budget.
 V2 = Profile(
     name="v2", train=2240, val=1000, select_fraction=0.1, world_seed=6113,
-    runs=(VariantRun("50_60", base_epochs=24, base_windows=2600, train_cache_limit=None,
+    # 50_60: 24 epochs, then lengthened to 32 from the epoch-23 state (Amendment 3).
+    runs=(VariantRun("50_60", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"),
                      # Stage 2's base: epoch 22 of the run (reports/repro-v2/README.md).
                      shipped=ShippedBase("data/weights/v2-base-50_60-s2023", "5b98cb7ef29b91"

@@ -151,7 +151,7 @@ def test_the_v2_profile_is_protocol_v2():
     plan = {s.name: s for s in stages(V2, Path("w"), Path("o"), ["50_60"], True)}
     base = plan["train-base-50_60"].spec
     assert (base.train_agents, base.warmup, base.clip, base.open_shards, base.epochs,
-            base.max_train_windows, base.seed) == ("all", 0.05, 5.0, 8, 24, 2600, 2023)
+            base.max_train_windows, base.seed) == ("all", 0.05, 5.0, 8, 32, 2600, 2023)
     assert "--warmup 0.05 --clip 5.0" in " ".join(plan["train-base-50_60"].argv)
     assert "train-agg-50_60-latest-add" in plan and "--seed 6113" in " ".join(plan["synth"].argv)
     # The consistency diagnostic: val cached one frame back, and read by eval-val.
