@@ -137,3 +137,37 @@ def write_city_map(map_dir: Path, city: str = "PIT", xml: str | None = None,
     xml_path(map_dir, city).write_text(map_xml() if xml is None else xml)
     np.save(se2_path(map_dir, city), se2)
     return map_dir
+
+
+# --- an mmTransformer world -------------------------------------------------------------------
+
+
+def small_mmtrans_config():
+    """A small mmTransformer of AV1's 20 observed and 30 predicted steps: fast on CPU."""
+    from model.mmtrans.config import MMTransConfig
+
+    return MMTransConfig(subgraph_width=8, hidden_dim=32, ff_dim=64, position_dim=16,
+                         summary_dim=32, head_dim=32)
+
+
+def mmtrans_world(root: Path, train: int = 2, val: int = 3, seed: int = 0):
+    """Hand-made AV1 sequences in train and val, their shards and a random mmTransformer
+    base; -> (shards, base checkpoint, the base in eval mode)."""
+    import torch
+
+    from model.mmtrans.checkpoint import save_mmtrans
+    from model.mmtrans.mmtransformer import MMTransformer
+    from pipeline.cli import main
+
+    for seq_id in range(1, train + 1):
+        write_sequence(root / "world" / "train" / "data" / f"{seq_id}.csv")
+    for seq_id in range(11, 11 + val):
+        write_sequence(root / "world" / "val" / "data" / f"{seq_id}.csv")
+    write_city_map(root / "world" / "map_files")
+    shards = root / "shards"
+    assert main(["shards", "--format", "av1", "--root", str(root / "world"), "--out",
+                 str(shards), "--workers", "1"]) == 0
+    torch.manual_seed(seed)
+    model = MMTransformer(small_mmtrans_config()).eval()
+    ckpt = save_mmtrans(model, torch.randn(6, 2) * 10, root / "base.ckpt")
+    return shards, ckpt, model

@@ -19,19 +19,25 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from torch import Tensor
+import torch
+from torch import Tensor, nn
 
 from model.aggregation.decoder import AggregationDecoder
+from model.base import MMTRANS
+from model.bases import BaseInfo, info_from_hparams
 from model.checkpoint import (
     BaseMismatchError,
     CheckpointError,
     check_base_variant,
     check_state_dict,
+    checkpoint_kind,
     load_strict,
     read_checkpoint,
     write_checkpoint,
 )
 from model.config import QCNetConfig
+from model.mmtrans.aggregation import ProposalAggregation
+from model.mmtrans.proposal_head import ProposalHead
 from model.modules.decoder import QCNetDecoder
 from model.variant import Variant, get_variant
 
@@ -52,25 +58,44 @@ class ProvenanceError(CheckpointError):
     """A decoder trained on another base checkpoint or cache than the one it is used with."""
 
 
-def read_base_decoder(path: str | os.PathLike) -> tuple[QCNetConfig, dict[str, Tensor]]:
-    """A base checkpoint's configuration and decoder weights; its encoder is never built.
+def read_base_decoder(path: str | os.PathLike) -> tuple[BaseInfo, dict[str, Tensor]]:
+    """A base checkpoint's info and the weights its aggregation decoder starts from (QCNet:
+    its decoder's; mmTrans: its proposal head's, as ``head.*``); its encoder is never built.
 
-    Raises ``CheckpointError`` if the decoder weights do not match the configuration.
+    Raises ``CheckpointError`` if those weights do not match the configuration.
     """
     ckpt = read_checkpoint(path, trusted=False)
-    if not isinstance(ckpt, Mapping) or not {"state_dict", "hyper_parameters"} <= set(ckpt):
-        raise CheckpointError(f"{path}: expected a dict with state_dict and hyper_parameters")
-    config = QCNetConfig.from_hparams(ckpt["hyper_parameters"])
-    state = {k.removeprefix(_PREFIX): v for k, v in ckpt["state_dict"].items()
-             if k.startswith(_PREFIX)}
+    checkpoint_kind(ckpt, path)
+    info = info_from_hparams(dict(ckpt["hyper_parameters"]), path)
+    if info.kind == MMTRANS:
+        state = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("head.")}
+        module: nn.Module = ProposalHead(info.config)
+        check = {k.removeprefix("head."): v for k, v in state.items()}
+    else:
+        state = {k.removeprefix(_PREFIX): v for k, v in ckpt["state_dict"].items()
+                 if k.startswith(_PREFIX)}
+        module, check = QCNetDecoder(info.config), state
     try:
-        check_state_dict(QCNetDecoder(config), state)
+        check_state_dict(module, check)
     except CheckpointError as err:
         raise CheckpointError(f"{path}: decoder weights: {err}") from None
-    return config, state
+    return info, state
 
 
-def init_from_base(decoder: AggregationDecoder, base_state: Mapping[str, Tensor]) -> None:
+def build_aggregation(hparams: Mapping[str, Any]) -> nn.Module:
+    """The untrained decoder a checkpoint's ``hparams`` describe (agg, variant, agg_init and
+    base_hparams), for the base kind those name."""
+    variant = get_variant(hparams["variant"])
+    horizon = variant.horizon_slice(variant.latest_step)
+    info = info_from_hparams(dict(hparams["base_hparams"]), "base_hparams")
+    if info.kind == MMTRANS:
+        regions = torch.tensor(info.hparams["regions"], dtype=torch.float32)
+        return ProposalAggregation(info.config, hparams["agg"], horizon, regions)
+    return AggregationDecoder(info.config, hparams["agg"], horizon,
+                              zero_init=hparams.get("agg_init", "zero") == "zero")
+
+
+def init_from_base(decoder: nn.Module, base_state: Mapping[str, Tensor]) -> None:
     """Copy the base decoder's weights into every shared parameter of ``decoder``.
 
     Only the aggregation's own modules (``agg_*``) may be left at their initialisation.
@@ -82,13 +107,13 @@ def init_from_base(decoder: AggregationDecoder, base_state: Mapping[str, Tensor]
                               f"unexpected {result.unexpected_keys[:5]}")
 
 
-def save_aggregation(decoder: AggregationDecoder, path: str | os.PathLike,
+def save_aggregation(decoder: AggregationDecoder | ProposalAggregation, path: str | os.PathLike,
                      provenance: Mapping[str, Any]) -> Path:
     """Write a trained decoder with its provenance (``PROVENANCE_KEYS``), atomically."""
     missing = [k for k in PROVENANCE_KEYS if k not in provenance]
     if missing:
         raise ValueError(f"provenance lacks {missing}")
-    hparams = {"agg": decoder.agg, "base_hparams": decoder.config.to_hparams(),
+    hparams = {"agg": decoder.agg, "base_hparams": decoder.base_hparams,
                **{k: provenance[k] for k in PROVENANCE_KEYS},
                "input": provenance.get("input", ENSEMBLE_DEFAULTS["input"]),
                # The split whose minFDE chose the checkpoint (val for older checkpoints).
@@ -116,14 +141,22 @@ def check_provenance(hparams: Mapping[str, Any], source: str, expect_base_sha: s
 
 
 def check_aggregation(hparams: Mapping[str, Any], source: str | os.PathLike,
-                      base: QCNetConfig, variant: Variant) -> None:
+                      base: QCNetConfig | BaseInfo, variant: Variant) -> None:
     """Raise ``BaseMismatchError`` unless the decoder of ``hparams`` fits the base of
     ``base`` and ``variant``: trained for that variant, on a base of the same architecture,
     whose steps and modes are the variant's (``check_base_variant``)."""
     if hparams["variant"] != variant.name:
         raise BaseMismatchError(f"{source}: decoder trained for variant {hparams['variant']}; "
                                 f"the command runs variant {variant.name}")
-    trained = QCNetConfig.from_hparams(hparams["base_hparams"])
+    info = info_from_hparams(dict(hparams["base_hparams"]), source)
+    if isinstance(base, BaseInfo) and (info.kind != base.kind or info.kind == MMTRANS):
+        info.check_variant(variant, f"{source} (its base)")
+        if info.hparams != base.hparams:
+            raise BaseMismatchError(f"{source}: decoder trained on another {info.kind} base "
+                                    f"than this {base.kind} one")
+        return
+    base = base.config if isinstance(base, BaseInfo) else base
+    trained = info.config
     check_base_variant(trained, variant, source, what="decoder's base")
     diffs = trained.differences(base)
     if diffs:
@@ -166,8 +199,6 @@ def load_aggregation(path: str | os.PathLike, expect_base_sha: str | None = None
     if hparams["input"] not in INPUTS:
         raise CheckpointError(f"{path}: unknown input {hparams['input']!r}")
     check_provenance(hparams, str(path), expect_base_sha, expect_cache_fingerprint)
-    variant = get_variant(hparams["variant"])
-    decoder = AggregationDecoder(QCNetConfig.from_hparams(hparams["base_hparams"]),
-                                 hparams["agg"], variant.horizon_slice(variant.latest_step))
+    decoder = build_aggregation(hparams)
     load_strict(decoder, ckpt["state_dict"], path)
     return decoder.eval(), hparams

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from model.aggregation.batch import CacheBatch
+from model.aggregation.losses import aggregation_loss
 from model.config import QCNetConfig
 from model.layers import AttentionLayer
 from model.modules.decoder import DecoderInputs, QCNetDecoder
@@ -63,6 +64,15 @@ class AggregationDecoder(QCNetDecoder):
                              self.agg_attn_layer.ff_postnorm):
                     torch.nn.init.zeros_(norm.weight)
                     torch.nn.init.zeros_(norm.bias)
+
+    @property
+    def base_hparams(self) -> dict:
+        """The base's ``hyper_parameters`` (a cache's ``base_hparams``)."""
+        return self.config.to_hparams()
+
+    def loss(self, out: dict[str, Tensor], gt: Tensor, gt_mask: Tensor) -> dict[str, Tensor]:
+        """The base's loss on the horizon (``aggregation_loss``)."""
+        return aggregation_loss(out, gt, gt_mask)
 
     def forward(self, batch: CacheBatch) -> dict[str, Tensor]:
         """A cache batch -> outputs over the horizon (see ``aggregate_decode``)."""

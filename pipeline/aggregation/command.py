@@ -39,9 +39,11 @@ from model.aggregation.checkpoint import (
     save_aggregation,
 )
 from model.aggregation.decoder import AGGREGATIONS
-from model.checkpoint import check_base_variant, read_checkpoint, sha256_file
-from model.config import QCNetConfig
+from model.base import QCNET
+from model.bases import info_from_hparams
+from model.checkpoint import read_checkpoint, sha256_file
 from model.errors import InputError
+from model.mmtrans.aggregation import AGGREGATIONS as MMTRANS_AGGS
 from model.variant import Variant, get_variant
 from pipeline.aggregation.module import AggregationModule, CacheDataModule
 from pipeline.cache.dataset import RankedCacheDataset
@@ -140,7 +142,7 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
         check_provenance(previous, str(last), hparams["base_sha256"],
                          hparams["cache_fingerprint"], ensemble["input"])
         check_ensemble(previous, str(last), ensemble["ensemble"])
-        check_aggregation(previous, last, QCNetConfig.from_hparams(hparams["base_hparams"]),
+        check_aggregation(previous, last, info_from_hparams(hparams["base_hparams"], last),
                           get_variant(hparams["variant"]))
     checkpoints, loggers = run_outputs(out)
     trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
@@ -216,8 +218,11 @@ def train_agg(args: TrainAggSpec) -> Path:
         data_path("checkpoints") / f"base-{variant.name}-small-s2023" / "base.ckpt")
     L.seed_everything(args.seed, workers=True, verbose=False)  # keeps stderr for errors
     base_sha = sha256_file(base_ckpt)
-    config, base_state = read_base_decoder(base_ckpt)
-    check_base_variant(config, variant, base_ckpt)
+    base, base_state = read_base_decoder(base_ckpt)
+    base.check_variant(variant, base_ckpt)
+    if base.kind != QCNET and (args.input in ENSEMBLE_INPUTS or args.agg not in MMTRANS_AGGS):
+        raise InputError(f"{base_ckpt} is an {base.kind} base: train-agg runs its --agg "
+                         f"{' or '.join(MMTRANS_AGGS)} with --input temporal or latest")
     ensemble_root = args.ensemble_cache or args.cache / "ens"
     member_shas = [sha256_file(c) for c in args.ensemble_base_ckpts]
     common = (args.cache, variant)
@@ -235,7 +240,7 @@ def train_agg(args: TrainAggSpec) -> Path:
                       "val_cache_fingerprint": v} for c, sha, t, v in zip(
                           args.ensemble_base_ckpts, member_shas, train_fps[1:], val_fps[1:],
                           strict=True)],
-        "base_hparams": config.to_hparams(), "lr": args.lr, "weight_decay": args.weight_decay,
+        "base_hparams": base.hparams, "lr": args.lr, "weight_decay": args.weight_decay,
         "T_max": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
     }
     metrics = fit(hparams, base_state, CacheDataModule(train, val, args.num_workers, args.seed),

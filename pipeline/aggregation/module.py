@@ -13,17 +13,15 @@ import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from model.aggregation.batch import CacheBatch
-from model.aggregation.decoder import AggregationDecoder
-from model.aggregation.losses import aggregation_loss
-from model.config import QCNetConfig
+from model.aggregation.checkpoint import build_aggregation
 from model.metrics import displacement_metrics
-from model.variant import get_variant
 from pipeline.cache.dataset import RankedCacheDataset
 from pipeline.train.module import FOCAL, parameter_groups
 
 
 class AggregationModule(L.LightningModule):
-    """Trains an ``AggregationDecoder`` (held as ``self.net``) with the base's loss.
+    """Trains an aggregation decoder (held as ``self.net``) with its base's loss: QCNet's
+    ``AggregationDecoder``, or mmTrans's ``ProposalAggregation``, as ``base_hparams`` say.
 
     ``hparams``: agg, the ``PROVENANCE_KEYS``, ``base_hparams`` (the base's configuration,
     whose optimiser fields are ignored) and this run's optimiser settings lr, weight_decay,
@@ -33,17 +31,13 @@ class AggregationModule(L.LightningModule):
     def __init__(self, hparams: dict):
         super().__init__()
         self.save_hyperparameters(hparams)
-        variant = get_variant(hparams["variant"])
-        self.config = QCNetConfig.from_hparams(dict(hparams["base_hparams"]))
-        self.net = AggregationDecoder(self.config, hparams["agg"],
-                                      variant.horizon_slice(variant.latest_step),
-                                      zero_init=hparams.get("agg_init", "zero") == "zero")
+        self.net = build_aggregation(hparams)
 
     def forward(self, batch: CacheBatch) -> dict[str, torch.Tensor]:
         return self.net(batch)
 
     def training_step(self, batch: CacheBatch, batch_idx: int) -> torch.Tensor:
-        losses = aggregation_loss(self.net(batch), batch.gt, batch.gt_mask)
+        losses = self.net.loss(self.net(batch), batch.gt, batch.gt_mask)
         if not torch.isfinite(losses["total"]):
             raise FloatingPointError(
                 f"non-finite training loss {losses['total'].item()} in batch {batch_idx}; "
@@ -56,7 +50,7 @@ class AggregationModule(L.LightningModule):
     def validation_step(self, batch: CacheBatch, batch_idx: int) -> None:
         out = self.net(batch)
         n = len(batch.track_id)
-        self.log("val_loss", aggregation_loss(out, batch.gt, batch.gt_mask)["total"],
+        self.log("val_loss", self.net.loss(out, batch.gt, batch.gt_mask)["total"],
                  batch_size=n, sync_dist=True)
         metrics = self.focal_metrics(out, batch)
         if not metrics["minFDE"].numel():  # an empty mean would poison the epoch's average

@@ -24,8 +24,10 @@ from distributed import Client, KilledWorker, as_completed
 from distributed.comm import CommClosedError
 from tqdm import tqdm
 
+from model.base import QCNET
+from model.bases import load_frozen
 from model.budget import DEFAULT_BATCH_EDGES
-from model.checkpoint import load_base, sha256_file
+from model.checkpoint import sha256_file
 from model.errors import InputError, StageError
 from model.variant import BENCHMARK_OBSERVED, Variant, get_variant
 from pipeline.cache.store import (
@@ -174,7 +176,10 @@ def plan_cache(spec: CacheSpec) -> CachePlan:
     agents = spec.agents or default_agents(spec.split)
     # First, before the shards and the cluster: a base that cannot run the variant's windows
     # would otherwise fail in every task, after its forwards.
-    base = load_base(spec.base_ckpt, variant=variant)
+    _, base = load_frozen(spec.base_ckpt, variant)
+    if base.kind != QCNET and spec.build != "shared":
+        raise InputError(f"--build {spec.build}: {spec.base_ckpt} is an {base.kind} base, which "
+                         "has one build (shared)")
     shards = ShardStore(spec.shards, spec.split)
     sha = sha256_file(spec.base_ckpt)
     plan = plan_parts(shards, variant, spec.scenarios_per_part, spec.limit)
@@ -182,12 +187,12 @@ def plan_cache(spec: CacheSpec) -> CachePlan:
         if getattr(spec, name) is not None and getattr(spec, name) < 1:
             raise InputError(f"--{name.replace('_', '-')} must be positive, got "
                              f"{getattr(spec, name)}")
-    shapes = field_shapes(variant, base.config, spec.split != "test")
+    shapes = field_shapes(variant, base, spec.split != "test")
     block = sample_block({k: field_dtype(k, spec.dtype).itemsize * math.prod(shapes[k])
                           for k in shapes if k in SAMPLE_FIELDS})
     attrs = {
         "kind": KIND,
-        **provenance(variant, spec.split, sha, base.config, shards.fingerprint),
+        **provenance(variant, spec.split, sha, base.hparams, shards.fingerprint),
         "agents": agents,
         "dtype": spec.dtype,
         "limit": spec.limit,

@@ -26,7 +26,9 @@ from torch import Tensor
 from zarr.core.sync import sync
 
 from model.aggregation.batch import CacheBatch
-from model.checkpoint import load_base, sha256_file
+from model.base import kind_of
+from model.bases import base_info
+from model.checkpoint import sha256_file
 from model.modules.decoder import DecoderInputs, QCNetDecoder
 from model.variant import Variant
 from pipeline.cache.store import (
@@ -43,6 +45,7 @@ from pipeline.cache.store import (
     first_difference,
     part_name,
     provenance,
+    stored_fields,
 )
 from pipeline.shards.reader import ShardStore
 
@@ -50,9 +53,9 @@ from pipeline.shards.reader import ShardStore
 def expected_provenance(base_ckpt: Path | str, shards: Path | str, split: str,
                         variant: Variant) -> dict:
     """The provenance a cache of ``variant``/``split`` built from these inputs must have."""
-    config = load_base(base_ckpt).config
+    hparams = base_info(base_ckpt).hparams
     fingerprint = ShardStore(shards, split).fingerprint
-    return provenance(variant, split, sha256_file(base_ckpt), config, fingerprint)
+    return provenance(variant, split, sha256_file(base_ckpt), hparams, fingerprint)
 
 
 @dataclass
@@ -95,16 +98,16 @@ class _Part:
         n0, n1 = int(self.nbr_offset[s0]), int(self.nbr_offset[s1])
         p0, p1 = int(self.pl_offset[s0]), int(self.pl_offset[s1])
         ranges = {k: (start, stop) for k in self.arrays if k in SAMPLE_FIELDS and k != "scene"}
-        ranges.update({k: (n0, n1) for k in NBR_FIELDS})
-        ranges.update({k: (p0, p1) for k in PL_FIELDS})
+        ranges.update({k: (n0, n1) for k in NBR_FIELDS if k in self.arrays})
+        ranges.update({k: (p0, p1) for k in PL_FIELDS if k in self.arrays})
         data = self._read(ranges)
         samples = {k: data[k] for k in ranges if k in SAMPLE_FIELDS}
         samples["scene"] = self.scene[start:stop] - s0
         return Block(
             samples=samples,
-            nbr={k: data[k] for k in NBR_FIELDS},
+            nbr={k: data[k] for k in NBR_FIELDS if k in data},
             nbr_offset=self.nbr_offset[s0:s1 + 1] - n0,
-            pl={k: data[k] for k in PL_FIELDS},
+            pl={k: data[k] for k in PL_FIELDS if k in data},
             pl_offset=self.pl_offset[s0:s1 + 1] - p0,
             scenario_id=self.scenario_id[s0:s1],
             track_id=self.track_id[start:stop],
@@ -154,8 +157,8 @@ class QueryCache:
         self.sample_block: int = attrs["sample_block"]
         self.part_samples: list[int] = attrs["part_samples"]
         self.offsets = np.concatenate([[0], np.cumsum(self.part_samples, dtype=np.int64)])
-        self.fields = [k for k in (*SAMPLE_FIELDS, *NBR_FIELDS, *PL_FIELDS)
-                       if self.has_gt or k not in GT_FIELDS]
+        self.kind = kind_of(attrs["base_hparams"])
+        self.fields = [k for k in stored_fields(self.kind) if self.has_gt or k not in GT_FIELDS]
         self._parts: dict[int, _Part] = {}
         self._pid = os.getpid()
 
@@ -222,13 +225,14 @@ def _tensor(a: np.ndarray) -> Tensor:
 def assemble(pieces: Sequence[tuple[Block, np.ndarray]]) -> CacheBatch:
     """Samples ``idx`` of each block -> one ``CacheBatch`` (float32 tensors, B = sum |idx|).
 
-    This rebuilds exactly what the base decoder saw at the latest frame for those targets:
-    ``base.decoder.decode(batch.inputs, base.decoder.build_graph(batch.inputs))`` gives the
-    base's latest-frame outputs (see ``base_outputs``).
+    For a QCNet cache this rebuilds exactly what the base decoder saw at the latest frame for
+    those targets: ``base.decoder.decode(batch.inputs, base.decoder.build_graph(batch.inputs))``
+    gives the base's latest-frame outputs (see ``base_outputs``). A cache without the latest
+    frame's decoder inputs (an mmTrans base's) gives ``inputs`` None.
     """
     samples: dict[str, list[np.ndarray]] = {}
-    nbr: dict[str, list[np.ndarray]] = {k: [] for k in NBR_FIELDS}
-    pl: dict[str, list[np.ndarray]] = {k: [] for k in PL_FIELDS}
+    nbr: dict[str, list[np.ndarray]] = {k: [] for k in pieces[0][0].nbr}
+    pl: dict[str, list[np.ndarray]] = {k: [] for k in pieces[0][0].pl}
     batch_target, target_nbr, batch_nbr, batch_pl = [], [], [], []
     scenario_id, track_id = [], []
     scenes = rows_nbr = rows_pl = 0
@@ -239,13 +243,14 @@ def assemble(pieces: Sequence[tuple[Block, np.ndarray]]) -> CacheBatch:
         used, local = np.unique(block.samples["scene"][idx], return_inverse=True)
         n_rows, n_first = _rows(block.nbr_offset, used)
         p_rows, _ = _rows(block.pl_offset, used)
-        for key in NBR_FIELDS:
+        for key in nbr:
             nbr[key].append(block.nbr[key][n_rows])
-        for key in PL_FIELDS:
+        for key in pl:
             pl[key].append(block.pl[key][p_rows])
         batch_target.append(scenes + local)
-        own = block.samples["target_nbr"][idx]
-        target_nbr.append(np.where(own >= 0, rows_nbr + n_first[local] + own, -1))
+        if "target_nbr" in block.samples:
+            own = block.samples["target_nbr"][idx]
+            target_nbr.append(np.where(own >= 0, rows_nbr + n_first[local] + own, -1))
         batch_nbr.append(scenes + np.repeat(np.arange(used.size), np.diff(block.nbr_offset)[used]))
         batch_pl.append(scenes + np.repeat(np.arange(used.size), np.diff(block.pl_offset)[used]))
         scenario_id += [block.scenario_id[s] for s in used[local]]
@@ -255,7 +260,7 @@ def assemble(pieces: Sequence[tuple[Block, np.ndarray]]) -> CacheBatch:
         rows_pl += p_rows.size
     cat = {k: _tensor(np.concatenate(v)) for k, v in samples.items()}
     num_targets = len(track_id)
-    inputs = DecoderInputs(
+    inputs = None if "x_hist" not in cat else DecoderInputs(
         x_hist=cat["x_hist"], pos_hist=cat["pos_hist"], head_hist=cat["head_hist"],
         mask_hist=cat["mask_hist"], mask_dst=torch.ones(num_targets, dtype=torch.bool),
         batch_target=_tensor(np.concatenate(batch_target)),
@@ -270,6 +275,7 @@ def assemble(pieces: Sequence[tuple[Block, np.ndarray]]) -> CacheBatch:
         inputs=inputs, mode_queries=cat["mode_queries"], frame_mask=cat["frame_mask"],
         traj=cat["traj"], pi=cat["pi"], gt=cat.get("gt"), gt_mask=cat.get("gt_mask"),
         category=cat["category"], scenario_id=scenario_id, track_id=track_id,
+        pos_hist=cat["pos_hist"], head_hist=cat["head_hist"], mask_hist=cat["mask_hist"],
     )
 
 
@@ -279,8 +285,9 @@ def take(batch: CacheBatch, order: np.ndarray) -> CacheBatch:
     inputs = batch.inputs
     per_target = ("x_hist", "pos_hist", "head_hist", "mask_hist", "mask_dst", "batch_target",
                   "target_nbr")
-    inputs = DecoderInputs(**{k: (v[idx] if k in per_target else v)
-                              for k, v in vars(inputs).items()})
+    if inputs is not None:
+        inputs = DecoderInputs(**{k: (v[idx] if k in per_target else v)
+                                  for k, v in vars(inputs).items()})
     return CacheBatch(
         inputs=inputs, mode_queries=batch.mode_queries[idx], frame_mask=batch.frame_mask[idx],
         traj=batch.traj[idx], pi=batch.pi[idx],
@@ -288,6 +295,7 @@ def take(batch: CacheBatch, order: np.ndarray) -> CacheBatch:
         gt_mask=None if batch.gt_mask is None else batch.gt_mask[idx],
         category=batch.category[idx], scenario_id=[batch.scenario_id[i] for i in order],
         track_id=[batch.track_id[i] for i in order],
+        **{k: getattr(batch, k)[idx] for k in ("pos_hist", "head_hist", "mask_hist")},
     )
 
 

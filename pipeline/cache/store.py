@@ -61,7 +61,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from model.config import QCNetConfig
+from model.base import QCNET
 from model.errors import InputError
 from model.variant import Variant
 
@@ -75,7 +75,21 @@ SAMPLE_FIELDS = ("mode_queries", "frame_mask", "traj", "pi", "gt", "gt_mask", "x
 SCENE_FIELDS = ("nbr_offset", "pl_offset")
 NBR_FIELDS = ("x_nbr", "pos_nbr", "head_nbr", "valid_nbr")
 PL_FIELDS = ("x_pl", "pos_pl", "orient_pl")
+#: The targets' last city poses (position, heading, validity), which every cache keeps.
+POSE_FIELDS = ("pos_hist", "head_hist", "mask_hist")
+#: The rest of the latest frame's decoder inputs, which only QCNet's cache holds: its
+#: aggregation decoder reruns the base decoder on them. mmTrans's reads the mode features alone.
+DECODER_INPUT_FIELDS = ("x_hist", "target_nbr", *NBR_FIELDS, *PL_FIELDS)
+#: The pose steps an mmTrans cache keeps (the latest two: the position and the step before).
+MMTRANS_POSE_STEPS = 2
 GT_FIELDS = ("gt", "gt_mask")
+
+
+def stored_fields(kind: str) -> tuple[str, ...]:
+    """The per-sample, neighbour and polygon fields a cache of a ``kind`` base holds."""
+    every = (*SAMPLE_FIELDS, *NBR_FIELDS, *PL_FIELDS)
+    return every if kind == QCNET else tuple(k for k in every if k not in DECODER_INPUT_FIELDS)
+
 FIXED_DTYPES: dict[str, np.dtype] = {
     **{k: np.dtype(np.float32) for k in ("traj", "pi", "gt", "pos_hist", "head_hist", "pos_nbr",
                                          "head_nbr", "pos_pl", "orient_pl")},
@@ -153,16 +167,17 @@ def first_difference(stored: dict, expected: dict, keys: tuple[str, ...] | None 
     return None
 
 
-def provenance(variant: Variant, split: str, base_sha256: str, config: QCNetConfig,
+def provenance(variant: Variant, split: str, base_sha256: str, base_hparams: dict[str, Any],
                shard_fingerprint: str) -> dict[str, Any]:
-    """What a cache is built from, as its root attrs record it (``PROVENANCE_KEYS``)."""
+    """What a cache is built from, as its root attrs record it (``PROVENANCE_KEYS``);
+    ``base_hparams`` is ``model.bases.BaseInfo.hparams``."""
     return {
         "schema_version": SCHEMA_VERSION,
         "code_version": code_version(),
         "variant": variant.name,
         "split": split,
         "base_sha256": base_sha256,
-        "base_hparams": jsonable(config.to_hparams()),
+        "base_hparams": jsonable(base_hparams),
         "shard_fingerprint": shard_fingerprint,
     }
 

@@ -20,6 +20,7 @@ leaves no part, a rerun computes it again with the same batching and the same by
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import time
@@ -33,24 +34,30 @@ import torch
 import zarr
 from torch import Tensor
 
+from model.base import MMTRANS, QCNET
+from model.bases import BaseInfo, base_info, info_from_hparams, load_frozen
 from model.batch import collate, to_device
 from model.budget import plan_batches, window_edges
-from model.checkpoint import load_base
 from model.config import QCNetConfig
 from model.frames import FrameTiming, encode_frames
 from model.graph import MAX_NEIGHBORS, radius_search
+from model.mmtrans.mmtransformer import MMTransformer
+from model.mmtrans.modes import mode_features
 from model.modules.decoder import DecoderInputs
 from model.qcnet import QCNet
 from model.variant import Variant, get_variant
 from pipeline.cache.store import (
     GT_FIELDS,
+    MMTRANS_POSE_STEPS,
     NBR_FIELDS,
     PL_FIELDS,
+    POSE_FIELDS,
     SAMPLE_FIELDS,
     SCENE_FIELDS,
     field_dtype,
     part_name,
     row_chunk,
+    stored_fields,
     write_array,
 )
 from pipeline.shards.reader import ShardStore
@@ -134,11 +141,11 @@ class _Scenario:
     pending: int = 0  # windows not yet run
 
 
-def load_model(path: str, sha256: str, device: str) -> QCNet:
-    """The base in eval mode on ``device``, loaded once per process."""
+def load_model(path: str, sha256: str, device: str) -> torch.nn.Module:
+    """The base (QCNet or mmTransformer) in eval mode on ``device``, loaded once per process."""
     key = (sha256, device)
     if key not in _MODELS:
-        _MODELS[key] = load_base(path).eval().to(device)
+        _MODELS[key] = load_frozen(path)[0].to(device)
     return _MODELS[key]
 
 
@@ -158,10 +165,11 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def field_shapes(variant: Variant, config: QCNetConfig, with_gt: bool) -> dict[str, tuple]:
+def field_shapes(variant: Variant, base: BaseInfo, with_gt: bool) -> dict[str, tuple]:
     """Trailing shape of every field of a part (after its leading sample/row/scene axis)."""
-    m, k, d = variant.num_frames, config.num_modes, config.hidden_dim
-    h, tm = variant.eval_steps, config.t2m_steps
+    m, k, d = variant.num_frames, base.num_modes, base.feature_dim
+    h = variant.eval_steps
+    tm = base.config.t2m_steps if base.kind == QCNET else MMTRANS_POSE_STEPS
     shapes = {
         "mode_queries": (m, k, d), "frame_mask": (m,), "traj": (m, k, h, 2), "pi": (m, k),
         "gt": (h, 2), "gt_mask": (h,), "x_hist": (tm, d), "pos_hist": (tm, 2),
@@ -169,10 +177,8 @@ def field_shapes(variant: Variant, config: QCNetConfig, with_gt: bool) -> dict[s
         "nbr_offset": (), "pl_offset": (), "x_nbr": (d,), "pos_nbr": (2,), "head_nbr": (),
         "valid_nbr": (), "x_pl": (d,), "pos_pl": (2,), "orient_pl": (),
     }
-    if not with_gt:
-        for key in GT_FIELDS:
-            del shapes[key]
-    return shapes
+    kept = set(stored_fields(base.kind)) | set(SCENE_FIELDS)
+    return {k: v for k, v in shapes.items() if k in kept and (with_gt or k not in GT_FIELDS)}
 
 
 def to_frame(points: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -294,6 +300,8 @@ class PartBuilder:
             raise ValueError(f"build must be one of {BUILDS}, got {build!r}")
         self.build = build
         self.model, self.variant, self.config = model, variant, model.config
+        info = info_from_hparams(self.hparams(), "the base")
+        self.num_modes, self.feature_dim = info.num_modes, info.feature_dim
         self.on_batch = on_batch  # called with each batch's windows before its forward
         self.categories = TARGET_CATEGORIES[agents]
         self.with_gt, self.device, self.windows_per_batch = with_gt, device, windows_per_batch
@@ -307,6 +315,15 @@ class PartBuilder:
         self.track_ids: list[str] = []  # per sample
         self.failures: list[dict] = []
         self.timing = Timing()
+
+    #: What a sample and a scene keep of the latest frame beyond the mode fields.
+    latest_sample_fields: tuple[str, ...] = ("x_hist", "pos_hist", "head_hist", "mask_hist",
+                                             "target_nbr")
+    scene_fields: tuple[str, ...] = (*NBR_FIELDS, *PL_FIELDS)
+
+    def hparams(self) -> dict:
+        """The base's ``hyper_parameters`` (``model.bases.info_from_hparams`` reads them)."""
+        return self.config.to_hparams()
 
     # -- preparing ------------------------------------------------------------------------
 
@@ -366,8 +383,8 @@ class PartBuilder:
             ok = found >= 0
             ok[ok] = w["agent__predict_mask"][found[ok]].any(axis=1)
             frame_rows.append(np.where(ok, found, -1))
-        b, m, k = rows.size, v.num_frames, self.config.num_modes
-        h, d = v.eval_steps, self.config.hidden_dim
+        b, m, k = rows.size, v.num_frames, self.num_modes
+        h, d = v.eval_steps, self.feature_dim
         gt = gt_mask_rows = None
         if self.with_gt:
             gt_mask_rows = gt_mask[rows]
@@ -409,22 +426,33 @@ class PartBuilder:
             num_agents = int(window["agent__num_nodes"])
             num_pl = len(window["map_polygon__position"])
             rows = job.rows[f]
-            sel = np.flatnonzero(rows >= 0)
-            g = agent0 + rows[sel]
-            step = self.variant.frame_steps[f]
-            job.queries[sel, f] = out["mode_queries"][g]
-            job.pi[sel, f] = out["pi"][g]
-            job.loc[sel, f] = out["loc_refine"][g][:, :, self.variant.horizon_slice(step)]
-            job.origin[sel, f] = pos[g]
-            job.heading[sel, f] = head[g]
+            g = agent0 + rows[rows >= 0]
+            self._store(job, f, out["mode_queries"][g], out["pi"][g], out["loc_refine"][g],
+                        pos[g], head[g])
             if f == self.variant.num_frames - 1:
                 self._keep_latest(job, inputs, agent0, num_agents, pl0, num_pl)
             agent0 += num_agents
             pl0 += num_pl
-            job.pending -= 1
+        self._close_finished()
+        self.timing.extract += time.perf_counter() - start
+
+    def _store(self, job: _Scenario, f: int, queries: np.ndarray, pi: np.ndarray,
+               loc: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> None:
+        """Frame ``f``'s outputs for the job's targets present there (in target order):
+        queries [n, K, D], pi [n, K], loc [n, K, F, 2] in their frame at origin [n, 2],
+        heading [n]; ``loc`` is cut to the frame's part of the evaluation interval."""
+        sel = np.flatnonzero(job.rows[f] >= 0)
+        step = self.variant.frame_steps[f]
+        job.queries[sel, f] = queries
+        job.pi[sel, f] = pi
+        job.loc[sel, f] = loc[:, :, self.variant.horizon_slice(step)]
+        job.origin[sel, f] = origin
+        job.heading[sel, f] = heading
+        job.pending -= 1
+
+    def _close_finished(self) -> None:
         while self.open and self.open[0].pending == 0:
             self._close(self.open.pop(0))
-        self.timing.extract += time.perf_counter() - start
 
     def _keep_latest(self, job: _Scenario, inputs: DecoderInputs, agent0: int, num_agents: int,
                      pl0: int, num_pl: int) -> None:
@@ -467,18 +495,16 @@ class PartBuilder:
             "mode_queries": np.where(frame_mask[:, :, None, None], job.queries, 0.0),
             "frame_mask": frame_mask, "traj": traj, "pi": np.where(frame_mask[:, :, None],
                                                                    job.pi, 0.0),
-            "x_hist": job.latest["x_hist"], "pos_hist": job.latest["pos_hist"],
-            "head_hist": job.latest["head_hist"], "mask_hist": job.latest["mask_hist"],
-            "scene": np.full(len(job.track_id), len(self.scenes)),
-            "target_nbr": job.latest["target_nbr"], "category": job.category,
+            "scene": np.full(len(job.track_id), len(self.scenes)), "category": job.category,
+            **{k: job.latest[k] for k in self.latest_sample_fields},
         }
         if self.with_gt:
             local = to_frame(job.gt, origin, heading)
             sample["gt"] = np.where(job.gt_mask[..., None], local, 0.0)
             sample["gt_mask"] = job.gt_mask
-        scene = {k: job.latest[k] for k in (*NBR_FIELDS, *PL_FIELDS)}
-        floats = [sample[k] for k in ("mode_queries", "traj", "pi", "x_hist")]
-        floats += [scene["x_nbr"], scene["x_pl"]]
+        scene = {k: job.latest[k] for k in self.scene_fields}
+        floats = [sample[k] for k in ("mode_queries", "traj", "pi", "x_hist") if k in sample]
+        floats += [scene[k] for k in ("x_nbr", "x_pl") if k in scene]
         if not all(np.isfinite(a).all() for a in floats):
             self.failures.append({"scenario_id": job.scenario_id, "stage": "forward",
                                   "reason": "non-finite base outputs"})
@@ -492,17 +518,71 @@ class PartBuilder:
         """Run what is queued; -> the part's arrays (``write_part`` casts to store dtypes)."""
         while self.queue:  # only the plain build leaves windows queued
             self._flush(self._plan()[0])
-        shapes = field_shapes(self.variant, self.config, self.with_gt)
+        info = info_from_hparams(self.hparams(), "the base")
+        shapes = field_shapes(self.variant, info, self.with_gt)
         arrays: dict[str, np.ndarray] = {}
         for key in SAMPLE_FIELDS:
             if key in shapes:
                 arrays[key] = _stack([s[key] for s in self.samples], shapes[key])
-        for key in (*NBR_FIELDS, *PL_FIELDS):
+        for key in self.scene_fields:
             arrays[key] = _stack([s[key] for s in self.scenes], shapes[key])
         for key, rows in (("nbr_offset", "valid_nbr"), ("pl_offset", "orient_pl")):
-            counts = [len(s[rows]) for s in self.scenes]
+            counts = [len(s.get(rows, ())) for s in self.scenes]
             arrays[key] = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
         return arrays
+
+
+class MMTransPartBuilder(PartBuilder):
+    """``PartBuilder`` for an mmTransformer base: per frame it keeps the targets' proposal
+    features as the mode queries (``model.mmtrans.modes``), and nothing of the scene, since
+    mmTrans's aggregation decoder reads the features alone. A scenario's M windows run as
+    one batch (the ``shared`` build's rule; mmTrans has no other)."""
+
+    latest_sample_fields = POSE_FIELDS
+    scene_fields = ()
+
+    def __init__(self, model: MMTransformer, regions: Tensor, *args, **kwargs):
+        self.regions = regions
+        super().__init__(model, *args, **kwargs)
+
+    def hparams(self) -> dict:
+        return {"base": MMTRANS, **dataclasses.asdict(self.config),
+                "regions": self.regions.tolist()}
+
+    def _flush(self, count: int) -> None:
+        batch, self.queue = self.queue[:count], self.queue[count:]
+        if self.on_batch is not None:
+            self.on_batch([w for _, _, w in batch])
+        start = time.perf_counter()
+        windows = [w for _, _, w in batch]
+        first = np.cumsum([0] + [int(w["agent__num_nodes"]) for w in windows[:-1]])
+        rows = [f0 + job.rows[f][job.rows[f] >= 0] for f0, (job, f, _) in zip(first, batch,
+                                                                                strict=True)]
+        out = mode_features(self.model, collate(windows), torch.from_numpy(np.concatenate(rows)))
+        out = [t.float().cpu().numpy() for t in out]
+        self.timing.forward += time.perf_counter() - start
+        start = time.perf_counter()
+        ends = np.cumsum([len(r) for r in rows])
+        t = self.variant.num_historical_steps
+        for (job, f, window), a, b in zip(batch, ends - [len(r) for r in rows], ends,
+                                          strict=True):
+            features, trajectories, logits, origin, theta = (x[a:b] for x in out)
+            self._store(job, f, features, logits, trajectories, origin, theta)
+            if f == self.variant.num_frames - 1:  # every target is present at the latest frame
+                steps = slice(t - MMTRANS_POSE_STEPS, t)
+                job.latest = {"pos_hist": window["agent__position"][job.rows[f], steps, :2],
+                              "head_hist": window["agent__heading"][job.rows[f], steps],
+                              "mask_hist": window["agent__valid_mask"][job.rows[f], steps]}
+        self._close_finished()
+        self.timing.extract += time.perf_counter() - start
+
+
+def part_builder(model: torch.nn.Module, base: BaseInfo, *args, **kwargs) -> PartBuilder:
+    """The builder of ``base``'s kind; ``args``/``kwargs`` are ``PartBuilder``'s after ``model``."""
+    if base.kind == MMTRANS:
+        regions = torch.tensor(base.hparams["regions"], dtype=torch.float32)
+        return MMTransPartBuilder(model, regions, *args, **kwargs)
+    return PartBuilder(model, *args, **kwargs)
 
 
 def _stack(parts: list[np.ndarray], trailing: tuple) -> np.ndarray:
@@ -557,8 +637,9 @@ def build_part(task: PartTask, on_batch: Callable[[list[dict]], None] | None = N
     model = load_model(task.base_ckpt, task.base_sha256, device)
     shards = shard_store(task.shards, task.split)
     variant = get_variant(task.variant)
-    builder = PartBuilder(model, variant, task.agents, task.split != "test", device,
-                          task.windows_per_batch, on_batch, task.batch_edges, task.build)
+    builder = part_builder(model, base_info(task.base_ckpt), variant, task.agents,
+                           task.split != "test", device, task.windows_per_batch, on_batch,
+                           task.batch_edges, task.build)
     for i in task.scenarios:
         sid = shards.scenario_ids[i]
         try:

@@ -43,7 +43,7 @@ from pipeline.evaluate.errors import (
     check_probabilities,
     check_shape,
 )
-from pipeline.evaluate.metrics import MISS_THRESHOLD_M, summarise
+from pipeline.evaluate.metrics import MISS_THRESHOLD_M, kept_agents, summarise
 
 #: The reference's metric names, in its order: without probabilities only the first three.
 AV1_METRICS: tuple[str, ...] = ("minADE", "minFDE", "MR")
@@ -144,3 +144,29 @@ def _count(name: str, value: int) -> int:
     if count < 1:
         raise EvaluationError(f"{name} must be a positive integer, got {count}")
     return count
+
+
+def av1_agent_metrics(traj: NDArray, prob: NDArray, gt: NDArray, gt_mask: NDArray | None = None,
+                      miss_threshold: float = MISS_THRESHOLD_M) -> dict[str, NDArray]:
+    """``pipeline.evaluate.metrics.agent_metrics``'s interface on AV1's metrics: each of its
+    ``METRICS`` over the kept agents of ``traj [S, K, H, 2]``, ``prob [S, K]``, ``gt [S, H, 2]``.
+
+    AV1 scores every one of the H steps, so a kept agent (one with a valid step) must have
+    them all; agents without any are dropped, as the AV2 metrics do.
+    """
+    traj, gt = _float64("trajectories", traj), _float64("ground truth", gt)
+    check_shape("trajectories", traj, (None, None, None, 2))
+    s, k, h, _ = traj.shape
+    mask = np.ones((s, h), dtype=bool) if gt_mask is None else np.asarray(gt_mask, dtype=bool)
+    check_shape("ground-truth mask", mask, (s, h))
+    kept = kept_agents(mask)
+    partial = np.flatnonzero(kept & ~mask.all(axis=1))
+    if partial.size:
+        raise EvaluationError(f"{partial.size} agents lack ground truth at some of the {h} "
+                              f"scored steps (first: row {partial[0]}); AV1 scores every step")
+    traj, prob, gt = traj[kept], _float64("probabilities", prob)[kept], gt[kept]
+    six = av1_sequence_metrics(traj, prob, gt, k, h, miss_threshold)
+    one = av1_sequence_metrics(traj, prob, gt, 1, h, miss_threshold)
+    return {"minADE6": six["minADE"], "minFDE6": six["minFDE"], "MR6": six["MR"],
+            "brier_minFDE6": six["brier-minFDE"], "minADE1": one["minADE"],
+            "minFDE1": one["minFDE"]}

@@ -30,8 +30,9 @@ from model.aggregation.checkpoint import (
     load_aggregation,
 )
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import check_base_variant, read_base_config, sha256_file
-from model.config import QCNetConfig
+from model.bases import BaseInfo, base_info
+from model.checkpoint import sha256_file
+from model.mmtrans.aggregation import ProposalAggregation
 from model.variant import Variant, get_variant
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
@@ -124,7 +125,7 @@ def focal_indices(cache: QueryCache, batch_size: int) -> np.ndarray:
 class Learned:
     """A trained decoder and the input it reads (``model.aggregation.checkpoint.INPUTS``)."""
 
-    decoder: AggregationDecoder
+    decoder: AggregationDecoder | ProposalAggregation
     input: str
     select_split: str = "val"  # where its checkpoint was chosen
 
@@ -142,12 +143,11 @@ def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
     for start in tqdm(range(0, len(indices), batch_size), desc="eval-val", unit="batch"):
         both = ensemble.read(indices[start:start + batch_size])
         batch = both.primary
-        inputs = batch.inputs
         arrays = {"traj": batch.traj, "pi": batch.pi, "gt": batch.gt, "gt_mask": batch.gt_mask,
                   "frame_mask": batch.frame_mask,
-                  "origin": inputs.pos_hist[:, -1], "heading": inputs.head_hist[:, -1],
-                  "previous": inputs.pos_hist[:, -2],
-                  "previous_valid": inputs.mask_hist[:, -2] & inputs.mask_hist[:, -1]}
+                  "origin": batch.pos_hist[:, -1], "heading": batch.head_hist[:, -1],
+                  "previous": batch.pos_hist[:, -2],
+                  "previous_valid": batch.mask_hist[:, -2] & batch.mask_hist[:, -1]}
         if ensemble.members:
             arrays["members/traj"], arrays["members/pi"] = both.traj[:, :, -1], both.pi[:, :, -1]
         for name, learned in decoders.items():
@@ -163,7 +163,7 @@ def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
 
 
 def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
-                  member_shas: list[str] | None = None, base: QCNetConfig | None = None
+                  member_shas: list[str] | None = None, base: BaseInfo | None = None
                   ) -> dict[str, Learned]:
     """Row name (``report.learned_row``) -> decoder. Refuses decoders trained on another base
     or variant (and, given the ``base`` configuration, on another architecture), and
@@ -233,11 +233,9 @@ def open_val(args: EvalSpec, variant: Variant) -> tuple[EnsembleCache, list[dict
     return cache, members if args.ensemble_base_ckpts else []
 
 
-def check_base(path: Path, variant: Variant) -> QCNetConfig:
-    """The base's configuration, refused unless it fits ``variant`` (before any forward)."""
-    config = read_base_config(path)
-    check_base_variant(config, variant, path)
-    return config
+def check_base(path: Path, variant: Variant) -> BaseInfo:
+    """The base (QCNet or mmTrans), refused unless it fits ``variant`` (before any forward)."""
+    return base_info(path, variant)
 
 
 def selection(base_ckpt: Path, decoders: dict[str, Learned], scored: str) -> dict:

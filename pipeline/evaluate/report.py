@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from model.metrics import COLLAPSE_MAX_FDE_RATIO, COLLAPSE_MIN_EFFECTIVE_MODES_SHARE
 from model.variant import Variant
+from pipeline.evaluate.av1_metrics import av1_agent_metrics
 from pipeline.evaluate.baselines import BASELINES, softmax
 from pipeline.evaluate.bootstrap import (
     LEVEL,
@@ -133,6 +134,11 @@ PAPER_TABLES: dict[str, dict[str, Any]] = {
                      ("+ TempEns w/ LearnAgg", (0.48, 0.94, 0.0957), LEARNED_ADD),
                      ("+ ModelEns & TempEns w/ LearnAgg", (0.48, 0.94, 0.0952),
                       learned_row("dual", "add"))]},
+    "VIII": {"label": "tab:comparison-with-mmTrans-v2",
+             "title": "Ablation on alternative base models",
+             "setting": "mmTrans 20/30, AV1 validation set, evaluated on [4, 30)",
+             "rows": [("mmTrans", (0.62, 0.90, 0.0738), BASELINE),
+                      ("TempEns w/ LearnAgg + mmTrans", (0.61, 0.88, 0.0682), LEARNED_ADD)]},
 }
 PAPER_METRICS = ("minADE", "minFDE", "MissRate")
 
@@ -142,13 +148,26 @@ PAPER_BESIDE: dict[str, dict[str, str]] = {
     "50_60": {"trajectory_aggregation": "I", "learned_aggregation": "II", "main": "III",
               "ensembling": "VII"},
     "40_70": {"main": "IV"},
+    "av1_20_30": {"main": "VIII"},
 }
 #: Shown at the end of the report unless one of our tables already has it beside it.
 PAPER_CONTEXT: dict[str, tuple[str, ...]] = {"50_60": ("VII",), "40_70": ("V",)}
 
+#: How each dataset's metrics are computed (the first of the conventions).
+METRIC_SOURCES = {
+    "av2": "Metrics use av2's own functions (compute_ade, compute_fde, "
+           "compute_is_missed_prediction, compute_brier_fde) on the focal agent, over the "
+           "evaluation interval only.",
+    "av1": "Metrics follow argoverse-api's get_displacement_errors_and_miss_rate "
+           "(pipeline.evaluate.av1_metrics, checked against it) on the AGENT, over the "
+           "evaluation interval only, every step of it scored; minADE1 / minFDE1 are its "
+           "metrics with one guess, the most probable.",
+}
+DATASET_LABELS = {"av2": "Argoverse 2", "av1": "Argoverse 1"}
+#: Each dataset's per-agent metrics (the same ``METRICS``, its benchmark's definitions).
+SCORERS = {"av2": agent_metrics, "av1": av1_agent_metrics}
+
 CONVENTIONS = (
-    "Metrics use av2's own functions (compute_ade, compute_fde, compute_is_missed_prediction, "
-    "compute_brier_fde) on the focal agent, over the evaluation interval only.",
     "minFDE6: smallest final displacement over the 6 modes; minADE6 is the ADE of that same "
     "minFDE mode (AV2's and the reference's convention), not the smallest ADE over modes.",
     f"MR6: share of scenarios with minFDE6 > {MISS_THRESHOLD_M:g} m. brier-minFDE6: minFDE6 + "
@@ -156,8 +175,8 @@ CONVENTIONS = (
     "minADE1 / minFDE1: the most probable mode's ADE / FDE.",
     "Missing ground-truth steps: scored on valid steps only, the final step is the last valid "
     "one; agents with no valid step are dropped (the same agents for every method).",
-    "Trajectory-level aggregation pools the 10 frames x 6 candidates with a per-frame softmax "
-    "divided by 10; K-means clusters endpoints (deterministic greedy k-means++ seeding, then "
+    "Trajectory-level aggregation pools the M frames x 6 candidates with a per-frame softmax "
+    "divided by M; K-means clusters endpoints (deterministic greedy k-means++ seeding, then "
     "Lloyd); NMS suppresses endpoints within 2.5 m and fills up with the best suppressed ones.",
     "Paired differences are method - baseline per scenario, averaged; intervals are bootstrap "
     "percentile intervals over scenarios, one fixed set of resamples for every row.",
@@ -238,6 +257,7 @@ def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray
     if not kept.any():
         raise EvaluationError(f"no scenario of the {dataset.split} split has a valid "
                               "ground-truth step; is this the test split?")
+    score = SCORERS[variant.dataset.name]
 
     parts: dict[str, list[AgentMetrics]] = {}
     for lo in range(0, s, chunk):
@@ -259,7 +279,7 @@ def evaluate(variant: Variant, candidates: NDArray, logits: NDArray, gt: NDArray
         for name, (traj, lg) in learned.items():
             preds[name] = (traj[sl], softmax(lg[sl]))
         for name, (traj, prob) in preds.items():
-            parts.setdefault(name, []).append(agent_metrics(traj, prob, gt[sl], mask[sl]))
+            parts.setdefault(name, []).append(score(traj, prob, gt[sl], mask[sl]))
     rows = {name: {metric: np.concatenate([p[metric] for p in chunks]) for metric in METRICS}
             for name, chunks in parts.items()}
     ids = [sid for sid, keep in zip(scenario_ids, kept, strict=True) if keep]
@@ -331,7 +351,8 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
     beside = PAPER_BESIDE.get(variant.name, {})
     shown = {beside[t] for t in tables if t in beside}
     return {
-        "variant": {"name": variant.name, "observed_steps": variant.num_historical_steps,
+        "variant": {"name": variant.name, "dataset": variant.dataset.name,
+                    "observed_steps": variant.num_historical_steps,
                     "predicted_steps": variant.num_future_steps, "frames": variant.num_frames,
                     "modes": variant.num_modes, "evaluated_steps": variant.eval_steps,
                     "eval_interval": list(variant.eval_interval)},
@@ -339,7 +360,7 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
         "ensemble_members": [dict(m) for m in ensemble_members],
         "num_scenarios_scored": int(len(rows[baseline][METRICS[0]])),
         "num_scenarios_dropped": num_dropped,
-        "conventions": list(CONVENTIONS),
+        "conventions": [METRIC_SOURCES[variant.dataset.name], *CONVENTIONS],
         "baseline": baseline,
         "methods": {name: {"label": METHOD_LABELS.get(name, name), "kind": _kind(name),
                            "means": summarise({m: r[m] for m in METRICS})}
@@ -358,10 +379,10 @@ def build_report(variant: Variant, rows: Mapping[str, Mapping[str, NDArray]], *,
 
 
 TABLE_TITLES = {
-    "trajectory_aggregation": "Trajectory-level aggregation (laid out like the paper's Table I)",
-    "learned_aggregation": "Learning-based aggregation operations (like the paper's Table II)",
-    "main": "Main comparison (like the paper's Table III)",
-    "ensembling": "Model and dual ensembling (like the paper's Table VII)",
+    "trajectory_aggregation": "Trajectory-level aggregation",
+    "learned_aggregation": "Learning-based aggregation operations",
+    "main": "Main comparison",
+    "ensembling": "Model and dual ensembling",
 }
 #: The ensembling table's columns: the paper's three metrics, then their paired differences.
 ENSEMBLE_METRICS = ("minADE6", "minFDE6", "MR6")
@@ -421,7 +442,7 @@ def _ensemble_rows(report: Mapping[str, Any], names: Sequence[str]) -> list[str]
 def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) -> str:
     """The report as Markdown; figure links are made relative to ``link_base`` if given."""
     v, d, b = report["variant"], report["dataset"], report["bootstrap"]
-    kind = "synthetic" if d["synthetic"] else "real Argoverse 2"
+    kind = "synthetic" if d["synthetic"] else f"real {DATASET_LABELS[v.get('dataset', 'av2')]}"
     lo, hi = v["eval_interval"]
     lines = [f"# Temporal ensembling, variant {v['name']}: {d['split']} report", "",
              f"- Base: observes {v['observed_steps']} steps, predicts {v['predicted_steps']}; "
@@ -443,7 +464,8 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
                      f"ensemble rows): {names}.")
     lines.append("")
     for key, table in report["tables"].items():
-        lines += [f"## {TABLE_TITLES[key]}", "", "*Ours:*", ""]
+        beside = f" (like the paper's Table {table['paper']['table']})" if table["paper"] else ""
+        lines += [f"## {TABLE_TITLES[key]}{beside}", "", "*Ours:*", ""]
         lines += _ensemble_rows(report, table["rows"]) if key == "ensembling" else _rows(
             report, table["rows"])
         lines.append("")
@@ -459,8 +481,9 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
     if report.get("contrasts"):
         lines += ["", "## The frames against the decoder's extra training", "",
                   "Each temporal decoder minus its control (the same recipe fed the latest "
-                  "frame alone), paired per scenario [95% interval]: what the 9 earlier "
-                  "frames add beyond training the decoder on the cache.", "",
+                  "frame alone), paired per scenario [95% interval]: what the "
+                  f"{v['frames'] - 1} earlier frames add beyond training the decoder on the "
+                  "cache.", "",
                   "| Method - control | " + " | ".join(METRIC_LABELS[m] for m in METRICS)
                   + " |", "|---" * (len(METRICS) + 1) + "|"]
         for name, c in report["contrasts"].items():

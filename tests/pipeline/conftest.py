@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from av1_testing import mmtrans_world
 from cache_testing import FIXTURES, cache_args, make_base
 from shared_fixtures import require
 
@@ -60,3 +61,22 @@ def store32(workdir, base_ckpt, shards, scheduler) -> Path:
     assert main(cache_args(workdir / "cache32", base_ckpt, shards, "--dtype",
                                     "float32", "--scheduler", scheduler)) == 0
     return workdir / "cache32" / "50_60" / "val.zarr"
+
+
+@pytest.fixture(scope="session")
+def mmtrans_base(tmp_path_factory) -> tuple[Path, Path, torch.nn.Module]:
+    """Hand-made AV1 sequences (3 train, 3 val), their shards and a random mmTransformer base:
+    (shards, base checkpoint, the base in eval mode)."""
+    return mmtrans_world(tmp_path_factory.mktemp("av1"), train=3, val=3)
+
+
+@pytest.fixture(scope="session")
+def mmtrans_caches(mmtrans_base) -> Path:
+    """The mmTrans base's train and val caches (float32, so reruns compare exactly); the root."""
+    shards, ckpt, _ = mmtrans_base
+    root = shards.parent / "cache"
+    for split in ("train", "val"):
+        assert main(["cache-queries", "--variant", "av1_20_30", "--split", split,
+                     "--base-ckpt", str(ckpt), "--shards", str(shards), "--out", str(root),
+                     "--dtype", "float32", "--workers", "1"]) == 0
+    return root

@@ -46,8 +46,8 @@ def test_provenance_is_required(make_decoder, tmp_path):
 
 def test_reads_the_base_decoder(base, tmp_path):
     path = save_base(base, tmp_path / "base.ckpt")
-    config, state = read_base_decoder(path)
-    assert config == base.config
+    info, state = read_base_decoder(path)
+    assert info.kind == "qcnet" and info.config == base.config
     reference = base.decoder.state_dict()
     assert state.keys() == reference.keys()
     assert all(torch.equal(state[k], reference[k]) for k in state)

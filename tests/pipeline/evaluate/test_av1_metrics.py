@@ -137,3 +137,31 @@ def test_steps_past_the_horizon_are_not_read():
     gt[:, 4:] = np.nan
     traj[:, :, 4:] = np.inf
     assert np.isfinite(list(av1_metrics(traj, prob, gt, 6, 4).values())).all()
+
+
+def test_agent_metrics_are_the_reference_with_six_guesses_and_with_one(cases):
+    """eval-val's per-agent interface on AV1: six guesses, and the most probable one."""
+    from pipeline.evaluate.av1_metrics import av1_agent_metrics
+
+    runs = {r["name"]: r["per_sequence"] for r in RUNS}
+    six, one = (runs[f"random/random_prob_softmax/g{g}/h30/t2"] for g in (6, 1))
+    got = av1_agent_metrics(cases["random_trajectories"], cases["random_prob_softmax"],
+                            cases["random_gt"])
+    for ours, theirs, run in (("minADE6", "minADE", six), ("minFDE6", "minFDE", six),
+                              ("MR6", "MR", six), ("brier_minFDE6", "brier-minFDE", six),
+                              ("minADE1", "minADE", one), ("minFDE1", "minFDE", one)):
+        np.testing.assert_allclose(got[ours], run[theirs], rtol=1e-9, atol=1e-9, err_msg=ours)
+
+
+def test_agent_metrics_drop_empty_agents_and_refuse_partial_ones(cases):
+    from pipeline.evaluate.av1_metrics import av1_agent_metrics
+
+    traj, prob, gt = (cases[k][:4] for k in ("random_trajectories", "random_prob_softmax",
+                                              "random_gt"))
+    mask = np.ones(gt.shape[:2], dtype=bool)
+    mask[1] = False  # no ground truth at all: dropped
+    got = av1_agent_metrics(traj, prob, gt, mask)
+    assert len(got["minFDE6"]) == 3
+    mask[2, 5] = False
+    with pytest.raises(EvaluationError, match=r"1 agents lack ground truth .* \(first: row 2\)"):
+        av1_agent_metrics(traj, prob, gt, mask)

@@ -112,8 +112,8 @@ def test_eval_refuses_a_split_without_ground_truth(world):
 
 def test_submit_writes_a_valid_av2_submission(world):
     base, ckpts = world
-    config, state = read_base_decoder(ckpts["base40"])
-    decoder = AggregationDecoder(config, "add", V40_70.horizon_slice(V40_70.latest_step))
+    info, state = read_base_decoder(ckpts["base40"])
+    decoder = AggregationDecoder(info.config, "add", V40_70.horizon_slice(V40_70.latest_step))
     init_from_base(decoder, state)
     agg = save_aggregation(decoder, base / "agg40.ckpt", {
         "variant": "40_70", "base_sha256": sha256_file(ckpts["base40"]),

@@ -1,0 +1,92 @@
+"""What the stages see of a frozen base, whatever its kind (QCNet or mmTransformer).
+
+A stage reads a base checkpoint through ``base_info`` (its kind, its architecture's
+hyperparameters as a cache's provenance records them, and the shapes it produces) and runs
+it through the kind's own code: QCNet's encoder and decoder (``model.qcnet``), mmTrans's
+scenes and proposals (``model.mmtrans.modes``). Only the kind's checkpoint format, its
+mode features and its decoder differ; the shards, the cache's store, the aggregation's
+training loop and the evaluation are shared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from model.base import MMTRANS, QCNET
+from model.checkpoint import (
+    BaseMismatchError,
+    CheckpointError,
+    check_base_variant,
+    checkpoint_kind,
+    load_base,
+    read_checkpoint,
+)
+from model.config import QCNetConfig
+from model.mmtrans.checkpoint import load_mmtrans, read_mmtrans_config
+from model.variant import Variant
+
+
+@dataclass(frozen=True)
+class BaseInfo:
+    """A base checkpoint as the stages need it, read without building the model."""
+
+    kind: str  # model.base.BASE_KINDS
+    hparams: dict[str, Any]  # the architecture (a cache's ``base_hparams``)
+    history_steps: int  # T
+    future_steps: int  # F
+    num_modes: int  # K
+    feature_dim: int  # D of the mode features a cache stores per frame and mode
+    config: Any  # QCNetConfig or MMTransConfig
+
+    def check_variant(self, variant: Variant, source: str | os.PathLike) -> None:
+        """Raise ``BaseMismatchError`` unless the base runs ``variant``'s windows."""
+        if self.kind == QCNET:
+            check_base_variant(self.config, variant, source)
+            return
+        have = (self.history_steps, self.future_steps, self.num_modes)
+        want = (variant.num_historical_steps, variant.num_future_steps, variant.num_modes)
+        if have != want:
+            raise BaseMismatchError(
+                f"{source}: the {self.kind} base observes {have[0]} steps and predicts "
+                f"{have[2]} modes of {have[1]}; variant {variant.name} needs {want[0]}, "
+                f"{want[2]} modes of {want[1]}")
+
+
+def info_from_hparams(hparams: dict[str, Any], source: str | os.PathLike) -> BaseInfo:
+    """``BaseInfo`` from a checkpoint's ``hyper_parameters`` (``CheckpointError`` if unusable)."""
+    kind = checkpoint_kind({"state_dict": {}, "hyper_parameters": hparams}, source)
+    if kind == MMTRANS:
+        config, regions = read_mmtrans_config(hparams, source)
+        stored = {"base": MMTRANS, **dataclasses.asdict(config), "regions": regions.tolist()}
+        return BaseInfo(MMTRANS, stored, config.history_steps, config.future_steps,
+                        config.num_modes, config.proposal_dim, config)
+    try:
+        config = QCNetConfig.from_hparams(hparams)
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{source}: unusable hyper_parameters: {err}") from err
+    return BaseInfo(QCNET, config.to_hparams(), config.num_historical_steps,
+                    config.num_future_steps, config.num_modes, config.hidden_dim, config)
+
+
+def base_info(path: str | os.PathLike, variant: Variant | None = None) -> BaseInfo:
+    """The base checkpoint at ``path``, checked against ``variant`` when given."""
+    ckpt = read_checkpoint(path, trusted=False)
+    checkpoint_kind(ckpt, path)
+    info = info_from_hparams(dict(ckpt["hyper_parameters"]), path)
+    if variant is not None:
+        info.check_variant(variant, path)
+    return info
+
+
+def load_frozen(path: str | os.PathLike, variant: Variant | None = None
+                ) -> tuple[torch.nn.Module, BaseInfo]:
+    """The base at ``path`` built and loaded strictly, in eval mode on CPU, with its info."""
+    info = base_info(path, variant)
+    if info.kind == MMTRANS:
+        return load_mmtrans(path)[0], info
+    return load_base(path), info
