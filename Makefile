@@ -151,6 +151,39 @@ demo-ensemble: demo
 	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory train-bases cache-ensemble \
 		train-agg-ensemble eval-ensemble $(DEMO)
 
+# The paper's Table VIII on a synthetic Argoverse 1 world of its own seed (docs/av1.md): an
+# mmTransformer base chosen on `select` (carved from train), its caches, TempEns `add` and
+# its latest-only control, each chosen on `select`, then reports/av1-val.md scored on val.
+# Each stage skips work already done, so a second run only writes the report again.
+AV1_DEMO ?= $(DATA)/demo-av1
+AV1_SEED ?= 7101
+AV1_WORLD_ARGS ?= --train 600 --val 300 --test 0
+AV1_BASE_ARGS ?= --epochs 6 --max-train-windows 1200 --batch-size 8
+AV1_ENV := OMP_NUM_THREADS=1
+AV1_CKPT := $(AV1_DEMO)/checkpoints/base-mmtrans/base.ckpt
+AV1_SHARED := --variant av1_20_30 --base-ckpt $(AV1_CKPT) --cache $(AV1_DEMO)/cache
+.PHONY: demo-av1
+demo-av1: $(STAMP)
+	$(AV1_ENV) $(TEMPENS) synth --format av1 --out $(AV1_DEMO)/av1-synth --seed $(AV1_SEED) \
+		$(AV1_WORLD_ARGS)
+	$(AV1_ENV) $(TEMPENS) shards --format av1 --root $(AV1_DEMO)/av1-synth \
+		--out $(AV1_DEMO)/shards --select-fraction 0.2
+	$(AV1_ENV) $(TEMPENS) train-base --base mmtrans --variant av1_20_30 \
+		--shards $(AV1_DEMO)/shards --out $(dir $(AV1_CKPT)) --select-split select \
+		--accelerator cpu --devices 2 $(AV1_BASE_ARGS)
+	for split in train select val; do $(AV1_ENV) $(TEMPENS) cache-queries --variant av1_20_30 \
+		--split $$split --base-ckpt $(AV1_CKPT) --shards $(AV1_DEMO)/shards \
+		--out $(AV1_DEMO)/cache || exit 1; done
+	$(AV1_ENV) $(TEMPENS) train-agg $(AV1_SHARED) --agg add --select-split select \
+		--out $(AV1_DEMO)/checkpoints/agg-add
+	$(AV1_ENV) $(TEMPENS) train-agg $(AV1_SHARED) --agg add --input latest \
+		--select-split select --out $(AV1_DEMO)/checkpoints/agg-latest-add
+	$(AV1_ENV) $(TEMPENS) eval-val --variant av1_20_30 --split val --base-ckpt $(AV1_CKPT) \
+		--cache $(AV1_DEMO)/cache --shards $(AV1_DEMO)/shards \
+		--agg-ckpts $(AV1_DEMO)/checkpoints/agg-add/agg.ckpt \
+		$(AV1_DEMO)/checkpoints/agg-latest-add/agg.ckpt \
+		--av2-root $(AV1_DEMO)/av1-synth --name av1-val --out $(REPORTS)
+
 # The reproduction study (docs/repro.md): its own world, a base chosen on a split carved from
 # train, caches of every scenario, the decoders, and reports/repro/. Resumable: a second run
 # only rebuilds the report. REPRO_PROFILE=gpu is the larger study for a machine with a GPU;
@@ -193,4 +226,5 @@ bench-online: $(STAMP)
 	$(TEMPENS) bench-online --out $(BENCH)/online.json
 
 clean:
-	rm -rf $(addprefix $(DATA)/,av2-synth av2-synth-report shards cache checkpoints bench demo)
+	rm -rf $(addprefix $(DATA)/,av2-synth av2-synth-report shards cache checkpoints bench demo \
+		demo-av1)

@@ -109,7 +109,7 @@ def test_cache_of_another_base(base: Path, tmp_path: Path) -> None:
         root = zarr.open_group(str(tmp_path / "cache" / "50_60" / f"{split}.zarr"), mode="w",
                                zarr_format=3)
         root.attrs.put({"kind": KIND, "complete": True, **provenance(
-            V50_60, split, "0" * 64, tiny_base_config(V50_60), "shards")})
+            V50_60, split, "0" * 64, tiny_base_config(V50_60).to_hparams(), "shards")})
     message = one_line_error(tempens(*train_agg(base, tmp_path / "cache", tmp_path)),
                              "train-agg")
     assert "built from other inputs: base_sha256" in message

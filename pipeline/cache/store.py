@@ -33,6 +33,11 @@ valid_nbr                 [N]                 nbr    valid at T-1
 x_pl, pos_pl, orient_pl   [P, D], [P, 2], [P] pl     polygon embeddings and poses
 ========================  ==================  =====  ==========================================
 
+A cache of an mmTransformer base (``base_hparams["base"] == "mmtrans"``) holds the same
+per-sample mode fields, its proposal features [M, K, 2H] as ``mode_queries``, and of the
+latest frame only ``pos_hist``, ``head_hist``, ``mask_hist`` over the last two steps
+(``stored_fields``): its aggregation decoder reads no scene. Its scenes have no rows.
+
 Dtypes: embeddings and mode queries in float16 (``EMBEDDING_FIELDS``; the tests show the
 decoder rerun from float16 moves minADE/minFDE by < 1e-3 m); everything geometric stays
 float32: city coordinates (~1e3-1e4 m) lose decimetres in float16, and ``traj`` feeds the

@@ -139,28 +139,36 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
                 resume=True, resume_from=REPO_ROOT / run.resume_from if run.resume_from else None),
                 base))
         lagged = (f"{v}-lag1",) if profile.consistency else ()
+        caches = []
         for name, split in [*((v, s) for s in ("train", SELECT_SPLIT, SCORED_SPLIT)),
                             *((lag, SCORED_SPLIT) for lag in lagged)]:
             limit = run.train_cache_limit if split == "train" else None
-            plan.append(Stage(f"cache-{name}-{split}", "cache-queries", CacheSpec(
+            caches.append(Stage(f"cache-{name}-{split}", "cache-queries", CacheSpec(
                 name, split, base, shards, cache, device=profile.cache_device, limit=limit),
                 cache / name / f"{split}.zarr"))
         decoders = [(f"train-agg-{v}-{suffix}", agg,
                      work / "checkpoints" / f"agg-{v}-{suffix}" / "agg.ckpt", extra)
                     for suffix, agg, extra in decoder_runs(run)]
-        for name, agg, ckpt, extra in decoders:
-            plan.append(Stage(name, "train-agg", TrainAggSpec(
-                cache, variant=v, agg=agg, base_ckpt=base, out=ckpt.parent,
-                seed=profile.agg_seed, epochs=profile.agg_epochs, select_split=SELECT_SPLIT,
-                accelerator=profile.accelerator, devices="1", **extra),
-                ckpt, single_process=True))
+        training = [Stage(name, "train-agg", TrainAggSpec(
+            cache, variant=v, agg=agg, base_ckpt=base, out=ckpt.parent,
+            seed=profile.agg_seed, epochs=profile.agg_epochs, select_split=SELECT_SPLIT,
+            accelerator=profile.accelerator, devices="1", **extra), ckpt, single_process=True)
+            for name, agg, ckpt, extra in decoders]
         control = tuple(ckpt for _, _, ckpt, extra in decoders if extra.get("input") == "latest")
         if profile.decisive_check and control:
-            plan.append(Stage(f"check-{v}-{SELECT_SPLIT}", "eval-val", EvalSpec(
-                base, cache, shards, variant=v, split=SELECT_SPLIT, agg_ckpts=control,
-                name=f"{v}-{SELECT_SPLIT}", av2_root=root, out=out,
-                n_resamples=profile.n_resamples, device=profile.cache_device),
-                out / f"{v}-{SELECT_SPLIT}.json"))
+            # The check needs only train's and select's caches and the control: it runs
+            # before the rest, so a base that fails it costs the least.
+            first = [c for c in caches if c.spec.split in ("train", SELECT_SPLIT)]
+            controls = [t for t in training if t.output in control]
+            plan += [*first, *controls, Stage(
+                f"check-{v}-{SELECT_SPLIT}", "eval-val", EvalSpec(
+                    base, cache, shards, variant=v, split=SELECT_SPLIT, agg_ckpts=control,
+                    name=f"{v}-{SELECT_SPLIT}", av2_root=root, out=out,
+                    n_resamples=profile.n_resamples, device=profile.cache_device),
+                out / f"{v}-{SELECT_SPLIT}.json")]
+            caches = [c for c in caches if c not in first]
+            training = [t for t in training if t not in controls]
+        plan += [*caches, *training]
         plan.append(Stage(f"eval-{v}", "eval-val", EvalSpec(
             base, cache, shards, variant=v, split=SCORED_SPLIT,
             agg_ckpts=tuple(ckpt for _, _, ckpt, _ in decoders),

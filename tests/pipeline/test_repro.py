@@ -188,8 +188,12 @@ def test_the_decisive_check_scores_the_control_on_select(tmp_path):
     plan = [s.name for s in stages(profile, tmp_path, tmp_path / "out", ["50_60"])]
     check = {s.name: s for s in stages(profile, tmp_path, tmp_path / "out", ["50_60"])}[
         "check-50_60-select"]
-    # After every decoder (the control among them), before val is scored.
-    assert plan.index("check-50_60-select") == plan.index("eval-50_60") - 1
+    # Right after what it reads (train's and select's caches, the control), before the rest.
+    i = plan.index("check-50_60-select")
+    assert plan[i - 3:i] == ["cache-50_60-train", "cache-50_60-select",
+                             "train-agg-50_60-latest-add"]
+    assert {"cache-50_60-val", "train-agg-50_60-add"} <= set(plan[i:])
+    assert plan[-1] == "eval-50_60"
     assert check.spec.split == "select" and len(check.spec.agg_ckpts) == 1
     assert check.spec.agg_ckpts[0].parent.name == "agg-50_60-latest-add"
     assert "check-50_60-select" not in [s.name for s in stages(TINY, tmp_path, tmp_path, ["50_60"])]
