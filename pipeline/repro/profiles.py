@@ -98,9 +98,10 @@ V2 = Profile(
     # 50_60: 24 epochs, then lengthened to 32 from the epoch-23 state (Amendment 3).
     runs=(VariantRun("50_60", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"),
-                     # Stage 2's base: epoch 22 of the run (reports/repro-v2/README.md).
-                     shipped=ShippedBase("data/weights/v2-base-50_60-s2023", "5b98cb7ef29b91"
-                                         "fc632a427b043f716c4f93e2fd5b2d62cce2634fadc7c7820d"),
+                     # Stage 2's base: epoch 31 of the lengthened run (Amendment 3,
+                     # reports/repro-v2/README.md).
+                     shipped=ShippedBase("data/weights/v2-base-50_60-s2023", "799944f47f6777"
+                                         "cef419dd5fc7fcd3cd27c154c2e5bb85e79ff1a868692f2f0a"),
                      resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt"),
           VariantRun("40_70", base_epochs=24, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"))),
