@@ -1,0 +1,38 @@
+"""The Makefile's chains call the commands as their parsers take them (``make -n``)."""
+
+from __future__ import annotations
+
+import shlex
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from pipeline.cli import command_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tempens_lines(target: str) -> list[list[str]]:
+    """The argument lists of every ``tempens`` call ``make -n target`` prints."""
+    out = subprocess.run(["make", "-n", "--no-print-directory", target], cwd=ROOT,
+                         capture_output=True, text=True, check=True).stdout
+    calls = []
+    for line in out.replace("\\\n", " ").splitlines():
+        words = shlex.split(line.replace("$split", "train").replace("; do", " ; do"))
+        while "tempens" in " ".join(words):
+            start = next(i for i, w in enumerate(words) if w.endswith("/tempens"))
+            rest = words[start + 1:]
+            stop = next((i for i, w in enumerate(rest) if w in (";", "||", "&&")), len(rest))
+            calls.append(rest[:stop])
+            words = rest[stop:]
+    return calls
+
+
+@pytest.mark.parametrize("target", ["demo-av1"])
+def test_every_call_of_the_chain_parses(target):
+    calls = tempens_lines(target)
+    assert [c[0] for c in calls] == ["synth", "shards", "train-base", "cache-queries",
+                                     "train-agg", "train-agg", "eval-val"]
+    for name, *args in calls:
+        command_parser(name).parse_args(args)  # exits (a SystemExit) on an unknown option
