@@ -33,7 +33,7 @@ TRAIN_AGG_ARGS ?=
 
 .PHONY: setup test lint synth synth-report shards train-base cache-queries train-agg \
 	train-aggs eval-val submit demo bench bench-shards bench-model bench-cache bench-agg \
-	bench-online replay gpu-check clean
+	bench-online bench-bases replay gpu-check clean
 
 setup: $(STAMP)
 
@@ -208,13 +208,16 @@ replay: $(STAMP)
 		--agg-ckpt $(CKPTS)/agg-$(VARIANT)-$(AGG)/agg.ckpt \
 		--out $(REPORTS)/replay-$(notdir $(SCENARIO)).gif
 
-bench: bench-shards bench-model bench-cache bench-agg bench-online
+bench: bench-shards bench-model bench-bases bench-cache bench-agg bench-online
 
 bench-shards: $(STAMP)
 	$(TEMPENS) bench-shards --out $(BENCH)/shards.json
 
 bench-model: $(STAMP)
 	$(TEMPENS) bench-model --out $(BENCH)/model.json
+
+bench-bases: $(STAMP)
+	$(TEMPENS) bench-bases --av1-shards $(AV1_DEMO)/shards --out $(BENCH)/bases.json
 
 bench-cache: $(STAMP)
 	$(TEMPENS) bench-cache --out $(BENCH)/cache.json
