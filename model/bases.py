@@ -10,7 +10,6 @@ training loop and the evaluation are shared.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -27,7 +26,7 @@ from model.checkpoint import (
     read_checkpoint,
 )
 from model.config import QCNetConfig
-from model.mmtrans.checkpoint import load_mmtrans, read_mmtrans_config
+from model.mmtrans.checkpoint import load_mmtrans, mmtrans_hparams, read_mmtrans_config
 from model.variant import Variant
 
 
@@ -62,9 +61,8 @@ def info_from_hparams(hparams: dict[str, Any], source: str | os.PathLike) -> Bas
     kind = checkpoint_kind({"state_dict": {}, "hyper_parameters": hparams}, source)
     if kind == MMTRANS:
         config, regions = read_mmtrans_config(hparams, source)
-        stored = {"base": MMTRANS, **dataclasses.asdict(config), "regions": regions.tolist()}
-        return BaseInfo(MMTRANS, stored, config.history_steps, config.future_steps,
-                        config.num_modes, config.proposal_dim, config)
+        return BaseInfo(MMTRANS, mmtrans_hparams(config, regions), config.history_steps,
+                        config.future_steps, config.num_modes, config.proposal_dim, config)
     try:
         config = QCNetConfig.from_hparams(hparams)
     except (TypeError, ValueError) as err:

@@ -10,13 +10,11 @@ Training is the base's region-based loss (``model.mmtrans.losses``) on the evalu
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from torch import Tensor, nn
 
 from model.aggregation.batch import CacheBatch
-from model.base import MMTRANS
+from model.mmtrans.checkpoint import mmtrans_hparams
 from model.mmtrans.config import MMTransConfig
 from model.mmtrans.losses import region_loss
 from model.mmtrans.proposal_head import ProposalHead
@@ -48,8 +46,7 @@ class ProposalAggregation(nn.Module):
     @property
     def base_hparams(self) -> dict:
         """The base's ``hyper_parameters`` (a cache's ``base_hparams``)."""
-        return {"base": MMTRANS, **dataclasses.asdict(self.config),
-                "regions": self.regions.tolist()}
+        return mmtrans_hparams(self.config, self.regions)
 
     def forward(self, batch: CacheBatch) -> dict[str, Tensor]:
         return self.aggregate_decode(batch.mode_queries, batch.frame_mask)

@@ -23,12 +23,17 @@ from model.mmtrans.config import MMTransConfig
 from model.mmtrans.mmtransformer import MMTransformer
 
 
+def mmtrans_hparams(config: MMTransConfig, regions: torch.Tensor) -> dict[str, Any]:
+    """The ``hyper_parameters`` of an mmTransformer base: its kind, configuration and M
+    region centroids [M, 2] (what its checkpoint and a cache's provenance record)."""
+    return {"base": MMTRANS, **dataclasses.asdict(config), "regions": regions.tolist()}
+
+
 def save_mmtrans(model: MMTransformer, regions: torch.Tensor, path: str | os.PathLike,
                  extra_hparams: Mapping[str, Any] | None = None) -> Path:
     """Write ``model`` and its M region centroids [M, 2] at ``path`` (atomically);
     ``extra_hparams`` (provenance) must not name a configuration field."""
-    hparams = {"base": MMTRANS, **dataclasses.asdict(model.config),
-               "regions": regions.tolist()}
+    hparams = mmtrans_hparams(model.config, regions)
     clash = sorted(set(extra_hparams or {}) & set(hparams))
     if clash:
         raise ValueError(f"extra hyperparameters {clash} would override the model's own")

@@ -175,7 +175,7 @@ def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
     root = work / f"cache-{kind}"
     shutil.rmtree(cache_path(root, variant, args.split), ignore_errors=True)
     plan = plan_cache(cache_spec(args, variant, shards, ckpt, root, kind))
-    model = writer.load_model(str(ckpt), plan.attrs["base_sha256"], "cpu")  # loaded once
+    model, _ = writer.load_model(str(ckpt), plan.attrs["base_sha256"], "cpu")  # loaded once
     warm_up(model, plan.tasks[0], variant)
     plain = PlainForwards(model)
 

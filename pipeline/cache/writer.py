@@ -20,7 +20,6 @@ leaves no part, a rerun computes it again with the same batching and the same by
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import time
@@ -35,13 +34,12 @@ import zarr
 from torch import Tensor
 
 from model.base import MMTRANS, QCNET
-from model.bases import BaseInfo, base_info, info_from_hparams, load_frozen
+from model.bases import BaseInfo, info_from_hparams, load_frozen
 from model.batch import collate, to_device
 from model.budget import plan_batches, window_edges
 from model.config import QCNetConfig
 from model.frames import FrameTiming, encode_frames
 from model.graph import MAX_NEIGHBORS, radius_search
-from model.mmtrans.mmtransformer import MMTransformer
 from model.mmtrans.modes import mode_features
 from model.modules.decoder import DecoderInputs
 from model.qcnet import QCNet
@@ -70,7 +68,7 @@ TARGET_CATEGORIES: dict[str, tuple[int, ...]] = {"focal": (3,), "scored": (2, 3)
 BUILDS = ("shared", "plain")
 
 # Loaded once per worker process: (checkpoint sha256, device) -> model, (root, split) -> store.
-_MODELS: dict[tuple[str, str], QCNet] = {}
+_MODELS: dict[tuple[str, str], tuple[torch.nn.Module, BaseInfo]] = {}
 _SHARDS: dict[tuple[str, str], ShardStore] = {}
 
 
@@ -141,11 +139,13 @@ class _Scenario:
     pending: int = 0  # windows not yet run
 
 
-def load_model(path: str, sha256: str, device: str) -> torch.nn.Module:
-    """The base (QCNet or mmTransformer) in eval mode on ``device``, loaded once per process."""
+def load_model(path: str, sha256: str, device: str) -> tuple[torch.nn.Module, BaseInfo]:
+    """The base (QCNet or mmTransformer) in eval mode on ``device`` and its info, loaded once
+    per process."""
     key = (sha256, device)
     if key not in _MODELS:
-        _MODELS[key] = load_frozen(path)[0].to(device)
+        model, info = load_frozen(path)
+        _MODELS[key] = model.to(device), info
     return _MODELS[key]
 
 
@@ -295,13 +295,15 @@ class PartBuilder:
     def __init__(self, model: QCNet, variant: Variant, agents: str, with_gt: bool,
                  device: str, windows_per_batch: int | None,
                  on_batch: Callable[[list[dict]], None] | None = None,
-                 batch_edges: int | None = None, build: str = "shared"):
+                 batch_edges: int | None = None, build: str = "shared",
+                 base: BaseInfo | None = None):
         if build not in BUILDS:
             raise ValueError(f"build must be one of {BUILDS}, got {build!r}")
         self.build = build
         self.model, self.variant, self.config = model, variant, model.config
-        info = info_from_hparams(self.hparams(), "the base")
-        self.num_modes, self.feature_dim = info.num_modes, info.feature_dim
+        # The base's shapes; a QCNet's follow from its own configuration.
+        self.base = base or info_from_hparams(model.config.to_hparams(), "the base")
+        self.num_modes, self.feature_dim = self.base.num_modes, self.base.feature_dim
         self.on_batch = on_batch  # called with each batch's windows before its forward
         self.categories = TARGET_CATEGORIES[agents]
         self.with_gt, self.device, self.windows_per_batch = with_gt, device, windows_per_batch
@@ -320,10 +322,6 @@ class PartBuilder:
     latest_sample_fields: tuple[str, ...] = ("x_hist", "pos_hist", "head_hist", "mask_hist",
                                              "target_nbr")
     scene_fields: tuple[str, ...] = (*NBR_FIELDS, *PL_FIELDS)
-
-    def hparams(self) -> dict:
-        """The base's ``hyper_parameters`` (``model.bases.info_from_hparams`` reads them)."""
-        return self.config.to_hparams()
 
     # -- preparing ------------------------------------------------------------------------
 
@@ -518,8 +516,7 @@ class PartBuilder:
         """Run what is queued; -> the part's arrays (``write_part`` casts to store dtypes)."""
         while self.queue:  # only the plain build leaves windows queued
             self._flush(self._plan()[0])
-        info = info_from_hparams(self.hparams(), "the base")
-        shapes = field_shapes(self.variant, info, self.with_gt)
+        shapes = field_shapes(self.variant, self.base, self.with_gt)
         arrays: dict[str, np.ndarray] = {}
         for key in SAMPLE_FIELDS:
             if key in shapes:
@@ -540,14 +537,6 @@ class MMTransPartBuilder(PartBuilder):
 
     latest_sample_fields = POSE_FIELDS
     scene_fields = ()
-
-    def __init__(self, model: MMTransformer, regions: Tensor, *args, **kwargs):
-        self.regions = regions
-        super().__init__(model, *args, **kwargs)
-
-    def hparams(self) -> dict:
-        return {"base": MMTRANS, **dataclasses.asdict(self.config),
-                "regions": self.regions.tolist()}
 
     def _flush(self, count: int) -> None:
         batch, self.queue = self.queue[:count], self.queue[count:]
@@ -579,10 +568,8 @@ class MMTransPartBuilder(PartBuilder):
 
 def part_builder(model: torch.nn.Module, base: BaseInfo, *args, **kwargs) -> PartBuilder:
     """The builder of ``base``'s kind; ``args``/``kwargs`` are ``PartBuilder``'s after ``model``."""
-    if base.kind == MMTRANS:
-        regions = torch.tensor(base.hparams["regions"], dtype=torch.float32)
-        return MMTransPartBuilder(model, regions, *args, **kwargs)
-    return PartBuilder(model, *args, **kwargs)
+    builder = MMTransPartBuilder if base.kind == MMTRANS else PartBuilder
+    return builder(model, *args, base=base, **kwargs)
 
 
 def _stack(parts: list[np.ndarray], trailing: tuple) -> np.ndarray:
@@ -634,10 +621,10 @@ def build_part(task: PartTask, on_batch: Callable[[list[dict]], None] | None = N
     if task.threads:
         torch.set_num_threads(task.threads)
     device = resolve_device(task.device)
-    model = load_model(task.base_ckpt, task.base_sha256, device)
+    model, base = load_model(task.base_ckpt, task.base_sha256, device)
     shards = shard_store(task.shards, task.split)
     variant = get_variant(task.variant)
-    builder = part_builder(model, base_info(task.base_ckpt), variant, task.agents,
+    builder = part_builder(model, base, variant, task.agents,
                            task.split != "test", device, task.windows_per_batch, on_batch,
                            task.batch_edges, task.build)
     for i in task.scenarios:

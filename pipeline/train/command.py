@@ -17,7 +17,7 @@ from model.base import BASE_KINDS, MMTRANS, QCNET
 from model.checkpoint import CheckpointError, read_checkpoint, save_base
 from model.config import QCNetConfig
 from model.errors import InputError
-from model.mmtrans.checkpoint import read_mmtrans_config, save_mmtrans
+from model.mmtrans.checkpoint import mmtrans_hparams, read_mmtrans_config, save_mmtrans
 from model.mmtrans.config import MMTransConfig
 from model.variant import Variant, get_variant
 from pipeline.files import atomic_write
@@ -132,13 +132,14 @@ def hparams_for(spec: TrainBaseSpec) -> dict:
     recipe = RECIPES[spec.config]
     epochs = spec.epochs or recipe["epochs"]
     if spec.base == MMTRANS:
-        return mmtrans_hparams(spec, variant, epochs, spec.lr or recipe["lr"])
+        return mmtrans_training_hparams(spec, variant, epochs, spec.lr or recipe["lr"])
     config = QCNetConfig.for_variant(variant, size=spec.config).with_overrides(spec.overrides)
     config = dataclasses.replace(config, lr=spec.lr or recipe["lr"], T_max=epochs)
     return dataclasses.asdict(config)
 
 
-def mmtrans_hparams(spec: TrainBaseSpec, variant: Variant, epochs: int, lr: float) -> dict:
+def mmtrans_training_hparams(spec: TrainBaseSpec, variant: Variant, epochs: int,
+                             lr: float) -> dict:
     """An mmTransformer of the public size for ``variant``'s steps, with one training region
     per proposal fitted on the train split's endpoints (``--set`` is QCNet's only)."""
     if spec.overrides:
@@ -146,8 +147,8 @@ def mmtrans_hparams(spec: TrainBaseSpec, variant: Variant, epochs: int, lr: floa
     config = MMTransConfig(history_steps=variant.num_historical_steps,
                            future_steps=variant.num_future_steps, num_modes=variant.num_modes)
     regions = endpoint_regions(spec.shards, "train", variant, config.num_modes, spec.seed)
-    return {"base": MMTRANS, **dataclasses.asdict(config), "regions": regions.tolist(),
-            "lr": lr, "weight_decay": QCNetConfig.weight_decay, "T_max": epochs}
+    return {**mmtrans_hparams(config, regions), "lr": lr,
+            "weight_decay": QCNetConfig.weight_decay, "T_max": epochs}
 
 
 def recipe_of(spec: TrainBaseSpec) -> dict:
