@@ -103,7 +103,8 @@ V2 = Profile(
                      shipped=ShippedBase("data/weights/v2-base-50_60-s2023", "799944f47f6777"
                                          "cef419dd5fc7fcd3cd27c154c2e5bb85e79ff1a868692f2f0a"),
                      resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt"),
-          VariantRun("40_70", base_epochs=24, base_windows=2600, train_cache_limit=None,
+          # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4).
+          VariantRun("40_70", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"))),
     base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,
     protocol="docs/repro-v2.md", consistency=True, decisive_check=True)
