@@ -16,7 +16,6 @@ records every member's base sha256 and cache fingerprints.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import time
@@ -47,7 +46,7 @@ from model.mmtrans.aggregation import AGGREGATIONS as MMTRANS_AGGS
 from model.variant import Variant, get_variant
 from pipeline.aggregation.module import AggregationModule, CacheDataModule
 from pipeline.cache.dataset import RankedCacheDataset
-from pipeline.cache.reader import QueryCache
+from pipeline.cache.reader import QueryCache, cache_fingerprint
 from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import open_ensemble
 from pipeline.ensemble.dataset import EnsembleCacheDataset
@@ -89,15 +88,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "open at the paper's learning rate, docs/repro.md)")
     add_select_argument(parser)
     add_trainer_arguments(parser)
-
-
-def cache_fingerprint(cache: QueryCache) -> str:
-    """SHA-256 of a complete cache's root attributes.
-
-    They are deterministic (provenance, build options, per-part sample counts, failures) and
-    identify the cache's content; the store has no fingerprint attribute of its own.
-    """
-    return hashlib.sha256(json.dumps(cache.attrs, sort_keys=True).encode()).hexdigest()
 
 
 def open_split(root: Path, variant: Variant, split: str, base_sha: str, batch_size: int,
@@ -236,6 +226,9 @@ def train_agg(args: TrainAggSpec) -> Path:
         "agg": args.agg, "variant": variant.name, "base_sha256": base_sha,
         "cache_fingerprint": train_fps[0], "val_cache_fingerprint": val_fps[0],
         "input": args.input, "select_split": args.select_split, "agg_init": args.agg_init,
+        # What the selection split is, not just its name: its shards' fingerprint.
+        "select_shard_fingerprint": QueryCache(
+            cache_path(args.cache, variant, args.select_split)).attrs["shard_fingerprint"],
         "ensemble": [{"name": member_name(c), "base_sha256": sha, "cache_fingerprint": t,
                       "val_cache_fingerprint": v} for c, sha, t, v in zip(
                           args.ensemble_base_ckpts, member_shas, train_fps[1:], val_fps[1:],

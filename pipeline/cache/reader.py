@@ -14,6 +14,8 @@ to DataLoader worker processes.
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -304,3 +306,12 @@ def base_outputs(decoder: QCNetDecoder, batch: CacheBatch) -> dict[str, Tensor]:
     """Rerun a base decoder on a cached batch: its latest-frame outputs for the B targets
     (mode_queries [B, K, D], loc_refine [B, K, F, 2] in each target's latest frame, pi ...)."""
     return decoder.decode(batch.inputs, decoder.build_graph(batch.inputs))
+
+
+def cache_fingerprint(cache: QueryCache) -> str:
+    """SHA-256 of a complete cache's root attributes.
+
+    They are deterministic (provenance, build options, per-part sample counts, failures) and
+    identify the cache's content; the store has no fingerprint attribute of its own.
+    """
+    return hashlib.sha256(json.dumps(cache.attrs, sort_keys=True).encode()).hexdigest()

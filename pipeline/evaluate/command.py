@@ -32,9 +32,10 @@ from model.aggregation.checkpoint import (
 from model.aggregation.decoder import AggregationDecoder
 from model.bases import BaseInfo, base_info
 from model.checkpoint import sha256_file
+from model.errors import InputError
 from model.mmtrans.aggregation import ProposalAggregation
 from model.variant import Variant, get_variant
-from pipeline.cache.reader import QueryCache, expected_provenance
+from pipeline.cache.reader import QueryCache, cache_fingerprint, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import EnsembleCache, open_ensemble
 from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
@@ -59,7 +60,7 @@ from pipeline.options import (
     add_variant,
     spec_from_args,
 )
-from pipeline.shards.reader import ShardStore
+from pipeline.shards.reader import ShardStore, load_manifest
 
 FOCAL = 3  # AV2 TrackCategory.FOCAL_TRACK: the benchmark scores focal agents only
 
@@ -128,6 +129,7 @@ class Learned:
     decoder: AggregationDecoder | ProposalAggregation
     input: str
     select_split: str = "val"  # where its checkpoint was chosen
+    select_shards: str | None = None  # that split's shard fingerprint, when known
 
 
 @torch.inference_mode()
@@ -162,12 +164,30 @@ def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
             for k, v in parts.items()}
 
 
+def selection_shards(hparams: dict, cache_root: Path | None, variant: Variant) -> str | None:
+    """The shard fingerprint of the split a decoder was chosen on. train-agg records it; for a
+    decoder from before, it is read from ``cache_root``'s cache of that split when that is
+    the very cache the decoder was selected on (the same cache fingerprint), else unknown."""
+    if "select_shard_fingerprint" in hparams:
+        return hparams["select_shard_fingerprint"]
+    if cache_root is None:
+        return None
+    try:
+        cache = QueryCache(cache_path(cache_root, variant, hparams.get("select_split", "val")))
+    except InputError:  # no such cache here, or one of other code
+        return None
+    if cache_fingerprint(cache) != hparams.get("val_cache_fingerprint"):
+        return None
+    return cache.attrs["shard_fingerprint"]
+
+
 def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
-                  member_shas: list[str] | None = None, base: BaseInfo | None = None
-                  ) -> dict[str, Learned]:
+                  member_shas: list[str] | None = None, base: BaseInfo | None = None,
+                  cache_root: Path | None = None) -> dict[str, Learned]:
     """Row name (``report.learned_row``) -> decoder. Refuses decoders trained on another base
     or variant (and, given the ``base`` configuration, on another architecture), and
-    ensemble decoders trained with other bases than ``member_shas``."""
+    ensemble decoders trained with other bases than ``member_shas``. ``cache_root`` helps
+    name an older decoder's selection split (``selection_shards``)."""
     decoders = {}
     for path in paths:
         decoder, hparams = load_aggregation(path, expect_base_sha=base_sha)
@@ -184,7 +204,8 @@ def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
         name = learned_row(hparams["input"], hparams["agg"], hparams.get("agg_init", "zero"))
         if name in decoders:
             raise EvaluationError(f"{path}: a second decoder for the row {name}")
-        decoders[name] = Learned(decoder, hparams["input"], hparams.get("select_split", "val"))
+        decoders[name] = Learned(decoder, hparams["input"], hparams.get("select_split", "val"),
+                                 selection_shards(hparams, cache_root, variant))
     return decoders
 
 
@@ -238,14 +259,33 @@ def check_base(path: Path, variant: Variant) -> BaseInfo:
     return base_info(path, variant)
 
 
-def selection(base_ckpt: Path, decoders: dict[str, Learned], scored: str) -> dict:
-    """Which split chose each checkpoint (the base's from the ``metrics.json`` train-base
-    writes beside it; unknown for a base trained elsewhere), and the split scored."""
-    metrics = base_ckpt.parent / "metrics.json"
-    base = json.loads(metrics.read_text()).get("select_split", "val") if metrics.is_file() \
-        else None
-    return {"scored": scored, "base": base,
-            "decoders": {name: d.select_split for name, d in decoders.items()}}
+def world_seed(av2_root: Path | None) -> int | None:
+    """The seed of a synthetic world (its ``synth.json``); None for real data."""
+    record = None if av2_root is None else av2_root / "synth.json"
+    return json.loads(record.read_text())["seed"] if record and record.is_file() else None
+
+
+def selection(args: EvalSpec, decoders: dict[str, Learned]) -> dict:
+    """Which split chose each checkpoint and which one is scored, each named by what it is:
+    ``{"split", "shard_fingerprint", "world_seed"}``, the seed when those shards are among
+    ``args.shards``' (the scored world's). The base's comes from the ``metrics.json``
+    train-base writes beside it (None for a base trained elsewhere)."""
+    here = {load_manifest(p.parent)["fingerprint"] for p in args.shards.glob("*/manifest.json")}
+    seed = world_seed(args.av2_root)
+
+    def named(split: str | None, fingerprint: str | None) -> dict | None:
+        if split is None:
+            return None
+        return {"split": split, "shard_fingerprint": fingerprint,
+                "world_seed": seed if fingerprint in here else None}
+
+    metrics = args.base_ckpt.parent / "metrics.json"
+    base = json.loads(metrics.read_text()) if metrics.is_file() else None
+    return {"scored": named(args.split, ShardStore(args.shards, args.split).fingerprint),
+            "base": None if base is None else named(base.get("select_split", "val"),
+                                                    base.get("select_shard_fingerprint")),
+            "decoders": {name: named(d.select_split, d.select_shards)
+                         for name, d in decoders.items()}}
 
 
 def previous_consistency(args: EvalSpec, variant: Variant,
@@ -306,7 +346,7 @@ def evaluate_split(args: EvalSpec) -> Path:
         raise EvaluationError(f"{cache.primary.path}: the {args.split} split has no ground "
                               "truth")
     decoders = load_decoders(args.agg_ckpts, sha256_file(args.base_ckpt), variant,
-                             [m["base_sha256"] for m in members[1:]], base)
+                             [m["base_sha256"] for m in members[1:]], base, args.cache)
     indices = focal_indices(cache.primary, args.batch_size)
     device = args.device
     arrays = collect(cache, indices, decoders, args.batch_size, device)
@@ -333,7 +373,7 @@ def evaluate_split(args: EvalSpec) -> Path:
             args, variant, decoders, arrays, device)
     figures.append(plot_per_frame(diagnostics, args.out / "figures" / f"{prefix}-frames.png"))
     report = {**evaluation.report, "figures": [str(f) for f in figures],
-              "selection": selection(args.base_ckpt, decoders, args.split),
+              "selection": selection(args, decoders),
               "diagnostics": diagnostics}
     md, js = write_report(report, args.out, args.name)
     print(to_markdown(report, link_base=args.out))

@@ -513,15 +513,50 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
     return "\n".join(lines) + "\n"
 
 
+def named_split(s: Mapping[str, Any] | str | None) -> dict[str, Any] | None:
+    """A selection entry as ``{"split", "shard_fingerprint", "world_seed"}``; reports written
+    before splits were named by their shards hold the bare name."""
+    if isinstance(s, str):
+        return {"split": s, "shard_fingerprint": None, "world_seed": None}
+    return None if s is None else dict(s)
+
+
+def split_label(s: Mapping[str, Any] | str | None) -> str:
+    """E.g. "`select` (world seed 6113, shards `76c92a35`)"."""
+    s = named_split(s)
+    if s is None:
+        return "unknown (trained elsewhere)"
+    where = [] if s["world_seed"] is None else [f"world seed {s['world_seed']}"]
+    fp = s["shard_fingerprint"]
+    where.append(f"shards `{fp[:8]}`" if fp else "shards not recorded")
+    return f"`{s['split']}` ({', '.join(where)})"
+
+
+def same_split(a: Mapping[str, Any] | str | None, b: Mapping[str, Any] | str | None
+               ) -> bool | None:
+    """Whether two entries are one split: by their shards when both are known, else None
+    when the names agree (it may be) and False when they differ."""
+    a, b = named_split(a), named_split(b)
+    if a is None or b is None:
+        return False
+    if a["shard_fingerprint"] and b["shard_fingerprint"]:
+        return a["shard_fingerprint"] == b["shard_fingerprint"]
+    return None if a["split"] == b["split"] else False
+
+
 def _selection_line(sel: Mapping[str, Any]) -> str:
     chosen = [("the base", sel["base"])] + [(f"`{n}`", s) for n, s in sel["decoders"].items()]
-    same = [who for who, split in chosen if split == sel["scored"]]
-    text = ("- Selection: checkpoints chosen on " + "; ".join(
-        f"{who}: `{split}`" if split else f"{who}: unknown (trained elsewhere)"
-        for who, split in chosen) + f"; scored on `{sel['scored']}`.")
+    text = ("- Selection: checkpoints chosen on "
+            + "; ".join(f"{who}: {split_label(split)}" for who, split in chosen)
+            + f"; scored on {split_label(sel['scored'])}.")
+    same = [who for who, split in chosen if same_split(split, sel["scored"])]
+    maybe = [who for who, split in chosen if same_split(split, sel["scored"]) is None]
     if same:
         text += (f" **{', '.join(same)} chosen on the scored split itself: its rows are "
                  "optimistic.**")
+    if maybe:
+        text += (f" {', '.join(maybe)}: chosen on a split of the scored one's name whose "
+                 "shards are not recorded; it may be the scored split itself.")
     return text
 
 

@@ -74,6 +74,11 @@ class Profile:
     # Score single_frame and the latest-only control on the selection split before val:
     # protocol v2's check that the base is in the paper's regime (the control gains < 5%).
     decisive_check: bool = False
+    # learned_add minus the latest-only control is a co-primary endpoint (v2's (b)), not an
+    # exploratory contrast.
+    co_primary_control: bool = False
+    # The study's generated summary, beside the eval reports (v2 keeps a written README).
+    summary: str = "README.md"
 
 
 CPU = Profile(
@@ -107,7 +112,8 @@ V2 = Profile(
           VariantRun("40_70", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"))),
     base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,
-    protocol="docs/repro-v2.md", consistency=True, decisive_check=True)
+    protocol="docs/repro-v2.md", consistency=True, decisive_check=True,
+    co_primary_control=True, summary="study.md")
 
 #: For the test suite only: every stage on a handful of scenarios; its numbers mean nothing.
 TINY = Profile(

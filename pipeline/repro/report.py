@@ -10,7 +10,7 @@ from typing import Any
 
 from model.checkpoint import sha256_file
 from model.variant import get_variant
-from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown
+from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown, split_label
 from pipeline.repro.command import elapsed
 from pipeline.repro.profiles import Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
@@ -64,9 +64,12 @@ def protocol_commit(protocol: str) -> str | None:
     return out or None
 
 
-def summarise_run(run: VariantRun, base: Path, out: Path) -> dict[str, Any] | None:
+def summarise_run(run: VariantRun, base: Path, out: Path, co_primary_control: bool = False
+                  ) -> dict[str, Any] | None:
     """One variant's figures for the summary (``base``: the folder of its base.ckpt and
-    training metrics.json), or None when its report does not exist yet."""
+    training metrics.json), or None when its report does not exist yet. With
+    ``co_primary_control`` the primary learned row minus its latest-only control is the
+    second co-primary endpoint (protocol v2's (b))."""
     path = out / f"{run.variant}-val.json"
     if not path.is_file():
         return None
@@ -76,11 +79,15 @@ def summarise_run(run: VariantRun, base: Path, out: Path) -> dict[str, Any] | No
     diffs = report["paired_differences"]
     primary = diffs.get(PRIMARY[0], {}).get(PRIMARY[1])
     gains = report["diagnostics"]["gains"]
+    contrast = report.get("contrasts", {}).get(PRIMARY[0]) if co_primary_control else None
     return {
         "variant": run.variant, "label": run.label, "report": str(path.with_suffix(".md")),
         "num_scored": report["num_scenarios_scored"], "selection": report["selection"],
         "primary": None if primary is None else {**primary, "decision": decision(primary)},
         "secondary": {m: diffs[PRIMARY[0]][m] for m in SECONDARY} if primary else {},
+        "co_primary_control": None if contrast is None else {
+            "control": contrast["control"], **contrast[PRIMARY[1]],
+            "decision": decision(contrast[PRIMARY[1]])},
         "methods": {n: m["means"] for n, m in report["methods"].items()},
         "minFDE6_vs_baseline": {n: d["minFDE6"] for n, d in diffs.items()},
         "contrasts": report.get("contrasts", {}),
@@ -100,16 +107,22 @@ def summarise_run(run: VariantRun, base: Path, out: Path) -> dict[str, Any] | No
 def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
     title = f"## Variant {s['variant']}" + (f" ({s['label']})" if s["label"] else "")
     sel = s["selection"]
+    decoders = sorted({split_label(v) for v in sel["decoders"].values()})
     lines = [title, "", f"Full report with Tables I-III beside the paper's: "
              f"[{Path(s['report']).name}]({Path(s['report']).name}). {s['num_scored']} val "
-             f"focal agents scored. Selection: the base on `{sel['base']}`, the decoders on "
-             + ", ".join(f"`{v}`" for v in sorted(set(sel["decoders"].values())))
-             + f"; scored on `{sel['scored']}`.", ""]
-    p = s["primary"]
+             f"focal agents scored. Selection: the base on {split_label(sel['base'])}, the "
+             f"decoders on {', '.join(decoders)}; scored on {split_label(sel['scored'])}.", ""]
+    p, b = s["primary"], s.get("co_primary_control")
     if p is not None:
-        lines += ["**Primary endpoint** (minFDE6 of `learned_add` minus `single_frame`, paired "
-                  f"bootstrap 95% interval): {_diff(p, 'minFDE6')}: {p['decision']}.", "",
-                  "Secondary endpoints of `learned_add` against `single_frame`:", "",
+        lines += [("**Co-primary endpoint (a)**" if b else "**Primary endpoint**")
+                  + " (minFDE6 of `learned_add` minus `single_frame`, paired "
+                  f"bootstrap 95% interval): {_diff(p, 'minFDE6')}: {p['decision']}.", ""]
+        if b is not None:
+            lines += ["**Co-primary endpoint (b)** (minFDE6 of `learned_add` minus "
+                      f"`{b['control']}`, the same decoder recipe fed the latest frame "
+                      f"alone: what the earlier frames add): {_diff(b, 'minFDE6')}: "
+                      f"{b['decision']}.", ""]
+        lines += ["Secondary endpoints of `learned_add` against `single_frame`:", "",
                   "| Metric | difference [95% CI] |", "|---|---|"]
         lines += [f"| {METRIC_LABELS[m]} | {_diff(d, m)} |" for m, d in s["secondary"].items()]
         lines.append("")
@@ -120,7 +133,12 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
                   f"control's minFDE6 is {check[CONTROL]:.3f} m against `single_frame`'s "
                   f"{check['single_frame']:.3f} m, a gain of {100 * check['gain']:.1f}% (the "
                   f"bound: {100 * DECISIVE_GAIN:.0f}%): the base is {verdict} the paper's "
-                  "regime.", ""]
+                  "regime."
+                  + ("" if check["in_regime"] else
+                     " A decoder retrained on its frozen queries gains without any earlier "
+                     "frame, so `learned_add` minus `single_frame` measures that training "
+                     "together with the frames; minus the latest-only control, the frames "
+                     "alone."), ""]
     lines += ["| Method | minADE6 | minFDE6 | MR6 | b-minFDE6 | minFDE1 | minFDE6 vs "
               "single frame [95% CI] |", "|---|---|---|---|---|---|---|"]
     for name, m in s["methods"].items():
@@ -130,6 +148,8 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
                      + (_diff(d, "minFDE6") if d else "-") + " |")
     lines.append("")
     for name, c in s["contrasts"].items():
+        if b is not None and name == PRIMARY[0]:
+            continue  # reported above as endpoint (b)
         lines += [f"The frames against the decoder's extra training (exploratory, "
                   f"`docs/repro.md` amendment): `{name}` minus `{c['control']}` (the same "
                   f"recipe fed the latest frame alone), minFDE6 {_diff(c['minFDE6'], 'minFDE6')}, "
@@ -161,8 +181,8 @@ def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
                 bases: dict[str, Path], record: dict[str, dict]) -> Path:
     """Write ``<out>/README.md`` and ``<out>/study.json`` (``bases``: each variant's base
     folder); -> the Markdown's path."""
-    summaries = [s for run in runs
-                 if (s := summarise_run(run, bases[run.variant], out)) is not None]
+    summaries = [s for run in runs if (s := summarise_run(
+        run, bases[run.variant], out, profile.co_primary_control)) is not None]
     commit = protocol_commit(profile.protocol)
     study = {"profile": profile.name, "protocol": profile.protocol, "protocol_commit": commit,
              "world": {"seed": profile.world_seed, "train": profile.train, "val": profile.val,
@@ -182,6 +202,6 @@ def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
               ""]
     out.mkdir(parents=True, exist_ok=True)
     (out / "study.json").write_text(json.dumps(study, indent=2) + "\n")
-    md = out / "README.md"
+    md = out / profile.summary
     md.write_text("\n".join(lines))
     return md

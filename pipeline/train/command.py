@@ -22,6 +22,7 @@ from model.mmtrans.config import MMTransConfig
 from model.variant import Variant, get_variant
 from pipeline.files import atomic_write
 from pipeline.options import add_shards, add_variant, data_path
+from pipeline.shards.reader import ShardStore
 from pipeline.train.data import WindowDataModule
 from pipeline.train.memory import MemoryMonitor
 from pipeline.train.mmtrans_module import MMTransModule, endpoint_regions
@@ -281,7 +282,10 @@ def train_base(spec: TrainBaseSpec) -> Path:
         best_score = checkpoints.best_model_score
         summary = {**metrics, "best_val_minFDE": None if best_score is None else float(best_score),
                    "memory_per_epoch": memory.history, "wall_s": elapsed,
-                   "select_split": spec.select_split, "recipe": recipe_of(spec),
+                   "select_split": spec.select_split,
+                   "select_shard_fingerprint": ShardStore(spec.shards,
+                                                          spec.select_split).fingerprint,
+                   "recipe": recipe_of(spec),
                    "per_epoch": epoch_curve(out)}
         (out / "metrics.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
         print(f"train-base: {spec.base} {variant.name}/{spec.config} {hparams['T_max']} "

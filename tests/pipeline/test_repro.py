@@ -30,12 +30,17 @@ def test_the_study_runs_every_stage_and_reports(study):
     summary = json.loads((out / "study.json").read_text())
     run = summary["runs"][0]
     assert run["variant"] == "50_60" and run["num_scored"] == TINY.val
-    # Checkpoints chosen on the carved split, the report scored on val.
-    assert run["selection"] == {"scored": "val", "base": "select",
-                                "decoders": {"learned_add": "select",
-                                             "learned_cross_attn_zero_init": "select",
-                                             "learned_cross_attn": "select",
-                                             "latest_only_learned_add": "select"}}
+    # Checkpoints chosen on the carved split, the report scored on val, each named by its
+    # shards and the world's seed.
+    def split(name: str) -> dict:
+        manifest = json.loads((work / "shards" / name / "manifest.json").read_text())
+        return {"split": name, "shard_fingerprint": manifest["fingerprint"],
+                "world_seed": TINY.world_seed}
+    assert run["selection"] == {"scored": split("val"), "base": split("select"),
+                                "decoders": {"learned_add": split("select"),
+                                             "learned_cross_attn_zero_init": split("select"),
+                                             "learned_cross_attn": split("select"),
+                                             "latest_only_learned_add": split("select")}}
     assert run["primary"]["decision"]
     assert set(run["secondary"]) == {"minADE6", "MR6", "brier_minFDE6", "minFDE1"}
     assert set(run["cross_attn_open"]) == {"learned_cross_attn", "learned_cross_attn_zero_init"}
@@ -64,6 +69,35 @@ def test_the_base_line_names_the_variants_own_horizon(study):
     run = json.loads((out / "study.json").read_text())["runs"][0]
     assert "(all 60 predicted steps)" in "\n".join(run_markdown(run, out))
     assert "(all 70 predicted steps)" in "\n".join(run_markdown({**run, "variant": "40_70"}, out))
+
+
+def test_v2_reports_both_co_primary_endpoints_beside_a_written_readme(study, tmp_path):
+    """Protocol v2: learned_add minus its latest-only control is endpoint (b), and the
+    generated summary goes to study.md, leaving the study's written README alone."""
+    import dataclasses
+    import shutil
+
+    from pipeline.repro.command import base_folder
+    from pipeline.repro.report import write_study
+    work, out = study
+    copy = tmp_path / "reports"
+    shutil.copytree(out, copy)
+    (copy / "README.md").write_text("written by hand\n")
+    profile = dataclasses.replace(TINY, co_primary_control=True, summary="study.md")
+    record = json.loads((work / "stages.json").read_text())
+    md = write_study(profile, work, copy, list(profile.runs),
+                     {r.variant: base_folder(r, work) for r in profile.runs}, record)
+    assert md == copy / "study.md" and (copy / "README.md").read_text() == "written by hand\n"
+    text = md.read_text()
+    assert "**Co-primary endpoint (a)**" in text and "**Co-primary endpoint (b)**" in text
+    run = json.loads((copy / "study.json").read_text())["runs"][0]
+    contrast = json.loads((out / "50_60-val.json").read_text())["contrasts"]["learned_add"]
+    assert run["co_primary_control"]["difference"] == contrast["minFDE6"]["difference"]
+    assert run["co_primary_control"]["control"] == "latest_only_learned_add"
+    # Reported once, as (b), not again among the exploratory contrasts.
+    assert "minus `latest_only_learned_add` (the same recipe fed" not in text
+    # v1's summary keeps its primary endpoint alone.
+    assert "**Primary endpoint**" in (out / "README.md").read_text()
 
 
 def test_list_and_bad_options(tmp_path, capsys):

@@ -96,6 +96,32 @@ def test_eval_val_measures_consistency_from_the_cache_one_step_back(world):
         main(eval_args(base, ckpts["other"], "--previous-cache", str(base / "cache")))
 
 
+def test_eval_val_names_each_selection_split_by_its_shards(world):
+    """The decoder was chosen on this world's val: train-agg recorded val's shards, so the
+    report flags it. A decoder from before that record is named through the very cache it
+    was selected on, and not at all when that cache is not there."""
+    from model.aggregation.checkpoint import load_aggregation
+    from pipeline.evaluate.command import selection_shards
+    base, ckpts = world
+    agg = base / "agg" / "agg.ckpt"
+    assert main(eval_args(base, ckpts["base"], "--agg-ckpts", str(agg), "--num-figures", "0",
+                          "--name", "selection")) == 0
+    val = json.loads((base / "shards" / "val" / "manifest.json").read_text())["fingerprint"]
+    selection = json.loads((base / "reports" / "selection.json").read_text())["selection"]
+    # Real AV2 fixtures: no synthetic world, so no seed; the base has no training record.
+    assert selection == {"scored": {"split": "val", "shard_fingerprint": val, "world_seed": None},
+                         "base": None,
+                         "decoders": {"learned_add": {"split": "val", "shard_fingerprint": val,
+                                                      "world_seed": None}}}
+    assert "chosen on the scored split itself" in (base / "reports" / "selection.md").read_text()
+    _, hparams = load_aggregation(agg)
+    older = {k: v for k, v in hparams.items() if k != "select_shard_fingerprint"}
+    assert selection_shards(older, base / "cache", V50_60) == val
+    assert selection_shards(older, base / "elsewhere", V50_60) is None
+    assert selection_shards({**older, "val_cache_fingerprint": "0" * 64}, base / "cache",
+                            V50_60) is None
+
+
 def test_eval_refuses_a_cache_of_another_base(world):
     base, ckpts = world
     with pytest.raises(CacheMismatchError, match="base_sha256"):

@@ -15,8 +15,7 @@ from model.checkpoint import save_base, sha256_file
 from model.errors import InputError
 from model.qcnet import QCNet
 from model.variant import V50_60
-from pipeline.aggregation.command import cache_fingerprint
-from pipeline.cache.reader import QueryCache
+from pipeline.cache.reader import QueryCache, cache_fingerprint
 from pipeline.cache.store import cache_path
 from pipeline.cli import main
 from pipeline.ensemble.members import member_cache_root, member_name

@@ -128,19 +128,37 @@ def test_evaluate_rejects_bad_inputs():
                  **{**args, "learned": {"nms": learned[LEARNED_ADD]}})
 
 
-def test_markdown_names_the_selection_split_and_flags_selection_on_the_scored_one():
+def test_markdown_names_each_selection_split_by_its_shards_and_flags_the_scored_one():
     from pipeline.evaluate.report import to_markdown
     cand, logits, gt, learned, ids = streaming_case(V50_60)
     report = evaluate(V50_60, cand, logits, gt, None, learned, ids, DATASET,
                       n_resamples=50).report
-    apart = {"scored": "val", "base": "select", "decoders": {LEARNED_ADD: "select"}}
-    md = to_markdown({**report, "selection": apart})
-    assert f"the base: `select`; `{LEARNED_ADD}`: `select`; scored on `val`." in md
-    assert "optimistic" not in md
-    same = {"scored": "val", "base": None, "decoders": {LEARNED_ADD: "val"}}
-    md = to_markdown({**report, "selection": same})
+
+    def split(name, fingerprint, seed=6113):
+        return {"split": name, "shard_fingerprint": fingerprint, "world_seed": seed}
+    val, select = split("val", "a" * 64), split("select", "c" * 64)
+    md = to_markdown({**report, "selection": {"scored": val, "base": select,
+                                              "decoders": {LEARNED_ADD: select}}})
+    assert (f"the base: `select` (world seed 6113, shards `cccccccc`); `{LEARNED_ADD}`: "
+            "`select` (world seed 6113, shards `cccccccc`); scored on `val` (world seed "
+            "6113, shards `aaaaaaaa`).") in md
+    assert "optimistic" not in md and "may be" not in md
+    # Chosen on the same shards: flagged, whatever the names.
+    md = to_markdown({**report, "selection": {"scored": val, "base": None,
+                                              "decoders": {LEARNED_ADD: val}}})
     assert "the base: unknown (trained elsewhere)" in md
     assert f"`{LEARNED_ADD}` chosen on the scored split itself" in md
+    # Another world's val (the case): the same name, other shards, not flagged.
+    other = split("val", "b" * 64, seed=None)
+    md = to_markdown({**report, "selection": {"scored": val, "base": None,
+                                              "decoders": {LEARNED_ADD: other}}})
+    assert "`val` (shards `bbbbbbbb`)" in md and "optimistic" not in md
+    # Shards not recorded (a report from before, with bare names): it may be the same split.
+    md = to_markdown({**report, "selection": {"scored": val, "base": "select",
+                                              "decoders": {LEARNED_ADD: "val"}}})
+    assert "the base: `select` (shards not recorded)" in md
+    assert f"`{LEARNED_ADD}`: chosen on a split of the scored one's name" in md
+    assert "optimistic" not in md
 
 
 def test_a_latest_frame_control_gets_its_paired_contrast():
