@@ -269,7 +269,8 @@ def run(args: argparse.Namespace) -> int:
         with ThreadPoolExecutor(max(1, min(args.jobs, len(todo) or 1))) as pool:
             done_now = pool.map(lambda s: run_stage(s, work / "logs" / f"{s.name}.log"), todo)
             for stage, entry in zip(todo, done_now, strict=True):  # in order; raises the first
-                record[stage.name] = entry
+                # Re-read: a run of another variant may have recorded stages meanwhile.
+                record = {**read_record(work), stage.name: entry}
                 write_record(work, record)
     if args.until is not None:
         print(f"repro: stopped after {args.until} ({time.perf_counter() - started:.0f} s)")

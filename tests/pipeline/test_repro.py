@@ -100,6 +100,24 @@ def test_v2_reports_both_co_primary_endpoints_beside_a_written_readme(study, tmp
     assert "**Primary endpoint**" in (out / "README.md").read_text()
 
 
+def test_a_stage_recorded_by_another_run_meanwhile_is_kept(tmp_path, monkeypatch):
+    """Two variants' runs may share a work folder: each records its stages without
+    dropping what the other recorded since it started."""
+    from pipeline.repro import command
+
+    def fake_stage(stage, log):
+        stage.output.parent.mkdir(parents=True, exist_ok=True)
+        stage.output.write_text("{}")
+        if stage.name == "synth":  # the other run finishes a stage while this one works
+            command.write_record(tmp_path, {**command.read_record(tmp_path),
+                                            "train-base-40_70": {"wall_s": 1.0}})
+        return {"wall_s": 2.0}
+    monkeypatch.setattr(command, "run_stage", fake_stage)
+    assert main(["repro", "--profile", "tiny", "--work", str(tmp_path), "--out",
+                 str(tmp_path / "out"), "--until", "shards"]) == 0
+    assert set(command.read_record(tmp_path)) == {"synth", "shards", "train-base-40_70"}
+
+
 def test_list_and_bad_options(tmp_path, capsys):
     assert main(["repro", "--profile", "cpu", "--work", str(tmp_path), "--list"]) == 0
     listed = capsys.readouterr().out
