@@ -189,16 +189,20 @@ demo-av1: $(STAMP)
 # only rebuilds the report. REPRO_PROFILE=gpu is the larger study for a machine with a GPU;
 # REPRO_PROFILE=v2 is protocol v2 (docs/repro-v2.md). A profile with a shipped base starts
 # from it after checking its sha256; `make repro-base` retrains that base with the profile's
-# recipe (the variant's train-base stage only; its run folder is resumable).
+# recipe (the variant's train-base stage only; its run folder is resumable). `make
+# repro-seeds` trains the base recipe's further seeds and applies the seed rule (v2's R2).
 REPRO_PROFILE ?= cpu
 REPRO_ARGS ?=
-.PHONY: repro repro-base
+.PHONY: repro repro-base repro-seeds
 repro: $(STAMP)
 	$(TEMPENS) repro --profile $(REPRO_PROFILE) $(REPRO_ARGS)
 
 repro-base: $(STAMP)
 	$(TEMPENS) repro --profile $(REPRO_PROFILE) --retrain-base --variants $(VARIANT) \
 		--until train-base-$(VARIANT) $(REPRO_ARGS)
+
+repro-seeds: $(STAMP)
+	$(TEMPENS) repro --profile $(REPRO_PROFILE) --seeds --variants $(VARIANT) $(REPRO_ARGS)
 
 # Online replay of one scenario folder as a GIF (single-frame and aggregated predictions).
 SCENARIO ?=

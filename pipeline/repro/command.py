@@ -33,6 +33,7 @@ from pipeline.shards.command import ShardSpec
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.synth.command import SynthSpec
 from pipeline.train.command import TrainBaseSpec
+from pipeline.train.diagnose import DiagnoseSpec
 
 SCORED_SPLIT = "val"
 
@@ -71,6 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--retrain-base", action="store_true",
                         help="train the base with the profile's recipe instead of starting "
                              "from the shipped one (make repro-base)")
+    parser.add_argument("--seeds", action="store_true",
+                        help="run the base recipe's seed table instead (the profile's "
+                             "seed_table through each base's schedule, then the seed rule)")
     parser.add_argument("--list", action="store_true", help="print the stages and exit")
 
 
@@ -111,6 +115,47 @@ def check_shipped(runs: list[VariantRun]) -> None:
                              f"{run.shipped.sha256[:12]}... (restore it, or pass --retrain-base)")
 
 
+def base_spec(profile: Profile, run: VariantRun, shards: Path, out: Path, seed: int,
+              epochs: int, resume_from: Path | None) -> TrainBaseSpec:
+    """The profile's base recipe for one run folder. An interrupted stage continues from its
+    own last epoch (``--resume``), a bare machine from ``resume_from`` (a committed state)."""
+    return TrainBaseSpec(
+        shards, variant=run.variant, config=profile.base_config, out=out, seed=seed,
+        epochs=epochs, batch_size=profile.base_batch_size, max_train_windows=run.base_windows,
+        train_agents=profile.base_train_agents, warmup=profile.base_warmup,
+        clip=profile.base_clip, open_shards=profile.base_open_shards or 8,
+        select_split=SELECT_SPLIT, accelerator=profile.accelerator,
+        devices=str(profile.base_devices), resume=True, resume_from=resume_from)
+
+
+def committed_seed_state(profile: Profile, variant: str, seed: int, epochs: int) -> Path:
+    """Where a sitting commits a seed run's phase (its ``last.ckpt`` and logs)."""
+    return REPO_ROOT / "data" / "weights" / f"{profile.name}-seed-{variant}-s{seed}-e{epochs}"
+
+
+def seed_stages(profile: Profile, work: Path, out: Path, run: VariantRun) -> list[Stage]:
+    """The seed table of the base recipe (``repro --seeds``): each seed of the run's
+    ``seed_table`` trained through the run's schedule, one run folder per phase,
+    each phase continuing from the one before; then ``diagnose-base`` over the study's base
+    and these, with Stage 1's seed rule, into ``<out>/seeds-<variant>.json``."""
+    v, shards = run.variant, work / "shards"
+    plan, finals = [], [base_folder(run, work)]
+    for seed in run.seed_table:
+        before = None  # the previous phase's last state
+        for epochs in run.schedule:
+            folder = work / "checkpoints" / f"seed-{v}-s{seed}-e{epochs}"
+            own = committed_seed_state(profile, v, seed, epochs) / "checkpoints" / "last.ckpt"
+            plan.append(Stage(f"seed-{v}-s{seed}-e{epochs}", "train-base", base_spec(
+                profile, run, shards, folder, seed, epochs,
+                own if own.is_file() else before), folder / "base.ckpt"))
+            before = folder / "checkpoints" / "last.ckpt"
+        finals.append(folder)
+    plan.append(Stage(f"seeds-{v}", "diagnose-base", DiagnoseSpec(
+        shards, variant=v, runs=tuple(finals), split=SELECT_SPLIT,
+        out=out / f"seeds-{v}.json"), out / f"seeds-{v}.json"))
+    return plan
+
+
 def stages(profile: Profile, work: Path, out: Path, variants: list[str],
            retrain: bool = False) -> list[Stage]:
     """Every stage of the study in order, for the runs whose variant is in ``variants``;
@@ -126,18 +171,9 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
         v = run.variant
         base = base_folder(run, work, retrain) / "base.ckpt"
         if run.shipped is None or retrain:
-            plan.append(Stage(f"train-base-{v}", "train-base", TrainBaseSpec(
-                shards, variant=v, config=profile.base_config, out=base.parent,
-                seed=profile.base_seed, epochs=run.base_epochs,
-                batch_size=profile.base_batch_size, max_train_windows=run.base_windows,
-                train_agents=profile.base_train_agents, warmup=profile.base_warmup,
-                clip=profile.base_clip, open_shards=profile.base_open_shards or 8,
-                select_split=SELECT_SPLIT, accelerator=profile.accelerator,
-                devices=str(profile.base_devices),
-                # An interrupted stage continues from its last epoch, a bare machine from
-                # the committed checkpoint.
-                resume=True, resume_from=REPO_ROOT / run.resume_from if run.resume_from else None),
-                base))
+            plan.append(Stage(f"train-base-{v}", "train-base", base_spec(
+                profile, run, shards, base.parent, profile.base_seed, run.base_epochs,
+                REPO_ROOT / run.resume_from if run.resume_from else None), base))
         lagged = (f"{v}-lag1",) if profile.consistency else ()
         caches = []
         for name, split in [*((v, s) for s in ("train", SELECT_SPLIT, SCORED_SPLIT)),
@@ -249,6 +285,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.retrain_base:
         check_shipped(runs)  # before any stage runs
     plan = stages(profile, work, out, variants, args.retrain_base)
+    if args.seeds:
+        tabled = [r for r in runs if r.seed_table]
+        if not tabled:
+            raise InputError(f"--seeds: no run of the {profile.name} profile in "
+                             f"{', '.join(variants)} has a seed table")
+        plan = plan[:2] + [s for r in tabled for s in seed_stages(profile, work, out, r)]
     if args.until is not None and args.until not in [s.name for s in plan]:
         raise InputError(f"--until {args.until}: no such stage ({', '.join(s.name for s in plan)})")
     if args.list:

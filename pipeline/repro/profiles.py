@@ -44,6 +44,18 @@ class VariantRun:
     # training continues from when its run folder has none: a base that takes longer than
     # one sitting is trained across machines from what is committed.
     resume_from: str | None = None
+    # The base's schedule as it was trained, when in phases: each length continues from
+    # the last state of the one before with the warmup-cosine lengthened (v2's 50_60: 24,
+    # then 32). Empty: one schedule of base_epochs. The seed table repeats it.
+    base_schedule: tuple[int, ...] = ()
+
+    # More seeds of the base recipe (`repro --seeds`), for Stage 1's seed rule together with
+    # the profile's base_seed.
+    seed_table: tuple[int, ...] = ()
+
+    @property
+    def schedule(self) -> tuple[int, ...]:
+        return self.base_schedule or (self.base_epochs,)
 
 
 @dataclass(frozen=True)
@@ -107,7 +119,8 @@ V2 = Profile(
                      # reports/repro-v2/README.md).
                      shipped=ShippedBase("data/weights/v2-base-50_60-s2023", "799944f47f6777"
                                          "cef419dd5fc7fcd3cd27c154c2e5bb85e79ff1a868692f2f0a"),
-                     resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt"),
+                     resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt",
+                     base_schedule=(24, 32), seed_table=(2024, 2025)),
           # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4).
           VariantRun("40_70", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"))),

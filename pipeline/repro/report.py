@@ -14,6 +14,7 @@ from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown, split_
 from pipeline.repro.command import elapsed
 from pipeline.repro.profiles import Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
+from pipeline.train.diagnose import SEED_SPREAD
 
 PRIMARY = ("learned_add", "minFDE6")
 SECONDARY = ("minADE6", "MR6", "brier_minFDE6", "minFDE1")
@@ -177,6 +178,28 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
     return lines + [""]
 
 
+def seed_markdown(path: Path) -> list[str]:
+    """The seed table (``repro --seeds``: ``diagnose-base --runs``), if it has been run."""
+    if not path.is_file():
+        return []
+    table = json.loads(path.read_text())
+    lines = [f"## Seed table of the base recipe ({table['variant']})", "",
+             f"Each seed's chosen base on `{table['split']}` (`diagnose-base`, "
+             f"[{path.name}]({path.name})).", "",
+             "| run | minFDE6 | minFDE1 | ratio | effective modes | flagged |",
+             "|---|---|---|---|---|---|"]
+    for run in table["runs"]:
+        f = table["bases"][str(Path(run) / "base.ckpt")]
+        lines.append(f"| `{Path(run).name}` | {f['minFDE']:.3f} | {f['minFDE1']:.3f} | "
+                     f"{f['fde6_over_fde1']:.2f} | {f['effective_modes']:.2f} | "
+                     f"{'yes' if f['collapsed'] else 'no'} |")
+    v = table["seeds"]
+    lines += ["", f"minFDE6 spread {100 * v['minFDE6_spread']:.1f}% (rule: at most "
+              f"{100 * SEED_SPREAD:.0f}%), {v['flagged']} flagged: the recipe is "
+              + ("robust." if v["robust"] else "**not** robust."), ""]
+    return lines
+
+
 def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
                 bases: dict[str, Path], record: dict[str, dict]) -> Path:
     """Write ``<out>/README.md`` and ``<out>/study.json`` (``bases``: each variant's base
@@ -196,6 +219,8 @@ def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
              f"{profile.val} val (scored). Distances in metres.", ""]
     for s in summaries:
         lines += run_markdown(s, out)
+    for run in runs:
+        lines += seed_markdown(out / f"seeds-{run.variant}.json")
     lines += ["## Wall time per stage", "", "| Stage | minutes |", "|---|---|"]
     lines += [f"| {name} | {r['wall_s'] / 60:.1f} |" for name, r in record.items()]
     lines += [f"| total (stages run side by side counted once) | {elapsed(record) / 60:.1f} |",

@@ -264,12 +264,18 @@ def train_base(spec: TrainBaseSpec) -> Path:
         adopt_logs(spec.resume_from, out)
     trainer.fit(module, datamodule=data, ckpt_path=start)
     if trainer.is_global_zero:  # the other DDP processes only trained
+        last = out / "checkpoints" / "last.ckpt"
+        if start is not None and not last.exists():
+            # Resumed from a state that had no epoch left to run: the run folder still holds
+            # its last state, for a longer schedule to continue from.
+            last.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(start, last)
         best = checkpoints.best_model_path
         if not best or not Path(best).exists():
             # A run resumed from a copied checkpoint may name a best file it never had here.
             print(f"train-base: the best epoch's checkpoint {best or '(none)'} is not here; "
                   f"the base is the last epoch's")
-            best = str(out / "checkpoints" / "last.ckpt")
+            best = str(last)
         best_module = module_class.load_from_checkpoint(best, map_location="cpu",
                                                         weights_only=False)
         if spec.base == MMTRANS:

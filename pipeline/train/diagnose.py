@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -17,7 +18,8 @@ from tqdm import tqdm
 from model.checkpoint import load_base
 from model.metrics import collapse_flag
 from model.variant import get_variant
-from pipeline.options import add_shards, add_variant
+from pipeline.files import atomic_write
+from pipeline.options import add_shards, add_variant, spec_from_args
 from pipeline.shards.reader import WindowDataset
 from pipeline.train.command import epoch_curve
 from pipeline.train.data import collate_windows
@@ -72,7 +74,27 @@ def seed_verdict(figures: list[dict]) -> dict:
             "robust": spread <= SEED_SPREAD and flagged == 0}
 
 
+@dataclass(frozen=True)
+class DiagnoseSpec:
+    """Bases to diagnose: ``base_ckpt`` files, or ``runs`` (one recipe's seeds)."""
+
+    shards: Path
+    variant: str = "50_60"
+    base_ckpt: tuple[Path, ...] | None = None
+    runs: tuple[Path, ...] | None = None
+    split: str = "select"
+    batch_size: int = 8
+    out: Path | None = None
+
+
 def run(args: argparse.Namespace) -> int:
+    diagnose_bases(spec_from_args(DiagnoseSpec, args))
+    return 0
+
+
+def diagnose_bases(args: DiagnoseSpec) -> dict:
+    """Each base's figures on ``args.split`` and, given ``runs``, the seed rule's verdict;
+    -> the report (also written to ``args.out``)."""
     variant = get_variant(args.variant)
     paths = args.base_ckpt or [run / "base.ckpt" for run in args.runs]
     bases = {path: load_base(path, variant=variant) for path in paths}  # every one, first
@@ -100,8 +122,9 @@ def run(args: argparse.Namespace) -> int:
               f"{'robust' if v['robust'] else 'NOT robust'}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=1, sort_keys=True))
-    return 0
+        atomic_write(args.out, lambda tmp: tmp.write_text(json.dumps(report, indent=1,
+                                                                     sort_keys=True)))
+    return report
 
 
 def _recipe(run: Path) -> dict | None:

@@ -118,6 +118,47 @@ def test_a_stage_recorded_by_another_run_meanwhile_is_kept(tmp_path, monkeypatch
     assert set(command.read_record(tmp_path)) == {"synth", "shards", "train-base-40_70"}
 
 
+def test_the_seed_table_trains_each_seed_through_the_schedule_and_resumes_bare(
+        study, tmp_path, monkeypatch):
+    """``repro --seeds``: each seed through the base's two-phase schedule (the second phase
+    continues the first's last state), then the seed rule over the study's base and them.
+    On a bare machine a phase continues from its committed state; a phase whose committed
+    state is complete leaves it in its run folder for the next phase."""
+    import dataclasses
+    import shutil
+
+    from pipeline.repro import command
+    work = tmp_path / "work"
+    shutil.copytree(study[0], work)
+    run = dataclasses.replace(TINY.runs[0], base_schedule=(1, 2), seed_table=(7,))
+    monkeypatch.setitem(PROFILES, "tiny", dataclasses.replace(TINY, runs=(run,)))
+    monkeypatch.setattr(command, "REPO_ROOT", tmp_path / "repo")  # "committed" states
+    argv = ["repro", "--profile", "tiny", "--work", str(work), "--out", str(tmp_path / "out"),
+            "--seeds"]
+    assert main(argv) == 0
+    record = command.read_record(work)
+    assert {"seed-50_60-s7-e1", "seed-50_60-s7-e2", "seeds-50_60"} <= set(record)
+    longer = work / "checkpoints" / "seed-50_60-s7-e2"
+    assert len(json.loads((longer / "metrics.json").read_text())["per_epoch"]) == 2
+    table = json.loads((tmp_path / "out" / "seeds-50_60.json").read_text())
+    assert [Path(r).name for r in table["runs"]] == ["base-50_60", "seed-50_60-s7-e2"]
+    assert set(table["seeds"]) == {"minFDE6_spread", "flagged", "robust"}
+    assert "## Seed table of the base recipe (50_60)" in (tmp_path / "out" / "README.md"
+                                                          ).read_text()
+    # A bare machine: the first phase's state committed (data/weights/README.md: its
+    # last.ckpt and logs), the run folders gone.
+    first = work / "checkpoints" / "seed-50_60-s7-e1"
+    committed = command.committed_seed_state(PROFILES["tiny"], "50_60", 7, 1)
+    for part in ("checkpoints", "logs"):
+        shutil.copytree(first / part, committed / part)
+    shutil.rmtree(first)
+    shutil.rmtree(longer)
+    command.write_record(work, {k: v for k, v in record.items() if not k.startswith("seed")})
+    assert main(argv) == 0
+    assert (first / "checkpoints" / "last.ckpt").is_file() and (longer / "base.ckpt").is_file()
+    assert len(json.loads((longer / "metrics.json").read_text())["per_epoch"]) == 2
+
+
 def test_list_and_bad_options(tmp_path, capsys):
     assert main(["repro", "--profile", "cpu", "--work", str(tmp_path), "--list"]) == 0
     listed = capsys.readouterr().out
