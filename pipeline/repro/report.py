@@ -12,7 +12,7 @@ from model.checkpoint import sha256_file
 from model.variant import get_variant
 from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown, split_label
 from pipeline.repro.command import elapsed
-from pipeline.repro.profiles import Profile, VariantRun
+from pipeline.repro.profiles import REPO_ROOT, Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.train.diagnose import SEED_SPREAD
 
@@ -65,6 +65,12 @@ def protocol_commit(protocol: str) -> str | None:
     return out or None
 
 
+def shown(path: Path) -> str:
+    """A path as a report names it: relative to the repository when inside it."""
+    return str(path.resolve().relative_to(REPO_ROOT)) if path.resolve().is_relative_to(
+        REPO_ROOT) else str(path)
+
+
 def summarise_run(run: VariantRun, base: Path, out: Path, co_primary_control: bool = False
                   ) -> dict[str, Any] | None:
     """One variant's figures for the summary (``base``: the folder of its base.ckpt and
@@ -97,7 +103,7 @@ def summarise_run(run: VariantRun, base: Path, out: Path, co_primary_control: bo
                             for n, g in gains.items()},
         "base_training": json.loads(base_metrics.read_text()) if base_metrics.is_file()
         else None,
-        "base": {"path": str(base / "base.ckpt"), "sha256": sha256_file(base / "base.ckpt"),
+        "base": {"path": shown(base / "base.ckpt"), "sha256": sha256_file(base / "base.ckpt"),
                  "shipped": run.shipped is not None and run.shipped.path.parent == base},
         "figures": report["figures"],
         "decisive_check": decisive_check(json.loads(check.read_text())) if check.is_file()
@@ -158,7 +164,8 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
     base = s["base_training"]
     if base is not None:
         steps = get_variant(s["variant"]).num_future_steps
-        lines += [f"Base training: {base['wall_s'] / 60:.0f} min; on `{sel['base']}` (all {steps} "
+        lines += [f"Base training: {base['wall_s'] / 60:.0f} min; on {split_label(sel['base'])} "
+                  f"(all {steps} "
                   f"predicted steps) the chosen epoch's minFDE6 is "
                   f"{base.get('best_val_minFDE', float('nan')):.3f} m, the last epoch's "
                   f"{base.get('val_minFDE', float('nan')):.3f} m against "

@@ -67,7 +67,10 @@ def test_a_second_run_only_rebuilds_the_report(study, capsys):
 def test_the_base_line_names_the_variants_own_horizon(study):
     work, out = study
     run = json.loads((out / "study.json").read_text())["runs"][0]
-    assert "(all 60 predicted steps)" in "\n".join(run_markdown(run, out))
+    md = "\n".join(run_markdown(run, out))
+    assert "(all 60 predicted steps)" in md
+    # The base's selection split by its world and shards, not a dict's repr.
+    assert f"min; on `select` (world seed {TINY.world_seed}, shards `" in md
     assert "(all 70 predicted steps)" in "\n".join(run_markdown({**run, "variant": "40_70"}, out))
 
 
