@@ -1,0 +1,42 @@
+T_max: 8
+agg: mean
+agg_init: standard
+base_hparams:
+  T_max: 32
+  a2a_radius: 20
+  a2m_radius: 50
+  dataset: argoverse_v2
+  dropout: 0.1
+  extra: {}
+  head_dim: 16
+  hidden_dim: 64
+  input_dim: 2
+  lr: 0.001
+  num_agent_layers: 1
+  num_dec_layers: 1
+  num_freq_bands: 16
+  num_future_steps: 60
+  num_heads: 4
+  num_historical_steps: 50
+  num_map_layers: 1
+  num_modes: 6
+  num_recurrent_steps: 3
+  num_t2m_steps: 10
+  output_dim: 2
+  output_head: false
+  pl2a_radius: 30
+  pl2m_radius: 80
+  pl2pl_radius: 50
+  time_span: 5
+  weight_decay: 0.0001
+base_sha256: 799944f47f6777cef419dd5fc7fcd3cd27c154c2e5bb85e79ff1a868692f2f0a
+batch_size: 32
+cache_fingerprint: 69ee8a61d093e771073ba488b55990a5e794b9170253609ce3b237e5c7811401
+ensemble: []
+input: temporal
+lr: 0.00025
+seed: 2023
+select_split: select
+val_cache_fingerprint: b23dcf8bb5696b3d9616ad21f5d82c57e73a49163594029aaa711a4578e33503
+variant: '50_60'
+weight_decay: 0.0001
