@@ -262,6 +262,26 @@ def test_the_v2_profile_is_protocol_v2():
     assert str(shipped.shipped.path) in " ".join(plain["cache-50_60-train"].argv)
 
 
+def test_the_shipped_v2_decoders_are_the_shipped_bases():
+    """Each committed decoder matches its SHA256SUMS line and loads only with the shipped
+    base's sha256 (the one its cache was built from)."""
+    from model.aggregation.checkpoint import ProvenanceError, load_aggregation
+    from model.checkpoint import sha256_file
+    from pipeline.repro.profiles import REPO_ROOT, V2
+    folder = REPO_ROOT / "data" / "weights" / "v2-agg-50_60-s2023"
+    sums = dict(reversed(line.split()) for line in (folder / "SHA256SUMS").read_text()
+                .splitlines())
+    assert set(sums) == {f"{n}/agg.ckpt" for n in ("add", "mean", "cross_attn-standard",
+                                                   "latest-add")}
+    (base,) = [r.shipped for r in V2.runs if r.shipped is not None]
+    for name, digest in sums.items():
+        assert sha256_file(folder / name) == digest
+        _, hparams = load_aggregation(folder / name, expect_base_sha=base.sha256)
+        assert hparams["select_split"] == "select" and hparams["variant"] == "50_60"
+    with pytest.raises(ProvenanceError, match="base"):
+        load_aggregation(folder / "add" / "agg.ckpt", expect_base_sha="0" * 64)
+
+
 def test_a_committed_checkpoint_resumes_the_base_on_a_bare_machine(tmp_path):
     import dataclasses
 
