@@ -121,9 +121,11 @@ V2 = Profile(
                                          "cef419dd5fc7fcd3cd27c154c2e5bb85e79ff1a868692f2f0a"),
                      resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt",
                      base_schedule=(24, 32), seed_table=(2024, 2025)),
-          # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4).
+          # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4), resumed
+          # from the committed state of its last sitting (after epoch 10).
           VariantRun("40_70", base_epochs=32, base_windows=2600, train_cache_limit=None,
-                     aggs=("add", "mean", "cross_attn"))),
+                     aggs=("add", "mean", "cross_attn"),
+                     resume_from="data/weights/v2-base-40_70-s2023/checkpoints/last.ckpt")),
     base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,
     protocol="docs/repro-v2.md", consistency=True, decisive_check=True,
     co_primary_control=True, summary="study.md")
