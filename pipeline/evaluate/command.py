@@ -265,23 +265,23 @@ def world_seed(av2_root: Path | None) -> int | None:
     return json.loads(record.read_text())["seed"] if record and record.is_file() else None
 
 
-def selection(args: EvalSpec, decoders: dict[str, Learned]) -> dict:
+def selection(args: EvalSpec, decoders: dict[str, Learned], seed: int | None) -> dict:
     """Which split chose each checkpoint and which one is scored, each named by what it is:
-    ``{"split", "shard_fingerprint", "world_seed"}``, the seed when those shards are among
-    ``args.shards``' (the scored world's). The base's comes from the ``metrics.json``
+    ``{"split", "shard_fingerprint", "world_seed"}``, the scored world's ``seed`` when those
+    shards are among ``args.shards``'. The base's comes from the ``metrics.json``
     train-base writes beside it (None for a base trained elsewhere)."""
-    here = {load_manifest(p.parent)["fingerprint"] for p in args.shards.glob("*/manifest.json")}
-    seed = world_seed(args.av2_root)
+    here = {p.parent.name: load_manifest(p.parent)["fingerprint"]
+            for p in args.shards.glob("*/manifest.json")}
 
     def named(split: str | None, fingerprint: str | None) -> dict | None:
         if split is None:
             return None
         return {"split": split, "shard_fingerprint": fingerprint,
-                "world_seed": seed if fingerprint in here else None}
+                "world_seed": seed if fingerprint in here.values() else None}
 
     metrics = args.base_ckpt.parent / "metrics.json"
     base = json.loads(metrics.read_text()) if metrics.is_file() else None
-    return {"scored": named(args.split, ShardStore(args.shards, args.split).fingerprint),
+    return {"scored": named(args.split, here[args.split]),
             "base": None if base is None else named(base.get("select_split", "val"),
                                                     base.get("select_shard_fingerprint")),
             "decoders": {name: named(d.select_split, d.select_shards)
@@ -350,7 +350,8 @@ def evaluate_split(args: EvalSpec) -> Path:
     indices = focal_indices(cache.primary, args.batch_size)
     device = args.device
     arrays = collect(cache, indices, decoders, args.batch_size, device)
-    synthetic = args.av2_root is not None and (args.av2_root / "synth.json").is_file()
+    seed = world_seed(args.av2_root)
+    synthetic = seed is not None
     dataset = DatasetInfo(args.split, len(indices), synthetic,
                           source=str(args.av2_root or args.shards))
     learned = {name: (arrays[f"{name}/traj"], arrays[f"{name}/pi"]) for name in decoders}
@@ -373,7 +374,7 @@ def evaluate_split(args: EvalSpec) -> Path:
             args, variant, decoders, arrays, device)
     figures.append(plot_per_frame(diagnostics, args.out / "figures" / f"{prefix}-frames.png"))
     report = {**evaluation.report, "figures": [str(f) for f in figures],
-              "selection": selection(args, decoders),
+              "selection": selection(args, decoders, seed),
               "diagnostics": diagnostics}
     md, js = write_report(report, args.out, args.name)
     print(to_markdown(report, link_base=args.out))
