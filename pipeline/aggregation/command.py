@@ -134,9 +134,9 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
         check_ensemble(previous, str(last), ensemble["ensemble"])
         check_aggregation(previous, last, info_from_hparams(hparams["base_hparams"], last),
                           get_variant(hparams["variant"]))
-    checkpoints, loggers = run_outputs(out)
+    checkpoints, saving, loggers = run_outputs(out)
     trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
-    trainer = L.Trainer(callbacks=[checkpoints], logger=loggers, deterministic=True,
+    trainer = L.Trainer(callbacks=saving, logger=loggers, deterministic=True,
                         reload_dataloaders_every_n_epochs=1, **trainer_args)
     module = AggregationModule(hparams)
     init_from_base(module.net, base_state)

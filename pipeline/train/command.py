@@ -246,11 +246,11 @@ def train_base(spec: TrainBaseSpec) -> Path:
         spec.shards, variant, spec.batch_size or recipe["batch_size"], spec.num_workers,
         spec.max_train_windows or recipe["max_train_windows"], spec.max_val_windows, spec.seed,
         spec.select_split, spec.open_shards)
-    checkpoints, loggers = run_outputs(out)
+    checkpoints, saving, loggers = run_outputs(out)
     memory = MemoryMonitor()
     trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=spec.accelerator,
                         devices=spec.devices, num_nodes=spec.num_nodes,
-                        callbacks=[checkpoints, memory],
+                        callbacks=[*saving, memory],
                         logger=loggers, deterministic=True,
                         gradient_clip_val=pick(spec.clip, recipe["clip"]),
                         log_every_n_steps=10)

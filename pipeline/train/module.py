@@ -202,11 +202,16 @@ def add_select_argument(parser: argparse.ArgumentParser) -> None:
                              "(e.g. select, carved from train by `shards --select-fraction`)")
 
 
-def run_outputs(out: Path) -> tuple[ModelCheckpoint, list[Logger]]:
-    """What a training run writes under ``out``: top-3 and last checkpoints by val minFDE, CSV
-    logs, and TensorBoard logs when tensorboard is installed."""
+def run_outputs(out: Path) -> tuple[ModelCheckpoint, list[ModelCheckpoint], list[Logger]]:
+    """What a training run writes under ``out``: the top-3 checkpoints by val minFDE (the
+    first item), ``checkpoints/last.ckpt`` after every epoch (both in the second item, the
+    callbacks to train with), CSV logs, and TensorBoard logs when tensorboard is installed."""
     checkpoints = ModelCheckpoint(dirpath=out / "checkpoints", monitor="val_minFDE",
-                                  save_top_k=3, save_last=True, filename="{epoch}-{val_minFDE:.3f}")
+                                  save_top_k=3, filename="{epoch}-{val_minFDE:.3f}")
+    # Lightning's save_last rewrites last.ckpt only at an epoch that enters the top 3, so a
+    # run stopped after worse epochs would resume from an older one and redo them.
+    latest = ModelCheckpoint(dirpath=out / "checkpoints", filename="last", save_top_k=1,
+                             enable_version_counter=False)
     loggers: list[Logger] = [CSVLogger(out, name="logs")]
     try:
         from lightning.pytorch.loggers import TensorBoardLogger
@@ -214,4 +219,4 @@ def run_outputs(out: Path) -> tuple[ModelCheckpoint, list[Logger]]:
         loggers.append(TensorBoardLogger(out, name="tb"))
     except ModuleNotFoundError:  # tensorboard is optional
         pass
-    return checkpoints, loggers
+    return checkpoints, [checkpoints, latest], loggers

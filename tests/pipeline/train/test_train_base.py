@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import lightning as L
 import pytest
 import torch
 from av2_testing import train_val_shards
@@ -20,7 +21,7 @@ from model.variant import TOTAL_STEPS, V50_60, VAV1
 from pipeline.cli import main
 from pipeline.train import command
 from pipeline.train.data import WindowDataModule, training_frames
-from pipeline.train.module import BaseModule, parameter_groups, warmup_cosine
+from pipeline.train.module import BaseModule, parameter_groups, run_outputs, warmup_cosine
 
 
 @pytest.fixture(scope="module")
@@ -252,3 +253,33 @@ def test_training_frames_list_each_current_step_once():
     assert training_frames(V50_60) == (49, *range(50, 60))
     # AV1's oldest frame is the standard window (step 19): it is not trained on twice.
     assert training_frames(VAV1) == (19, 20, 21, 22, 23)
+
+
+class _Worsening(L.LightningModule):
+    """A one-weight model whose val_minFDE gets worse every epoch."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))
+
+    def training_step(self, batch, batch_idx):
+        return (self.w - batch[0]).pow(2).mean()
+
+    def validation_step(self, batch, batch_idx):
+        self.log("val_minFDE", float(self.current_epoch))
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+def test_last_checkpoint_follows_every_epoch_not_only_the_top_3(tmp_path):
+    data = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(torch.ones(2, 1)))
+    _, saving, _ = run_outputs(tmp_path)
+    trainer = L.Trainer(max_epochs=5, callbacks=saving, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False)
+    trainer.fit(_Worsening(), data, data)
+    last = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False)
+    assert last["epoch"] == 4  # the last epoch, though epochs 3 and 4 never entered the top 3
+    assert sorted(p.name for p in (tmp_path / "checkpoints").glob("epoch=*")) == [
+        "epoch=0-val_minFDE=0.000.ckpt", "epoch=1-val_minFDE=1.000.ckpt",
+        "epoch=2-val_minFDE=2.000.ckpt"]
