@@ -164,7 +164,7 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
     base = s["base_training"]
     if base is not None:
         steps = get_variant(s["variant"]).num_future_steps
-        lines += [f"Base training: {base['wall_s'] / 60:.0f} min; on {split_label(sel['base'])} "
+        lines += [f"Base training: {training_time(base)}; on {split_label(sel['base'])} "
                   f"(all {steps} "
                   f"predicted steps) the chosen epoch's minFDE6 is "
                   f"{base.get('best_val_minFDE', float('nan')):.3f} m, the last epoch's "
@@ -183,6 +183,16 @@ def run_markdown(s: dict[str, Any], out: Path) -> list[str]:
     lines += [f"![{Path(f).stem}]({Path(f).relative_to(out).as_posix()})"
               for f in s["figures"] if Path(f).is_relative_to(out)]
     return lines + [""]
+
+
+def training_time(metrics: dict) -> str:
+    """How long the base trained, from its ``metrics.json``: over all sittings when its
+    checkpoints carried the count, else its last sitting's."""
+    if "train_s" not in metrics:
+        return f"{metrics['wall_s'] / 60:.0f} min (its last sitting)"
+    counted = "" if metrics["timed_from_epoch"] == 0 else \
+        f" (from epoch {metrics['timed_from_epoch']} on; earlier epochs were not timed)"
+    return f"{metrics['train_s'] / 60:.0f} min{counted}"
 
 
 def seed_markdown(path: Path) -> list[str]:

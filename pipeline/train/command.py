@@ -23,6 +23,7 @@ from model.variant import Variant, get_variant
 from pipeline.files import atomic_write
 from pipeline.options import add_shards, add_variant, data_path
 from pipeline.shards.reader import ShardStore
+from pipeline.train.clock import TrainingClock
 from pipeline.train.data import WindowDataModule
 from pipeline.train.memory import MemoryMonitor
 from pipeline.train.mmtrans_module import MMTransModule, endpoint_regions
@@ -248,9 +249,10 @@ def train_base(spec: TrainBaseSpec) -> Path:
         spec.select_split, spec.open_shards)
     checkpoints, saving, loggers = run_outputs(out)
     memory = MemoryMonitor()
+    clock = TrainingClock()
     trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=spec.accelerator,
                         devices=spec.devices, num_nodes=spec.num_nodes,
-                        callbacks=[*saving, memory],
+                        callbacks=[*saving, memory, clock],
                         logger=loggers, deterministic=True,
                         gradient_clip_val=pick(spec.clip, recipe["clip"]),
                         log_every_n_steps=10)
@@ -288,6 +290,7 @@ def train_base(spec: TrainBaseSpec) -> Path:
         best_score = checkpoints.best_model_score
         summary = {**metrics, "best_val_minFDE": None if best_score is None else float(best_score),
                    "memory_per_epoch": memory.history, "wall_s": elapsed,
+                   "train_s": clock.seconds(), "timed_from_epoch": clock.from_epoch,
                    "select_split": spec.select_split,
                    "select_shard_fingerprint": ShardStore(spec.shards,
                                                           spec.select_split).fingerprint,
