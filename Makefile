@@ -191,9 +191,11 @@ demo-av1: $(STAMP)
 # from it after checking its sha256; `make repro-base` retrains that base with the profile's
 # recipe (the variant's train-base stage only; its run folder is resumable). `make
 # repro-seeds` trains the base recipe's further seeds and applies the seed rule (v2's R2).
+# `make repro-save-state` copies base trainings' last states to data/weights, for
+# the end of a sitting (REPRO_ARGS=--seeds for the seed table's).
 REPRO_PROFILE ?= cpu
 REPRO_ARGS ?=
-.PHONY: repro repro-base repro-seeds
+.PHONY: repro repro-base repro-seeds repro-save-state
 repro: $(STAMP)
 	$(TEMPENS) repro --profile $(REPRO_PROFILE) $(REPRO_ARGS)
 
@@ -203,6 +205,9 @@ repro-base: $(STAMP)
 
 repro-seeds: $(STAMP)
 	$(TEMPENS) repro --profile $(REPRO_PROFILE) --seeds --variants $(VARIANT) $(REPRO_ARGS)
+
+repro-save-state: $(STAMP)
+	$(TEMPENS) repro --profile $(REPRO_PROFILE) --save-state $(REPRO_ARGS)
 
 # Online replay of one scenario folder as a GIF (single-frame and aggregated predictions).
 SCENARIO ?=

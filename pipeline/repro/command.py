@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -19,6 +20,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from model.checkpoint import sha256_file
 from model.errors import InputError, StageError
@@ -48,6 +51,9 @@ class Stage:
     output: Path  # exists once the stage is done
     # One single-threaded process: consecutive such stages run side by side (--jobs).
     single_process: bool = False
+    # A base training's committed state (``<keep>/checkpoints/last.ckpt`` and ``logs/``),
+    # which a bare machine resumes from; ``--save-state`` refreshes it (repository-relative).
+    keep: Path | None = None
 
     @property
     def argv(self) -> tuple[str, ...]:
@@ -75,6 +81,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", action="store_true",
                         help="run the base recipe's seed table instead (the profile's "
                              "seed_table through each base's schedule, then the seed rule)")
+    parser.add_argument("--save-state", action="store_true",
+                        help="copy each base training's last state and logs to its "
+                             "committed folder under data/weights (to commit at the end of a "
+                             "sitting), then exit")
     parser.add_argument("--list", action="store_true", help="print the stages and exit")
 
 
@@ -147,7 +157,8 @@ def seed_stages(profile: Profile, work: Path, out: Path, run: VariantRun) -> lis
             own = committed_seed_state(profile, v, seed, epochs) / "checkpoints" / "last.ckpt"
             plan.append(Stage(f"seed-{v}-s{seed}-e{epochs}", "train-base", base_spec(
                 profile, run, shards, folder, seed, epochs,
-                own if own.is_file() else before), folder / "base.ckpt"))
+                own if own.is_file() else before), folder / "base.ckpt",
+                keep=own.parent.parent.relative_to(REPO_ROOT)))
             before = folder / "checkpoints" / "last.ckpt"
         finals.append(folder)
     plan.append(Stage(f"seeds-{v}", "diagnose-base", DiagnoseSpec(
@@ -173,7 +184,8 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
         if run.shipped is None or retrain:
             plan.append(Stage(f"train-base-{v}", "train-base", base_spec(
                 profile, run, shards, base.parent, profile.base_seed, run.base_epochs,
-                REPO_ROOT / run.resume_from if run.resume_from else None), base))
+                REPO_ROOT / run.resume_from if run.resume_from else None), base,
+                keep=Path(run.resume_from).parent.parent if run.resume_from else None))
         lagged = (f"{v}-lag1",) if profile.consistency else ()
         caches = []
         for name, split in [*((v, s) for s in ("train", SELECT_SPLIT, SCORED_SPLIT)),
@@ -239,6 +251,30 @@ def elapsed(record: dict[str, dict]) -> float:
     return total
 
 
+def save_state(stage: Stage) -> str:
+    """Copy a base training's ``last.ckpt`` and CSV logs to ``REPO_ROOT / stage.keep``
+    unless the state there is as far on; -> what was done, in a line. A finished phase is
+    kept too: on a bare machine the next phase of its schedule continues from it."""
+    last = stage.spec.out / "checkpoints" / "last.ckpt"
+    keep = REPO_ROOT / stage.keep
+    if not last.is_file():
+        return f"{stage.name}: no epoch trained yet"
+    kept = keep / "checkpoints" / "last.ckpt"
+    epoch = trained_epochs(last)
+    if kept.is_file() and (held := trained_epochs(kept)) >= epoch:
+        return f"{stage.name}: {stage.keep} already holds epoch {held - 1}'s state"
+    for source in [last, *sorted(stage.spec.out.glob("logs/version_*/*"))]:
+        target = keep / source.relative_to(stage.spec.out)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(target, lambda tmp, source=source: shutil.copyfile(source, tmp))
+    return f"{stage.name}: epoch {epoch - 1}'s state -> {stage.keep} (commit it)"
+
+
+def trained_epochs(checkpoint: Path) -> int:
+    """How many epochs a Lightning ``last.ckpt`` has finished."""
+    return int(torch.load(checkpoint, map_location="cpu", weights_only=False)["epoch"]) + 1
+
+
 def read_record(work: Path) -> dict:
     path = work / "stages.json"
     return json.loads(path.read_text()) if path.is_file() else {}
@@ -293,6 +329,12 @@ def run(args: argparse.Namespace) -> int:
         plan = plan[:2] + [s for r in tabled for s in seed_stages(profile, work, out, r)]
     if args.until is not None and args.until not in [s.name for s in plan]:
         raise InputError(f"--until {args.until}: no such stage ({', '.join(s.name for s in plan)})")
+    if args.save_state:
+        kept = [s for s in plan if s.keep is not None]
+        for stage in kept:
+            print(f"repro: {save_state(stage)}")
+        print(f"repro: --save-state: {len(kept)} base trainings looked at")
+        return 0
     if args.list:
         for stage in plan:
             print(f"{stage.name}: tempens {' '.join(stage.argv)}")

@@ -160,6 +160,11 @@ def test_the_seed_table_trains_each_seed_through_the_schedule_and_resumes_bare(
     assert main(argv) == 0
     assert (first / "checkpoints" / "last.ckpt").is_file() and (longer / "base.ckpt").is_file()
     assert len(json.loads((longer / "metrics.json").read_text())["per_epoch"]) == 2
+    # --save-state commits each phase where a bare machine looks for it.
+    assert main([*argv, "--save-state"]) == 0
+    second = command.committed_seed_state(PROFILES["tiny"], "50_60", 7, 2)
+    assert ((second / "checkpoints" / "last.ckpt").read_bytes()
+            == (longer / "checkpoints" / "last.ckpt").read_bytes())
 
 
 def test_list_and_bad_options(tmp_path, capsys):
@@ -321,3 +326,33 @@ def test_the_decisive_check_scores_the_control_on_select(tmp_path):
     assert decisive_check(report(4.0, 3.9))["in_regime"]  # 2.5% gain
     far = decisive_check(report(4.0, 2.0))
     assert not far["in_regime"] and far["gain"] == pytest.approx(0.5)
+
+
+def test_save_state_copies_a_base_trainings_last_state_to_its_committed_folder(
+        tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    import torch
+
+    from pipeline.repro import command
+    run = dataclasses.replace(TINY.runs[0], resume_from="data/weights/run/checkpoints/last.ckpt")
+    monkeypatch.setitem(PROFILES, "tiny", dataclasses.replace(TINY, runs=(run,)))
+    monkeypatch.setattr(command, "REPO_ROOT", tmp_path / "repo")
+    argv = ["repro", "--profile", "tiny", "--work", str(tmp_path / "work"), "--save-state"]
+    assert main(argv) == 0
+    assert "train-base-50_60: no epoch trained yet" in capsys.readouterr().out
+    folder = tmp_path / "work" / "checkpoints" / "base-50_60"
+    (folder / "checkpoints").mkdir(parents=True)
+    (folder / "logs" / "version_0").mkdir(parents=True)
+    (folder / "logs" / "version_0" / "metrics.csv").write_text("epoch,val_minFDE\n4,1.0\n")
+    torch.save({"epoch": 4}, folder / "checkpoints" / "last.ckpt")
+    assert main(argv) == 0
+    assert "epoch 4's state -> data/weights/run (commit it)" in capsys.readouterr().out
+    kept = tmp_path / "repo" / "data" / "weights" / "run"
+    for part in ("checkpoints/last.ckpt", "logs/version_0/metrics.csv"):
+        assert (kept / part).read_bytes() == (folder / part).read_bytes()
+    # A run folder behind the committed state (a bare machine's first minutes) leaves it be.
+    torch.save({"epoch": 1}, folder / "checkpoints" / "last.ckpt")
+    assert main(argv) == 0
+    assert "already holds epoch 4's state" in capsys.readouterr().out
+    assert torch.load(kept / "checkpoints" / "last.ckpt")["epoch"] == 4
