@@ -126,7 +126,8 @@ def check_shipped(runs: list[VariantRun]) -> None:
 
 
 def base_spec(profile: Profile, run: VariantRun, shards: Path, out: Path, seed: int,
-              epochs: int, resume_from: Path | None) -> TrainBaseSpec:
+              epochs: int, resume_from: Path | None, epoch_seeds: bool = False
+              ) -> TrainBaseSpec:
     """The profile's base recipe for one run folder. An interrupted stage continues from its
     own last epoch (``--resume``), a bare machine from ``resume_from`` (a committed state)."""
     return TrainBaseSpec(
@@ -135,7 +136,8 @@ def base_spec(profile: Profile, run: VariantRun, shards: Path, out: Path, seed: 
         train_agents=profile.base_train_agents, warmup=profile.base_warmup,
         clip=profile.base_clip, open_shards=profile.base_open_shards or 8,
         select_split=SELECT_SPLIT, accelerator=profile.accelerator,
-        devices=str(profile.base_devices), resume=True, resume_from=resume_from)
+        devices=str(profile.base_devices), resume=True, resume_from=resume_from,
+        epoch_seeds=epoch_seeds)
 
 
 def committed_seed_state(profile: Profile, variant: str, seed: int, epochs: int) -> Path:
@@ -157,7 +159,8 @@ def seed_stages(profile: Profile, work: Path, out: Path, run: VariantRun) -> lis
             own = committed_seed_state(profile, v, seed, epochs) / "checkpoints" / "last.ckpt"
             plan.append(Stage(f"seed-{v}-s{seed}-e{epochs}", "train-base", base_spec(
                 profile, run, shards, folder, seed, epochs,
-                own if own.is_file() else before), folder / "base.ckpt",
+                own if own.is_file() else before, run.seed_table_epoch_seeds),
+                folder / "base.ckpt",
                 keep=own.parent.parent.relative_to(REPO_ROOT)))
             before = folder / "checkpoints" / "last.ckpt"
         finals.append(folder)

@@ -52,6 +52,9 @@ class VariantRun:
     # More seeds of the base recipe (`repro --seeds`), for Stage 1's seed rule together with
     # the profile's base_seed.
     seed_table: tuple[int, ...] = ()
+    # The seed table's runs draw each epoch's randomness from (seed, epoch) (train-base
+    # --epoch-seeds), so that where a sitting ended does not change them.
+    seed_table_epoch_seeds: bool = False
 
     @property
     def schedule(self) -> tuple[int, ...]:
@@ -120,7 +123,8 @@ V2 = Profile(
                      shipped=ShippedBase("data/weights/v2-base-50_60-s2023", "799944f47f6777"
                                          "cef419dd5fc7fcd3cd27c154c2e5bb85e79ff1a868692f2f0a"),
                      resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt",
-                     base_schedule=(24, 32), seed_table=(2024, 2025)),
+                     base_schedule=(24, 32), seed_table=(2024, 2025),
+                     seed_table_epoch_seeds=True),  # Amendment 5
           # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4), resumed
           # from the committed state of its last sitting (after epoch 10).
           VariantRun("40_70", base_epochs=32, base_windows=2600, train_cache_limit=None,

@@ -34,6 +34,7 @@ from pipeline.train.module import (
     add_trainer_arguments,
     run_outputs,
 )
+from pipeline.train.seeding import EpochSeed
 
 # Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
 # `small` is sized for the demo's budget on two CPU processes (`--accelerator cpu --devices
@@ -73,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "step (default: the configuration's; without, a cosine per epoch)")
     parser.add_argument("--clip", type=float, default=None,
                         help="clip the gradient to this norm (default: the configuration's)")
+    parser.add_argument("--epoch-seeds", action="store_true",
+                        help="draw each epoch's randomness (dropout) from (seed, epoch), so "
+                             "that where a run was stopped and resumed does not change it")
     parser.add_argument("--open-shards", type=int, default=8,
                         help="train shards each process keeps decoded; every batch mixes "
                              "windows of this many shards (default 8)")
@@ -103,6 +107,7 @@ class TrainBaseSpec:
     train_agents: str | None = None
     warmup: float | None = None
     clip: float | None = None
+    epoch_seeds: bool = False
     open_shards: int = 8
     overrides: tuple[str, ...] = field(default=(), metadata={"dest": "set"})  # NAME=VALUE
     select_split: str = "val"
@@ -157,7 +162,8 @@ def recipe_of(spec: TrainBaseSpec) -> dict:
     """The training recipe a run used: its configuration's defaults with the options given."""
     recipe = RECIPES[spec.config]
     return {**{k: pick(getattr(spec, k), v) for k, v in recipe.items()}, "config": spec.config,
-            "seed": spec.seed, "open_shards": spec.open_shards, "devices": spec.devices}
+            "seed": spec.seed, "open_shards": spec.open_shards, "devices": spec.devices,
+            "epoch_seeds": spec.epoch_seeds}
 
 
 def epoch_curve(out: Path) -> list[dict[str, float]]:
@@ -252,7 +258,8 @@ def train_base(spec: TrainBaseSpec) -> Path:
     clock = TrainingClock()
     trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=spec.accelerator,
                         devices=spec.devices, num_nodes=spec.num_nodes,
-                        callbacks=[*saving, memory, clock],
+                        callbacks=[*saving, memory, clock,
+                               *([EpochSeed(spec.seed)] if spec.epoch_seeds else [])],
                         logger=loggers, deterministic=True,
                         gradient_clip_val=pick(spec.clip, recipe["clip"]),
                         log_every_n_steps=10)

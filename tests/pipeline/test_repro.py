@@ -264,6 +264,11 @@ def test_the_v2_profile_is_protocol_v2():
     check_shipped([shipped])
     plain = {s.name: s for s in stages(V2, Path("w"), Path("o"), ["50_60"])}
     assert "train-base-50_60" not in plain
+    # R2's seeds draw their randomness per epoch (Amendment 5); the study's base did not.
+    from pipeline.repro.command import seed_stages
+    seeds = seed_stages(V2, Path("w"), Path("o"), V2.runs[0])
+    assert all("--epoch-seeds" in s.argv for s in seeds if s.command == "train-base")
+    assert "--epoch-seeds" not in plan["train-base-50_60"].argv
     assert str(shipped.shipped.path) in " ".join(plain["cache-50_60-train"].argv)
 
 

@@ -283,3 +283,26 @@ def test_last_checkpoint_follows_every_epoch_not_only_the_top_3(tmp_path):
     assert sorted(p.name for p in (tmp_path / "checkpoints").glob("epoch=*")) == [
         "epoch=0-val_minFDE=0.000.ckpt", "epoch=1-val_minFDE=1.000.ckpt",
         "epoch=2-val_minFDE=2.000.ckpt"]
+
+
+def test_a_resumed_run_trains_the_same_weights_as_one_never_stopped(shards, tmp_path,
+                                                                      monkeypatch):
+    """With --epoch-seeds randomness (dropout) is drawn per epoch from (seed, epoch): where a
+    run was interrupted does not change the weights it ends with."""
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    assert command.run(train_args(shards, straight, epochs=3, epoch_seeds=True)) == 0
+
+    class StopsAfterEpoch0(L.Trainer):  # a machine shut down after epoch 0
+        def __init__(self, **kwargs) -> None:
+            super().__init__(**{**kwargs, "max_epochs": 1})
+
+    with monkeypatch.context() as patch:
+        patch.setattr(command.L, "Trainer", StopsAfterEpoch0)
+        assert command.run(train_args(shards, stopped, epochs=3, epoch_seeds=True)) == 0
+    assert command.run(train_args(shards, stopped, epochs=3, resume=True, epoch_seeds=True)) == 0
+    last = Path("checkpoints") / "last.ckpt"  # base.ckpt is the best epoch's, maybe epoch 0
+    a = torch.load(straight / last, weights_only=False)
+    b = torch.load(stopped / last, weights_only=False)
+    assert a["epoch"] == b["epoch"] == 2
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+    assert json.loads((stopped / "metrics.json").read_text())["recipe"]["epoch_seeds"]
