@@ -263,19 +263,33 @@ def save_state(stage: Stage) -> str:
     if not last.is_file():
         return f"{stage.name}: no epoch trained yet"
     kept = keep / "checkpoints" / "last.ckpt"
-    epoch = trained_epochs(last)
-    if kept.is_file() and (held := trained_epochs(kept)) >= epoch:
-        return f"{stage.name}: {stage.keep} already holds epoch {held - 1}'s state"
-    for source in [last, *sorted(stage.spec.out.glob("logs/version_*/*"))]:
-        target = keep / source.relative_to(stage.spec.out)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(target, lambda tmp, source=source: shutil.copyfile(source, tmp))
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    copy = kept.with_name(".last.ckpt.copy")
+    try:
+        # The copy is what gets read and kept: the run may be rewriting last.ckpt meanwhile.
+        shutil.copyfile(last, copy)
+        epoch = trained_epochs(copy, name=last)
+        if kept.is_file() and (held := trained_epochs(kept)) >= epoch:
+            return f"{stage.name}: {stage.keep} already holds epoch {held - 1}'s state"
+        for source in sorted(stage.spec.out.glob("logs/version_*/*")):
+            target = keep / source.relative_to(stage.spec.out)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(target, lambda tmp, source=source: shutil.copyfile(source, tmp))
+        os.replace(copy, kept)
+    finally:
+        copy.unlink(missing_ok=True)
     return f"{stage.name}: epoch {epoch - 1}'s state -> {stage.keep} (commit it)"
 
 
-def trained_epochs(checkpoint: Path) -> int:
-    """How many epochs a Lightning ``last.ckpt`` has finished."""
-    return int(torch.load(checkpoint, map_location="cpu", weights_only=False)["epoch"]) + 1
+def trained_epochs(checkpoint: Path, name: Path | None = None) -> int:
+    """How many epochs a Lightning ``last.ckpt`` has finished (``name``: the file it is a
+    copy of, for the error)."""
+    try:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    except Exception as err:  # a truncated file raises one of several types
+        raise InputError(f"{name or checkpoint}: not a readable checkpoint "
+                         f"({type(err).__name__}; caught while written? run again)") from err
+    return int(state["epoch"]) + 1
 
 
 def read_record(work: Path) -> dict:

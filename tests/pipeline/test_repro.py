@@ -361,3 +361,9 @@ def test_save_state_copies_a_base_trainings_last_state_to_its_committed_folder(
     assert main(argv) == 0
     assert "already holds epoch 4's state" in capsys.readouterr().out
     assert torch.load(kept / "checkpoints" / "last.ckpt")["epoch"] == 4
+    # Caught mid-write: one line, and the committed state stays as it was.
+    (folder / "checkpoints" / "last.ckpt").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(InputError, match="last.ckpt: not a readable checkpoint"):
+        main(argv)
+    assert torch.load(kept / "checkpoints" / "last.ckpt")["epoch"] == 4
+    assert not list((kept / "checkpoints").glob(".*"))
