@@ -126,7 +126,7 @@ V2 = Profile(
                      base_schedule=(24, 32), seed_table=(2024, 2025),
                      seed_table_epoch_seeds=True),  # Amendment 5
           # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4), resumed
-          # from the committed state of its last sitting (after epoch 10).
+          # from the committed state of its last sitting (after epoch 24).
           VariantRun("40_70", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"),
                      resume_from="data/weights/v2-base-40_70-s2023/checkpoints/last.ckpt")),
