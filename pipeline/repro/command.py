@@ -21,9 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from model.checkpoint import sha256_file
+from model.checkpoint import CheckpointError, read_checkpoint, sha256_file
 from model.errors import InputError, StageError
 from pipeline.aggregation.command import TrainAggSpec
 from pipeline.cache.command import CacheSpec
@@ -285,10 +283,10 @@ def trained_epochs(checkpoint: Path, name: Path | None = None) -> int:
     """How many epochs a Lightning ``last.ckpt`` has finished (``name``: the file it is a
     copy of, for the error)."""
     try:
-        state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    except Exception as err:  # a truncated file raises one of several types
-        raise InputError(f"{name or checkpoint}: not a readable checkpoint "
-                         f"({type(err).__name__}; caught while written? run again)") from err
+        state = read_checkpoint(checkpoint, trusted=True)  # Lightning's state holds more
+    except CheckpointError as err:
+        raise InputError(f"{name or checkpoint}: not a readable checkpoint (caught while "
+                         f"written? run again): {err}") from err
     return int(state["epoch"]) + 1
 
 
