@@ -103,6 +103,28 @@ def test_v2_reports_both_co_primary_endpoints_beside_a_written_readme(study, tmp
     assert "**Primary endpoint**" in (out / "README.md").read_text()
 
 
+def test_the_summary_keeps_stage_times_reported_by_an_earlier_sitting(study, tmp_path):
+    """A variant run elsewhere (its work folder gone) keeps its stage times in the summary;
+    a stage run again here reports this run's time."""
+    import shutil
+
+    from pipeline.repro.command import base_folder
+    from pipeline.repro.report import write_study
+    work, out = study
+    copy = tmp_path / "reports"
+    shutil.copytree(out, copy)
+    summary = json.loads((copy / "study.json").read_text())
+    summary["stages"] = {"synth": {"wall_s": 1e6}, "eval-40_70": {"wall_s": 4321.0}}
+    (copy / "study.json").write_text(json.dumps(summary))
+    record = json.loads((work / "stages.json").read_text())
+    md = write_study(TINY, work, copy, list(TINY.runs),
+                     {r.variant: base_folder(r, work) for r in TINY.runs}, record)
+    stages_now = json.loads((copy / "study.json").read_text())["stages"]
+    assert stages_now["eval-40_70"] == {"wall_s": 4321.0}
+    assert stages_now["synth"] == record["synth"]
+    assert "| eval-40_70 | 72.0 |" in md.read_text()
+
+
 def test_a_stage_recorded_by_another_run_meanwhile_is_kept(tmp_path, monkeypatch):
     """Two variants' runs may share a work folder: each records its stages without
     dropping what the other recorded since it started."""
