@@ -125,10 +125,12 @@ V2 = Profile(
                      resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt",
                      base_schedule=(24, 32), seed_table=(2024, 2025),
                      seed_table_epoch_seeds=True),  # Amendment 5
-          # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4), resumed
-          # from the committed state of its last sitting (after epoch 24).
+          # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4). Its base is
+          # epoch 28's; a retrain resumes from the committed state after epoch 24.
           VariantRun("40_70", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"),
+                     shipped=ShippedBase("data/weights/v2-base-40_70-s2023", "dc98e68207a5a8"
+                                         "a61b10cae479bea5e15c51f59cbb26208cd2e730cbae78f8a6"),
                      resume_from="data/weights/v2-base-40_70-s2023/checkpoints/last.ckpt")),
     base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,
     protocol="docs/repro-v2.md", consistency=True, decisive_check=True,

@@ -282,34 +282,37 @@ def test_the_v2_profile_is_protocol_v2():
     assert plan["eval-50_60"].spec.previous_cache == Path("w") / "cache"
     # Stage 2's base is committed with the hash the profile names, and used unless retrained.
     from pipeline.repro.command import check_shipped
-    (shipped,) = [r for r in V2.runs if r.shipped is not None]
-    check_shipped([shipped])
-    plain = {s.name: s for s in stages(V2, Path("w"), Path("o"), ["50_60"])}
-    assert "train-base-50_60" not in plain
+    shipped = {r.variant: r for r in V2.runs if r.shipped is not None}
+    assert set(shipped) == {"50_60", "40_70"}
+    check_shipped(list(shipped.values()))
+    plain = {s.name: s for s in stages(V2, Path("w"), Path("o"), ["50_60", "40_70"])}
+    assert "train-base-50_60" not in plain and "train-base-40_70" not in plain
     # R2's seeds draw their randomness per epoch (Amendment 5); the study's base did not.
     from pipeline.repro.command import seed_stages
     seeds = seed_stages(V2, Path("w"), Path("o"), V2.runs[0])
     assert all("--epoch-seeds" in s.argv for s in seeds if s.command == "train-base")
     assert "--epoch-seeds" not in plan["train-base-50_60"].argv
-    assert str(shipped.shipped.path) in " ".join(plain["cache-50_60-train"].argv)
+    for variant, run in shipped.items():
+        assert str(run.shipped.path) in " ".join(plain[f"cache-{variant}-train"].argv)
 
 
-def test_the_shipped_v2_decoders_are_the_shipped_bases():
-    """Each committed decoder matches its SHA256SUMS line and loads only with the shipped
-    base's sha256 (the one its cache was built from)."""
+@pytest.mark.parametrize("variant", ["50_60", "40_70"])
+def test_the_shipped_v2_decoders_are_the_shipped_bases(variant):
+    """Each committed decoder matches its SHA256SUMS line and loads only with its variant's
+    shipped base's sha256 (the one its cache was built from)."""
     from model.aggregation.checkpoint import ProvenanceError, load_aggregation
     from model.checkpoint import sha256_file
     from pipeline.repro.profiles import REPO_ROOT, V2
-    folder = REPO_ROOT / "data" / "weights" / "v2-agg-50_60-s2023"
+    folder = REPO_ROOT / "data" / "weights" / f"v2-agg-{variant}-s2023"
     sums = dict(reversed(line.split()) for line in (folder / "SHA256SUMS").read_text()
                 .splitlines())
     assert set(sums) == {f"{n}/agg.ckpt" for n in ("add", "mean", "cross_attn-standard",
                                                    "latest-add")}
-    (base,) = [r.shipped for r in V2.runs if r.shipped is not None]
+    (base,) = [r.shipped for r in V2.runs if r.variant == variant]
     for name, digest in sums.items():
         assert sha256_file(folder / name) == digest
         _, hparams = load_aggregation(folder / name, expect_base_sha=base.sha256)
-        assert hparams["select_split"] == "select" and hparams["variant"] == "50_60"
+        assert hparams["select_split"] == "select" and hparams["variant"] == variant
     with pytest.raises(ProvenanceError, match="base"):
         load_aggregation(folder / "add" / "agg.ckpt", expect_base_sha="0" * 64)
 

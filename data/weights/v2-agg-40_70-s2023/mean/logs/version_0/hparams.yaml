@@ -1,0 +1,43 @@
+T_max: 8
+agg: mean
+agg_init: standard
+base_hparams:
+  T_max: 32
+  a2a_radius: 20
+  a2m_radius: 50
+  dataset: argoverse_v2
+  dropout: 0.1
+  extra: {}
+  head_dim: 16
+  hidden_dim: 64
+  input_dim: 2
+  lr: 0.001
+  num_agent_layers: 1
+  num_dec_layers: 1
+  num_freq_bands: 16
+  num_future_steps: 70
+  num_heads: 4
+  num_historical_steps: 40
+  num_map_layers: 1
+  num_modes: 6
+  num_recurrent_steps: 5
+  num_t2m_steps: 10
+  output_dim: 2
+  output_head: false
+  pl2a_radius: 30
+  pl2m_radius: 80
+  pl2pl_radius: 50
+  time_span: 5
+  weight_decay: 0.0001
+base_sha256: dc98e68207a5a8a61b10cae479bea5e15c51f59cbb26208cd2e730cbae78f8a6
+batch_size: 32
+cache_fingerprint: 2da933d0e7642817309162b3fac967aa1c3db89b0c49e9d2dc51d041ae434e23
+ensemble: []
+input: temporal
+lr: 0.00025
+seed: 2023
+select_shard_fingerprint: cf7690c3b2511ebe1645a2914a9de55230c50445194db8e53893f0c66c13e615
+select_split: select
+val_cache_fingerprint: ba1efc7d9ab9b5b4b1f2f3e684f617ef08aa7e56525cb936220dbbcea4b8b9bc
+variant: '40_70'
+weight_decay: 0.0001
