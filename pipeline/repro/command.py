@@ -374,13 +374,16 @@ def run(args: argparse.Namespace) -> int:
     if args.until is not None:
         print(f"repro: stopped after {args.until} ({time.perf_counter() - started:.0f} s)")
         return 0
-    from pipeline.repro.report import write_study
+    from pipeline.repro.report import reported_stages, write_study
 
-    # The summary covers every variant already run, in the full plan's order.
+    # The summary covers every variant already run, in the full plan's order. A variant run
+    # in an earlier sitting, on a machine whose work folder is gone, keeps the stage times its
+    # summary reported; stages run here replace theirs, and stages no longer planned drop.
     everything = stages(profile, work, out, known, args.retrain_base)
+    times = {**reported_stages(out), **record}
     bases = {r.variant: base_folder(r, work, args.retrain_base) for r in profile.runs}
     md = write_study(profile, work, out, list(profile.runs), bases,
-                     {s.name: record[s.name] for s in everything if s.name in record})
+                     {s.name: times[s.name] for s in everything if s.name in times})
     print(f"repro: {profile.name}: {len(plan)} stages, {elapsed(record) / 60:.0f} min of wall "
           f"time in all ({time.perf_counter() - started:.0f} s in this run) -> {md}")
     return 0

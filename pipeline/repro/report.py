@@ -217,15 +217,16 @@ def seed_markdown(path: Path) -> list[str]:
     return lines
 
 
+def reported_stages(out: Path) -> dict[str, dict]:
+    """The stage times ``<out>/study.json`` reported, or none before the first summary."""
+    path = out / "study.json"
+    return json.loads(path.read_text()).get("stages", {}) if path.is_file() else {}
+
+
 def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
                 bases: dict[str, Path], record: dict[str, dict]) -> Path:
     """Write ``<out>/README.md`` and ``<out>/study.json`` (``bases``: each variant's base
-    folder; ``record``: this work folder's stage times); -> the Markdown's path."""
-    previous = out / "study.json"
-    if previous.is_file():
-        # A variant run in an earlier sitting, on a machine whose work folder is gone, keeps
-        # the stage times its summary reported; stages run here replace theirs.
-        record = {**json.loads(previous.read_text()).get("stages", {}), **record}
+    folder; ``record``: the stage times to report); -> the Markdown's path."""
     summaries = [s for run in runs if (s := summarise_run(
         run, bases[run.variant], out, profile.co_primary_control)) is not None]
     commit = protocol_commit(profile.protocol)

@@ -103,26 +103,30 @@ def test_v2_reports_both_co_primary_endpoints_beside_a_written_readme(study, tmp
     assert "**Primary endpoint**" in (out / "README.md").read_text()
 
 
-def test_the_summary_keeps_stage_times_reported_by_an_earlier_sitting(study, tmp_path):
+def test_the_summary_keeps_stage_times_reported_by_an_earlier_sitting(tmp_path, monkeypatch):
     """A variant run elsewhere (its work folder gone) keeps its stage times in the summary;
-    a stage run again here reports this run's time."""
-    import shutil
+    a stage run again here reports this run's time; a stage the plan no longer has drops."""
+    from pipeline.repro import command, report
 
-    from pipeline.repro.command import base_folder
-    from pipeline.repro.report import write_study
-    work, out = study
-    copy = tmp_path / "reports"
-    shutil.copytree(out, copy)
-    summary = json.loads((copy / "study.json").read_text())
-    summary["stages"] = {"synth": {"wall_s": 1e6}, "eval-40_70": {"wall_s": 4321.0}}
-    (copy / "study.json").write_text(json.dumps(summary))
-    record = json.loads((work / "stages.json").read_text())
-    md = write_study(TINY, work, copy, list(TINY.runs),
-                     {r.variant: base_folder(r, work) for r in TINY.runs}, record)
-    stages_now = json.loads((copy / "study.json").read_text())["stages"]
-    assert stages_now["eval-40_70"] == {"wall_s": 4321.0}
-    assert stages_now["synth"] == record["synth"]
-    assert "| eval-40_70 | 72.0 |" in md.read_text()
+    def fake_stage(stage, log):
+        stage.output.parent.mkdir(parents=True, exist_ok=True)
+        stage.output.write_text("{}")
+        return {"wall_s": 60.0}
+    monkeypatch.setattr(command, "run_stage", fake_stage)
+    monkeypatch.setattr(report, "summarise_run", lambda *args, **kwargs: None)
+    out = tmp_path / "reports"
+    out.mkdir()
+    earlier = {"synth": {"wall_s": 1e6}, "eval-50_60": {"wall_s": 4321.0},
+               "train-base-50_60": {"wall_s": 99.0}}  # before 50_60's base was shipped
+    (out / "study.json").write_text(json.dumps({"stages": earlier}))
+    assert main(["repro", "--profile", "v2", "--variants", "40_70", "--work",
+                 str(tmp_path / "work"), "--out", str(out)]) == 0
+    reported = json.loads((out / "study.json").read_text())["stages"]
+    assert reported["eval-50_60"] == {"wall_s": 4321.0}
+    assert reported["synth"] == {"wall_s": 60.0} == reported["eval-40_70"]
+    assert "train-base-50_60" not in reported
+    md = (out / PROFILES["v2"].summary).read_text()
+    assert "| eval-50_60 | 72.0 |" in md and "train-base-50_60" not in md
 
 
 def test_a_stage_recorded_by_another_run_meanwhile_is_kept(tmp_path, monkeypatch):
