@@ -184,16 +184,16 @@ demo-av1: $(STAMP)
 		$(AV1_DEMO)/checkpoints/agg-latest-add/agg.ckpt \
 		--av2-root $(AV1_DEMO)/av1-synth --name av1-val --out $(REPORTS)
 
-# The reproduction study (docs/repro.md): its own world, a base chosen on a split carved from
-# train, caches of every scenario, the decoders, and reports/repro/. Resumable: a second run
-# only rebuilds the report. REPRO_PROFILE=gpu is the larger study for a machine with a GPU;
-# REPRO_PROFILE=v2 is protocol v2 (docs/repro-v2.md). A profile with a shipped base starts
+# The reproduction study, protocol v2 (docs/repro-v2.md): its own world, a base chosen on a
+# split carved from train, caches of every scenario, the decoders, and reports/repro-v2/.
+# Resumable: a second run only rebuilds the report. REPRO_PROFILE=cpu is version 1
+# (docs/repro.md, reports/repro/), REPRO_PROFILE=gpu its larger study for a GPU. A profile with a shipped base starts
 # from it after checking its sha256; `make repro-base` retrains that base with the profile's
 # recipe (the variant's train-base stage only; its run folder is resumable). `make
 # repro-seeds` trains the base recipe's further seeds and applies the seed rule (v2's R2).
 # `make repro-save-state` copies base trainings' last states to data/weights, for
 # the end of a sitting (REPRO_ARGS=--seeds for the seed table's).
-REPRO_PROFILE ?= cpu
+REPRO_PROFILE ?= v2
 REPRO_ARGS ?=
 .PHONY: repro repro-base repro-seeds repro-save-state
 repro: $(STAMP)

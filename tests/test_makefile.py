@@ -36,3 +36,10 @@ def test_every_call_of_the_chain_parses(target):
                                      "train-agg", "train-agg", "eval-val"]
     for name, *args in calls:
         command_parser(name).parse_args(args)  # exits (a SystemExit) on an unknown option
+
+
+def test_make_repro_runs_protocol_v2_by_default():
+    """The README's headline is v2's, so ``make repro`` and ``tempens repro`` run it."""
+    (call,) = tempens_lines("repro")
+    assert call[:3] == ["repro", "--profile", "v2"]
+    assert command_parser("repro").parse_args([]).profile == "v2"

@@ -60,8 +60,9 @@ class Stage:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--profile", default="cpu", choices=sorted(PROFILES),
-                        help="the study's sizes: cpu (this protocol on 2 cores), gpu, tiny (tests)")
+    parser.add_argument("--profile", default="v2", choices=sorted(PROFILES),
+                        help="the study: v2 (protocol v2), cpu (version 1 on 2 cores), gpu "
+                             "(version 1's larger study), tiny (tests)")
     parser.add_argument("--work", type=Path, default=None,
                         help="world, shards, caches, checkpoints (default <data>/repro/<profile>)")
     parser.add_argument("--out", type=Path, default=None,
