@@ -383,8 +383,8 @@ def run(args: argparse.Namespace) -> int:
     everything = stages(profile, work, out, known, args.retrain_base)
     times = {**reported_stages(out), **record}
     bases = {r.variant: base_folder(r, work, args.retrain_base) for r in profile.runs}
-    md = write_study(profile, work, out, list(profile.runs), bases,
-                     {s.name: times[s.name] for s in everything if s.name in times})
-    print(f"repro: {profile.name}: {len(plan)} stages, {elapsed(record) / 60:.0f} min of wall "
+    summary = {s.name: times[s.name] for s in everything if s.name in times}
+    md = write_study(profile, work, out, list(profile.runs), bases, summary)
+    print(f"repro: {profile.name}: {len(plan)} stages, {elapsed(summary) / 60:.1f} min of wall "
           f"time in all ({time.perf_counter() - started:.0f} s in this run) -> {md}")
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -103,9 +104,11 @@ def test_v2_reports_both_co_primary_endpoints_beside_a_written_readme(study, tmp
     assert "**Primary endpoint**" in (out / "README.md").read_text()
 
 
-def test_the_summary_keeps_stage_times_reported_by_an_earlier_sitting(tmp_path, monkeypatch):
+def test_the_summary_keeps_stage_times_reported_by_an_earlier_sitting(
+        tmp_path, monkeypatch, capsys):
     """A variant run elsewhere (its work folder gone) keeps its stage times in the summary;
-    a stage run again here reports this run's time; a stage the plan no longer has drops."""
+    a stage run again here reports this run's time; a stage the plan no longer has drops.
+    The closing line's total is the summary's."""
     from pipeline.repro import command, report
 
     def fake_stage(stage, log):
@@ -127,6 +130,8 @@ def test_the_summary_keeps_stage_times_reported_by_an_earlier_sitting(tmp_path, 
     assert "train-base-50_60" not in reported
     md = (out / PROFILES["v2"].summary).read_text()
     assert "| eval-50_60 | 72.0 |" in md and "train-base-50_60" not in md
+    total = re.search(r"\| total \(stages run side by side counted once\) \| ([\d.]+) \|", md)
+    assert f"{total[1]} min of wall time in all" in capsys.readouterr().out
 
 
 def test_a_stage_recorded_by_another_run_meanwhile_is_kept(tmp_path, monkeypatch):
