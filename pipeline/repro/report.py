@@ -203,11 +203,12 @@ def seed_markdown(path: Path) -> list[str]:
     lines = [f"## Seed table of the base recipe ({table['variant']})", "",
              f"Each seed's chosen base on `{table['split']}` (`diagnose-base`, "
              f"[{path.name}]({path.name})).", "",
-             "| run | minFDE6 | minFDE1 | ratio | effective modes | flagged |",
-             "|---|---|---|---|---|---|"]
+             "| run | minFDE6 | MR6 | minFDE1 | ratio | effective modes | flagged |",
+             "|---|---|---|---|---|---|---|"]
     for run in table["runs"]:
         f = table["bases"][str(Path(run) / "base.ckpt")]
-        lines.append(f"| `{Path(run).name}` | {f['minFDE']:.3f} | {f['minFDE1']:.3f} | "
+        lines.append(f"| `{Path(run).name}` | {f['minFDE']:.3f} | {f['MR']:.3f} | "
+                     f"{f['minFDE1']:.3f} | "
                      f"{f['fde6_over_fde1']:.2f} | {f['effective_modes']:.2f} | "
                      f"{'yes' if f['collapsed'] else 'no'} |")
     v = table["seeds"]

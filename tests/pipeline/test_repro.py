@@ -12,7 +12,7 @@ from model.errors import InputError
 from pipeline.cli import main
 from pipeline.repro.command import stages
 from pipeline.repro.profiles import CPU, PROFILES, TINY
-from pipeline.repro.report import run_markdown
+from pipeline.repro.report import run_markdown, seed_markdown
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +73,24 @@ def test_the_base_line_names_the_variants_own_horizon(study):
     # The base's selection split by its world and shards, not a dict's repr.
     assert f"min; on `select` (world seed {TINY.world_seed}, shards `" in md
     assert "(all 70 predicted steps)" in "\n".join(run_markdown({**run, "variant": "40_70"}, out))
+
+
+def test_the_seed_table_gives_each_seeds_base_and_the_rules_verdict(tmp_path):
+    """One row per seed's base (minFDE6, MR6, the collapse figures) and the rule's outcome."""
+    figures = {"minFDE": 1.757, "MR": 0.357, "minFDE1": 6.908, "fde6_over_fde1": 0.254,
+               "effective_modes": 5.71, "collapsed": False}
+    runs = ["w/base-50_60", "w/seed-50_60-s2024-e32"]
+    path = tmp_path / "seeds-50_60.json"
+    path.write_text(json.dumps({
+        "variant": "50_60", "split": "select", "runs": runs,
+        "bases": {str(Path(r) / "base.ckpt"): {**figures, "collapsed": i == 1}
+                  for i, r in enumerate(runs)},
+        "seeds": {"minFDE6_spread": 0.0, "flagged": 1, "robust": False}}))
+    md = "\n".join(seed_markdown(path))
+    assert "| `base-50_60` | 1.757 | 0.357 | 6.908 | 0.25 | 5.71 | no |" in md
+    assert "| `seed-50_60-s2024-e32` | 1.757 | 0.357 | 6.908 | 0.25 | 5.71 | yes |" in md
+    assert "spread 0.0% (rule: at most 10%), 1 flagged: the recipe is **not** robust." in md
+    assert seed_markdown(tmp_path / "absent.json") == []
 
 
 def test_v2_reports_both_co_primary_endpoints_beside_a_written_readme(study, tmp_path):
