@@ -52,6 +52,10 @@ class Stage:
     # A base training's committed state (``<keep>/checkpoints/last.ckpt`` and ``logs/``),
     # which a bare machine resumes from; ``--save-state`` refreshes it (repository-relative).
     keep: Path | None = None
+    # The seed table reads this phase's base: --save-state commits its base.ckpt and
+    # metrics.json once it is trained, for a bare machine has no other copy of the chosen
+    # epoch's weights (only last.ckpt travels, and the best epoch's file stays behind).
+    keep_base: bool = False
 
     @property
     def argv(self) -> tuple[str, ...]:
@@ -152,6 +156,10 @@ def seed_stages(profile: Profile, work: Path, out: Path, run: VariantRun) -> lis
     v, shards = run.variant, work / "shards"
     plan, finals = [], [base_folder(run, work)]
     for seed in run.seed_table:
+        last_phase = committed_seed_state(profile, v, seed, run.schedule[-1])
+        if (last_phase / "base.ckpt").is_file():  # trained in an earlier sitting
+            finals.append(last_phase)
+            continue
         before = None  # the previous phase's last state
         for epochs in run.schedule:
             folder = work / "checkpoints" / f"seed-{v}-s{seed}-e{epochs}"
@@ -160,7 +168,8 @@ def seed_stages(profile: Profile, work: Path, out: Path, run: VariantRun) -> lis
                 profile, run, shards, folder, seed, epochs,
                 own if own.is_file() else before, run.seed_table_epoch_seeds),
                 folder / "base.ckpt",
-                keep=own.parent.parent.relative_to(REPO_ROOT)))
+                keep=own.parent.parent.relative_to(REPO_ROOT),
+                keep_base=epochs == run.schedule[-1]))
             before = folder / "checkpoints" / "last.ckpt"
         finals.append(folder)
     plan.append(Stage(f"seeds-{v}", "diagnose-base", DiagnoseSpec(
@@ -255,8 +264,9 @@ def elapsed(record: dict[str, dict]) -> float:
 
 def save_state(stage: Stage) -> str:
     """Copy a base training's ``last.ckpt`` and CSV logs to ``REPO_ROOT / stage.keep``
-    unless the state there is as far on; -> what was done, in a line. A finished phase is
-    kept too: on a bare machine the next phase of its schedule continues from it."""
+    unless the state there is as far on, and a trained ``keep_base`` stage's ``base.ckpt``
+    and ``metrics.json``; -> what was done, in a line. A finished phase is kept too: on a
+    bare machine the next phase of its schedule continues from it."""
     last = stage.spec.out / "checkpoints" / "last.ckpt"
     keep = REPO_ROOT / stage.keep
     if not last.is_file():
@@ -269,15 +279,34 @@ def save_state(stage: Stage) -> str:
         shutil.copyfile(last, copy)
         epoch = trained_epochs(copy, name=last)
         if kept.is_file() and (held := trained_epochs(kept)) >= epoch:
-            return f"{stage.name}: {stage.keep} already holds epoch {held - 1}'s state"
-        for source in sorted(stage.spec.out.glob("logs/version_*/*")):
-            target = keep / source.relative_to(stage.spec.out)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write(target, lambda tmp, source=source: shutil.copyfile(source, tmp))
-        os.replace(copy, kept)
+            said = f"{stage.name}: {stage.keep} already holds epoch {held - 1}'s state"
+        else:
+            copy_logs(stage.spec.out, keep)
+            os.replace(copy, kept)
+            said = f"{stage.name}: epoch {epoch - 1}'s state -> {stage.keep} (commit it)"
     finally:
         copy.unlink(missing_ok=True)
-    return f"{stage.name}: epoch {epoch - 1}'s state -> {stage.keep} (commit it)"
+    trained = [stage.spec.out / name for name in ("base.ckpt", "metrics.json")]
+    if stage.keep_base and all(path.is_file() for path in trained):
+        if not all(_same(path, keep / path.name) for path in trained):
+            copy_logs(stage.spec.out, keep)  # the last epoch's row may have come after
+            for path in trained:
+                atomic_write(keep / path.name,
+                             lambda tmp, path=path: shutil.copyfile(path, tmp))
+            said += f"; trained: its base.ckpt and metrics.json -> {stage.keep} (commit them)"
+    return said
+
+
+def copy_logs(run: Path, keep: Path) -> None:
+    """A run folder's CSV logs (``logs/version_*/*``) into ``keep``, each file atomically."""
+    for source in sorted(run.glob("logs/version_*/*")):
+        target = keep / source.relative_to(run)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(target, lambda tmp, source=source: shutil.copyfile(source, tmp))
+
+
+def _same(a: Path, b: Path) -> bool:
+    return b.is_file() and a.read_bytes() == b.read_bytes()
 
 
 def trained_epochs(checkpoint: Path, name: Path | None = None) -> int:

@@ -214,6 +214,19 @@ def test_the_seed_table_trains_each_seed_through_the_schedule_and_resumes_bare(
     second = command.committed_seed_state(PROFILES["tiny"], "50_60", 7, 2)
     assert ((second / "checkpoints" / "last.ckpt").read_bytes()
             == (longer / "checkpoints" / "last.ckpt").read_bytes())
+    # The phase the table reads is committed with its chosen base; the first phase is not.
+    for name in ("base.ckpt", "metrics.json"):
+        assert (second / name).read_bytes() == (longer / name).read_bytes()
+    assert not (committed / "base.ckpt").exists()
+    # The next bare machine trains nothing of that seed and reads the committed base.
+    shutil.rmtree(first)
+    shutil.rmtree(longer)
+    command.write_record(work, {k: v for k, v in record.items() if not k.startswith("seed")})
+    assert main(argv) == 0
+    assert not first.exists() and not longer.exists()
+    table = json.loads((tmp_path / "out" / "seeds-50_60.json").read_text())
+    assert sorted(Path(r).name for r in table["runs"]) == ["base-50_60", second.name]
+    assert str(second) in table["runs"]
 
 
 def test_list_and_bad_options(tmp_path, capsys):
