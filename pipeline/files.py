@@ -4,6 +4,7 @@ stage's Dask workers import only what the stage needs."""
 from __future__ import annotations
 
 import os
+import shutil
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -17,3 +18,8 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def atomic_copy(source: Path, target: Path) -> None:
+    """Copy ``source`` to ``target`` so that readers of ``target`` never see a partial file."""
+    atomic_write(target, lambda tmp: shutil.copyfile(source, tmp))

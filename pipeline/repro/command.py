@@ -10,6 +10,7 @@ second ``make repro`` only rebuilds the report.
 from __future__ import annotations
 
 import argparse
+import filecmp
 import json
 import os
 import shutil
@@ -27,7 +28,7 @@ from pipeline.aggregation.command import TrainAggSpec
 from pipeline.cache.command import CacheSpec
 from pipeline.cli import command_parser
 from pipeline.evaluate.command import EvalSpec
-from pipeline.files import atomic_write
+from pipeline.files import atomic_copy, atomic_write
 from pipeline.options import data_path, spec_argv
 from pipeline.repro.profiles import PROFILES, REPO_ROOT, Profile, VariantRun
 from pipeline.shards.command import ShardSpec
@@ -288,11 +289,12 @@ def save_state(stage: Stage) -> str:
         copy.unlink(missing_ok=True)
     trained = [stage.spec.out / name for name in ("base.ckpt", "metrics.json")]
     if stage.keep_base and all(path.is_file() for path in trained):
-        if not all(_same(path, keep / path.name) for path in trained):
+        kept_as = [keep / path.name for path in trained]
+        if not all(k.is_file() and filecmp.cmp(p, k, shallow=False)
+                   for p, k in zip(trained, kept_as, strict=True)):
             copy_logs(stage.spec.out, keep)  # the last epoch's row may have come after
-            for path in trained:
-                atomic_write(keep / path.name,
-                             lambda tmp, path=path: shutil.copyfile(path, tmp))
+            for path, target in zip(trained, kept_as, strict=True):
+                atomic_copy(path, target)
             said += f"; trained: its base.ckpt and metrics.json -> {stage.keep} (commit them)"
     return said
 
@@ -302,11 +304,7 @@ def copy_logs(run: Path, keep: Path) -> None:
     for source in sorted(run.glob("logs/version_*/*")):
         target = keep / source.relative_to(run)
         target.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(target, lambda tmp, source=source: shutil.copyfile(source, tmp))
-
-
-def _same(a: Path, b: Path) -> bool:
-    return b.is_file() and a.read_bytes() == b.read_bytes()
+        atomic_copy(source, target)
 
 
 def trained_epochs(checkpoint: Path, name: Path | None = None) -> int:

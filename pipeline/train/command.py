@@ -20,7 +20,7 @@ from model.errors import InputError
 from model.mmtrans.checkpoint import mmtrans_hparams, read_mmtrans_config, save_mmtrans
 from model.mmtrans.config import MMTransConfig
 from model.variant import Variant, get_variant
-from pipeline.files import atomic_write
+from pipeline.files import atomic_copy
 from pipeline.options import add_shards, add_variant, data_path
 from pipeline.shards.reader import ShardStore
 from pipeline.train.clock import TrainingClock
@@ -222,7 +222,7 @@ def adopt_logs(checkpoint: Path, out: Path) -> int:
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
             # Atomic: under DDP every process runs this before the processes meet.
-            atomic_write(target, lambda tmp, src=path: shutil.copyfile(src, tmp))
+            atomic_copy(path, target)
             adopted += 1
     return adopted
 
