@@ -6,7 +6,6 @@ import argparse
 import csv
 import dataclasses
 import json
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -278,7 +277,7 @@ def train_base(spec: TrainBaseSpec) -> Path:
             # Resumed from a state that had no epoch left to run: the run folder still holds
             # its last state, for a longer schedule to continue from.
             last.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(start, last)
+            atomic_copy(Path(start), last)
         best = checkpoints.best_model_path
         if not best or not Path(best).exists():
             # A run resumed from a copied checkpoint may name a best file it never had here.

@@ -75,6 +75,11 @@ def test_fit_writes_a_reference_layout_checkpoint(shards, tmp_path, capsys):
     epochs = [e["epoch"] for e in json.loads((again / "metrics.json").read_text())["per_epoch"]]
     assert epochs == [0, 1, 2]
     load_base(again / "base.ckpt", expected=QCNetConfig.for_variant(V50_60, "small"))
+    # A committed state with no epoch left to run still leaves its last.ckpt in the new run
+    # folder, for a longer schedule to continue from.
+    done = tmp_path / "done"
+    assert command.run(train_args(shards, done, resume_from=copied, epochs=2)) == 0
+    assert (done / "checkpoints" / "last.ckpt").read_bytes() == copied.read_bytes()
 
     # Weights alone, or another model, cannot be resumed: one line each, before training.
     with pytest.raises(CheckpointError, match="not a training checkpoint.*optimizer_states"):
