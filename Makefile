@@ -99,19 +99,29 @@ submit: $(STAMP)
 	$(TEMPENS) submit --cache $(CACHE) --shards $(SHARDS) --base-ckpt $(SUBMIT_BASE) \
 		--agg-ckpt $(CKPTS)/agg-40_70-$(AGG)/agg.ckpt --out $(REPORTS)/submission-40_70.parquet
 
-# The main job on the embedded default, sized to finish within 30 minutes on 2 cores: a
-# smaller synthetic world, a short `small` base, caches of a few hundred scenarios. Each stage
-# skips work that is already done, so a second `make demo` only prints the report again.
-DEMO := AV2_ROOT=$(DATA)/demo/av2-synth SHARDS=$(DATA)/demo/shards CACHE=$(DATA)/demo/cache \
-	CKPTS=$(DATA)/demo/checkpoints REPORTS=reports \
-	SYNTH_ARGS="--train 1000 --val 300 --test 100" \
-	TRAIN_BASE_ARGS="--max-val-windows 200" \
-	CACHE_ARGS="--limit 100 --scenarios-per-part 50"
-# One intra-op thread per process: torch's default of one per core oversubscribes a 2-core
-# machine as soon as anything else runs, which made training an order of magnitude slower.
+# The first run (README): protocol v2's shipped 50_60 base, its sha256 checked, on the demo's
+# own world (seed 2024, which that base never saw; 1000 train scenarios of which 10% carved
+# into `select`, 600 val): caches of every scored train agent, `add` and its latest-only
+# control trained and chosen on `select`, val scored once -> reports/demo/ (50_60-val.md and
+# the summary README.md). About 25 minutes on 2 cores from a fresh clone, `make setup`
+# included; a second run only rebuilds the report. `make demo-from-scratch` trains the demo's
+# own base with v2's recipe instead; `make demo-check` runs the demo into a scratch folder and
+# compares every row with the committed report (tolerances: pipeline/repro/compare.py).
+DEMO_WORK ?= $(DATA)/demo
+DEMO_REPORTS ?= $(REPORTS)/demo
+DEMO_CHECK ?= $(DATA)/demo-check
+.PHONY: demo-from-scratch demo-check
 demo: $(STAMP)
-	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory synth synth-report shards train-base cache-queries \
-		train-aggs eval-val $(DEMO)
+	$(TEMPENS) repro --profile demo --work $(DEMO_WORK) --out $(DEMO_REPORTS)
+
+demo-from-scratch: $(STAMP)
+	$(TEMPENS) repro --profile demo --retrain-base --work $(DATA)/demo-from-scratch \
+		--out $(REPORTS)/demo-from-scratch
+
+demo-check: $(STAMP)
+	rm -rf $(DEMO_CHECK)
+	$(TEMPENS) repro --profile demo --work $(DEMO_CHECK)/work --out $(DEMO_CHECK)/reports
+	$(TEMPENS) compare-reports --committed $(DEMO_REPORTS) --fresh $(DEMO_CHECK)/reports
 
 # Model and dual ensembling (the paper's Table VII). BASE_CKPT is the primary (its scene
 # encoding and decoder weights serve the learned ensemble rows); ENSEMBLE_SEEDS train more
@@ -143,13 +153,21 @@ eval-ensemble: $(STAMP)
 		--shards $(SHARDS) $(ENSEMBLE_OPTS) --agg-ckpts \
 		$(foreach a,$(AGGS),$(CKPTS)/agg-$(VARIANT)-$(a)/agg.ckpt) \
 		$(foreach i,model dual,$(CKPTS)/agg-$(VARIANT)-$(i)-$(ENSEMBLE_AGG)/agg.ckpt) \
-		--av2-root $(AV2_ROOT) --out $(REPORTS) --name $(VARIANT)-val-ensemble
+		--av2-root $(AV2_ROOT) --out $(ENSEMBLE_REPORTS) --name $(VARIANT)-val-ensemble
 
-# After (or including) `make demo`: its shards, base (model 1), caches and decoders are
-# reused; 2 more bases, their caches, 2 decoders -> reports/50_60-val-ensemble.md.
-demo-ensemble: demo
-	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory train-bases cache-ensemble \
-		train-agg-ensemble eval-ensemble $(DEMO)
+# Its own small chain (data/demo-ensemble/): a world of the demo's seed, a short `small` base
+# (model 1) and its caches and decoders, 2 more bases, their caches, 2 decoders ->
+# reports/50_60-val-ensemble.md. One intra-op thread per process: torch's default of one per
+# core oversubscribes a 2-core machine as soon as anything else runs.
+ENSEMBLE_REPORTS ?= $(REPORTS)
+ENSEMBLE_DEMO := AV2_ROOT=$(DATA)/demo-ensemble/av2-synth SHARDS=$(DATA)/demo-ensemble/shards \
+	CACHE=$(DATA)/demo-ensemble/cache CKPTS=$(DATA)/demo-ensemble/checkpoints \
+	SYNTH_ARGS="--train 1000 --val 300 --test 100" \
+	TRAIN_BASE_ARGS="--max-val-windows 200" \
+	CACHE_ARGS="--limit 100 --scenarios-per-part 50"
+demo-ensemble: $(STAMP)
+	OMP_NUM_THREADS=1 $(MAKE) --no-print-directory synth shards train-base cache-queries \
+		train-aggs train-bases cache-ensemble train-agg-ensemble eval-ensemble $(ENSEMBLE_DEMO)
 
 # The paper's Table VIII on a synthetic Argoverse 1 world of its own seed (docs/av1.md): an
 # mmTransformer base chosen on `select` (carved from train), its caches, TempEns `add` and
@@ -239,4 +257,4 @@ bench-online: $(STAMP)
 
 clean:
 	rm -rf $(addprefix $(DATA)/,av2-synth av2-synth-report shards cache checkpoints bench demo \
-		demo-av1)
+		demo-from-scratch demo-check demo-ensemble demo-av1)

@@ -44,6 +44,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gpu-check": ("pipeline.bench.gpu_check",
                   "measure the GPU path on the shared fixtures, one JSON"),
     "repro": ("pipeline.repro.command", "the reproduction study end to end (docs/repro.md)"),
+    "compare-reports": ("pipeline.repro.compare",
+                        "a fresh run's eval reports against the committed ones, row by row"),
 }
 
 

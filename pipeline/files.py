@@ -23,3 +23,11 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 def atomic_copy(source: Path, target: Path) -> None:
     """Copy ``source`` to ``target`` so that readers of ``target`` never see a partial file."""
     atomic_write(target, lambda tmp: shutil.copyfile(source, tmp))
+
+
+def shown_path(path: Path, root: Path | None = None) -> str:
+    """``path`` as a report names it: relative to ``root`` (default the working folder) when
+    inside it, so that a report written in a checkout names the repository's own file."""
+    root = (root or Path.cwd()).resolve()
+    resolved = path.resolve()
+    return str(resolved.relative_to(root)) if resolved.is_relative_to(root) else str(resolved)

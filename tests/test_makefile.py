@@ -43,3 +43,17 @@ def test_make_repro_runs_protocol_v2_by_default():
     (call,) = tempens_lines("repro")
     assert call[:3] == ["repro", "--profile", "v2"]
     assert command_parser("repro").parse_args([]).profile == "v2"
+
+
+def test_the_demo_runs_the_demo_profile_and_its_check_compares_with_the_committed_report():
+    (demo,) = tempens_lines("demo")
+    assert demo[:3] == ["repro", "--profile", "demo"] and "--retrain-base" not in demo
+    (scratch,) = tempens_lines("demo-from-scratch")
+    assert scratch[:3] == ["repro", "--profile", "demo"] and "--retrain-base" in scratch
+    run, compare = tempens_lines("demo-check")
+    assert run[:3] == ["repro", "--profile", "demo"] and compare[0] == "compare-reports"
+    committed = compare[compare.index("--committed") + 1]
+    assert committed == demo[demo.index("--out") + 1]  # the folder `make demo` writes
+    assert run[run.index("--out") + 1] == compare[compare.index("--fresh") + 1]
+    for name, *args in (demo, scratch, run, compare):
+        command_parser(name).parse_args(args)

@@ -52,6 +52,7 @@ from pipeline.evaluate.report import (
     write_report,
 )
 from pipeline.evaluate.submission import agent_to_world
+from pipeline.files import shown_path
 from pipeline.options import (
     add_base_ckpt,
     add_cache,
@@ -345,7 +346,8 @@ def evaluate_split(args: EvalSpec) -> Path:
     if not cache.primary.has_gt:
         raise EvaluationError(f"{cache.primary.path}: the {args.split} split has no ground "
                               "truth")
-    decoders = load_decoders(args.agg_ckpts, sha256_file(args.base_ckpt), variant,
+    base_sha256 = sha256_file(args.base_ckpt)
+    decoders = load_decoders(args.agg_ckpts, base_sha256, variant,
                              [m["base_sha256"] for m in members[1:]], base, args.cache)
     indices = focal_indices(cache.primary, args.batch_size)
     device = args.device
@@ -374,6 +376,7 @@ def evaluate_split(args: EvalSpec) -> Path:
             args, variant, decoders, arrays, device)
     figures.append(plot_per_frame(diagnostics, args.out / "figures" / f"{prefix}-frames.png"))
     report = {**evaluation.report, "figures": [str(f) for f in figures],
+              "base": {"path": shown_path(args.base_ckpt), "sha256": base_sha256},
               "selection": selection(args, decoders, seed),
               "diagnostics": diagnostics}
     md, js = write_report(report, args.out, args.name)

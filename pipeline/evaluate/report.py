@@ -444,8 +444,12 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
     v, d, b = report["variant"], report["dataset"], report["bootstrap"]
     kind = "synthetic" if d["synthetic"] else f"real {DATASET_LABELS[v.get('dataset', 'av2')]}"
     lo, hi = v["eval_interval"]
-    lines = [f"# Temporal ensembling, variant {v['name']}: {d['split']} report", "",
-             f"- Base: observes {v['observed_steps']} steps, predicts {v['predicted_steps']}; "
+    lines = [f"# Temporal ensembling, variant {v['name']}: {d['split']} report", ""]
+    if "base" in report:
+        lines.append(_base_line(report["base"], report.get("diagnostics", {})))
+    if "selection" in report:
+        lines.append(_selection_line(report["selection"]))
+    lines += [f"- Variant: observes {v['observed_steps']} steps, predicts {v['predicted_steps']}; "
              f"{v['frames']} frames x {v['modes']} modes; evaluated on future steps [{lo}, {hi})"
              f" ({v['evaluated_steps']} steps).",
              f"- Data: {kind}, split `{d['split']}`, {d['num_scenarios']} scenarios"
@@ -454,8 +458,6 @@ def to_markdown(report: Mapping[str, Any], link_base: str | Path | None = None) 
              "dropped (no valid ground-truth step)." + (f" {d['notes']}" if d["notes"] else ""),
              f"- Baseline: `{report['baseline']}`. Intervals: {100 * b['level']:g}% bootstrap "
              f"over scenarios, {b['n_resamples']} resamples, seed {b['seed']}."]
-    if "selection" in report:
-        lines.append(_selection_line(report["selection"]))
     if report["ensemble_members"]:
         names = ", ".join(f"`{m['name']}` ({m['base_sha256'][:12]})"
                           for m in report["ensemble_members"])
@@ -544,6 +546,19 @@ def same_split(a: Mapping[str, Any] | str | None, b: Mapping[str, Any] | str | N
     return None if a["split"] == b["split"] else False
 
 
+def _base_line(base: Mapping[str, Any], diag: Mapping[str, Any]) -> str:
+    """Which base checkpoint every row stands on, and whether its modes pass the collapse
+    rule on the scored split (the first thing to know of a base)."""
+    text = f"- Base checkpoint: `{base['path']}`, sha256 `{base['sha256'][:12]}…`"
+    c = diag.get("base_coverage")
+    if c is None:
+        return text + "."
+    verdict = ("are **collapsed** by" if c["collapsed"] else "pass")
+    return (text + f"; at the latest frame its 6 modes {verdict} the collapse rule of "
+            f"`model/metrics.py` (minFDE6/minFDE1 {c['fde6_over_fde1']:.2f}, "
+            f"{c['effective_modes']:.2f} effective modes; see the diagnostics).")
+
+
 def _selection_line(sel: Mapping[str, Any]) -> str:
     chosen = [("the base", sel["base"])] + [(f"`{n}`", s) for n, s in sel["decoders"].items()]
     text = ("- Selection: checkpoints chosen on "
@@ -557,6 +572,9 @@ def _selection_line(sel: Mapping[str, Any]) -> str:
     if maybe:
         text += (f" {', '.join(maybe)}: chosen on a split of the scored one's name whose "
                  "shards are not recorded; it may be the scored split itself.")
+    if not same and not maybe and all(split is not None for _, split in chosen):
+        scored = named_split(sel["scored"])["split"]
+        text += f" Nothing was chosen on `{scored}`, the split scored here."
     return text
 
 

@@ -203,8 +203,10 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
         for name, split in [*((v, s) for s in ("train", SELECT_SPLIT, SCORED_SPLIT)),
                             *((lag, SCORED_SPLIT) for lag in lagged)]:
             limit = run.train_cache_limit if split == "train" else None
+            agents = profile.select_agents if split == SELECT_SPLIT else None
             caches.append(Stage(f"cache-{name}-{split}", "cache-queries", CacheSpec(
-                name, split, base, shards, cache, device=profile.cache_device, limit=limit),
+                name, split, base, shards, cache, agents=agents, device=profile.cache_device,
+                limit=limit),
                 cache / name / f"{split}.zarr"))
         decoders = [(f"train-agg-{v}-{suffix}", agg,
                      work / "checkpoints" / f"agg-{v}-{suffix}" / "agg.ckpt", extra)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 #: Committed artefacts (shipped bases) are named relative to the repository's root.
@@ -82,6 +82,9 @@ class Profile:
     base_clip: float | None = None
     base_open_shards: int | None = None
     cache_device: str = "cpu"
+    # The selection split's cached targets (cache-queries --agents; None: its default, the
+    # focal agent): "scored" chooses the epochs on every scored agent, several per scenario.
+    select_agents: str | None = None
     n_resamples: int = 2000
     protocol: str = "docs/repro.md"  # the protocol the profile carries out
     # Also cache val one frame back and measure each row's consistency between t-1 and t.
@@ -94,6 +97,7 @@ class Profile:
     co_primary_control: bool = False
     # The study's generated summary, beside the eval reports (v2 keeps a written README).
     summary: str = "README.md"
+    title: str = "Reproduction study"  # the summary's heading
 
 
 CPU = Profile(
@@ -136,6 +140,19 @@ V2 = Profile(
     protocol="docs/repro-v2.md", consistency=True, decisive_check=True,
     co_primary_control=True, summary="study.md")
 
+#: ``make demo``: v2's shipped 50_60 base, checked by its sha256, on the demo's own world
+#: (seed 2024, which v2's base never saw), ``select`` carved from train, every scored agent
+#: of train and ``select`` cached (the epochs are chosen on some 800 agents, not 180), ``add``
+#: and its latest-only control chosen on ``select``, val's focal agents scored once.
+#: Sized to 30 minutes on 2 cores from a fresh clone. ``--retrain-base`` (``make
+#: demo-from-scratch``) trains its own base with v2's recipe for ``base_epochs`` instead.
+DEMO = replace(
+    V2, name="demo", train=1200, val=600, select_fraction=0.15, world_seed=2024,
+    select_agents="scored",
+    runs=(VariantRun("50_60", base_epochs=8, base_windows=2600, train_cache_limit=None,
+                     aggs=("add",), shipped=V2.runs[0].shipped),),
+    consistency=False, decisive_check=False, summary="README.md", title="Demo")
+
 #: For the test suite only: every stage on a handful of scenarios; its numbers mean nothing.
 TINY = Profile(
     name="tiny", train=10, val=4, select_fraction=0.2,
@@ -143,4 +160,4 @@ TINY = Profile(
                      aggs=("add", "cross_attn"), cross_attn_inits=("zero", "standard")),),
     agg_epochs=1, base_devices=1, n_resamples=50)
 
-PROFILES = {p.name: p for p in (CPU, GPU, V2, TINY)}
+PROFILES = {p.name: p for p in (CPU, GPU, V2, DEMO, TINY)}

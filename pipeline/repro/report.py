@@ -235,7 +235,7 @@ def write_study(profile: Profile, work: Path, out: Path, runs: list[VariantRun],
              "world": {"seed": profile.world_seed, "train": profile.train, "val": profile.val,
                        "select_fraction": profile.select_fraction},
              "runs": summaries, "stages": record}
-    lines = [f"# Reproduction study ({profile.name} profile)", "",
+    lines = [f"# {profile.title} ({profile.name} profile)", "",
              f"Protocol: [{profile.protocol}](../../{profile.protocol})"
              + (f" (last changed in {commit})" if commit else "") + ". World: synthetic, "
              f"seed {profile.world_seed}, {profile.train} train scenarios of which "

@@ -241,7 +241,7 @@ def test_list_and_bad_options(tmp_path, capsys):
 
 
 def test_profiles_follow_the_protocol():
-    assert set(PROFILES) == {"cpu", "gpu", "v2", "tiny"}
+    assert set(PROFILES) == {"cpu", "gpu", "v2", "demo", "tiny"}
     assert CPU.val >= 1000 and round(CPU.train * (1 - CPU.select_fraction)) >= 2000
     main_run = CPU.runs[0]
     assert main_run.variant == "50_60" and main_run.train_cache_limit is None
@@ -334,6 +334,34 @@ def test_the_v2_profile_is_protocol_v2():
     assert "--epoch-seeds" not in plan["train-base-50_60"].argv
     for variant, run in shipped.items():
         assert str(run.shipped.path) in " ".join(plain[f"cache-{variant}-train"].argv)
+
+
+def test_the_demo_runs_from_v2s_shipped_base_and_selects_nothing_on_val():
+    """``make demo`` (issue 38): the shipped 50_60 base, checked by its sha256, on a world of
+    its own; every checkpoint chosen on ``select``; the trained base only when asked."""
+    from pipeline.repro.command import check_shipped
+    from pipeline.repro.profiles import DEMO, V2
+    (run,) = DEMO.runs
+    assert run.shipped == V2.runs[0].shipped and run.variant == "50_60"
+    check_shipped([run])
+    assert DEMO.world_seed != V2.world_seed  # a world the base never saw
+    plan = {s.name: s for s in stages(DEMO, Path("w"), Path("o"), ["50_60"])}
+    assert "train-base-50_60" not in plan
+    trained = [s.spec for s in plan.values() if s.command == "train-agg"]
+    assert {(t.agg, t.input) for t in trained} >= {("add", "temporal"), ("add", "latest")}
+    assert {t.select_split for t in trained} == {"select"}
+    assert {t.base_ckpt for t in trained} == {run.shipped.path}
+    assert plan["cache-50_60-train"].spec.limit is None  # every train scenario
+    assert plan["cache-50_60-train"].spec.agents is None  # train's default: every scored agent
+    assert plan["cache-50_60-select"].spec.agents == "scored"  # epochs chosen on all of them
+    assert plan["cache-50_60-val"].spec.agents is None  # val's default: the focal agent
+    assert plan["eval-50_60"].spec.split == "val"
+    # From scratch: v2's recipe, its own run folder, chosen on select.
+    scratch = {s.name: s for s in stages(DEMO, Path("w"), Path("o"), ["50_60"], True)}
+    base = scratch["train-base-50_60"].spec
+    assert (base.train_agents, base.warmup, base.clip, base.select_split, base.resume_from) \
+        == ("all", 0.05, 5.0, "select", None)
+    assert scratch["eval-50_60"].spec.base_ckpt == Path("w/checkpoints/base-50_60/base.ckpt")
 
 
 @pytest.mark.parametrize("variant", ["50_60", "40_70"])

@@ -143,11 +143,17 @@ def test_markdown_names_each_selection_split_by_its_shards_and_flags_the_scored_
             "`select` (world seed 6113, shards `cccccccc`); scored on `val` (world seed "
             "6113, shards `aaaaaaaa`).") in md
     assert "optimistic" not in md and "may be" not in md
+    assert "Nothing was chosen on `val`, the split scored here." in md
     # Chosen on the same shards: flagged, whatever the names.
     md = to_markdown({**report, "selection": {"scored": val, "base": None,
                                               "decoders": {LEARNED_ADD: val}}})
     assert "the base: unknown (trained elsewhere)" in md
     assert f"`{LEARNED_ADD}` chosen on the scored split itself" in md
+    assert "Nothing was chosen" not in md
+    # A base of unknown selection: nothing said either way of it.
+    md = to_markdown({**report, "selection": {"scored": val, "base": None,
+                                              "decoders": {LEARNED_ADD: select}}})
+    assert "optimistic" not in md and "Nothing was chosen" not in md
     # Another world's val (the case): the same name, other shards, not flagged.
     other = split("val", "b" * 64, seed=None)
     md = to_markdown({**report, "selection": {"scored": val, "base": None,
@@ -176,3 +182,22 @@ def test_a_latest_frame_control_gets_its_paired_contrast():
     assert control in ev.report["tables"]["learned_aggregation"]["rows"]
     md = to_markdown(ev.report)
     assert f"| `{LEARNED_ADD}` - `{control}` |" in md
+
+
+def test_the_first_lines_name_the_base_and_whether_it_passes_the_collapse_rule():
+    from pipeline.evaluate.diagnostics import base_coverage
+    from pipeline.evaluate.report import _base_line, to_markdown
+    cand, logits, gt, learned, ids = streaming_case(V50_60)
+    report = evaluate(V50_60, cand, logits, gt, None, learned, ids, DATASET,
+                      n_resamples=50).report
+    base = {"path": "data/weights/b/base.ckpt", "sha256": "799944f4" + "0" * 56}
+    md = to_markdown({**report, "base": base, "selection": {
+        "scored": {"split": "val", "shard_fingerprint": "a" * 64, "world_seed": 1},
+        "base": None, "decoders": {}}}).splitlines()
+    assert md[2] == "- Base checkpoint: `data/weights/b/base.ckpt`, sha256 `799944f40000…`."
+    assert md[3].startswith("- Selection:")
+    coverage = base_coverage(cand, logits, gt, np.ones(gt.shape[:2], bool))
+    for collapsed, says in ((False, "its 6 modes pass the collapse rule"),
+                            (True, "its 6 modes are **collapsed** by the collapse rule")):
+        line = _base_line(base, {"base_coverage": {**coverage, "collapsed": collapsed}})
+        assert says in line and f"{coverage['fde6_over_fde1']:.2f}" in line
