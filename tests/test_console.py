@@ -123,6 +123,10 @@ class Tree:
         return self.root / "eval"
 
     @property
+    def comparison(self) -> Path:
+        return self.root / "compare.json"
+
+    @property
     def submission(self) -> Path:
         return self.root / "submission" / "submission.parquet"
 
@@ -227,6 +231,10 @@ def chain(t: Tree) -> list[Step]:
                           "--name", "console", "--av2-root", t.av2, "--out", t.reports,
                           "--device", "cpu", "--num-figures", "1", "--n-resamples", "20"),
              after=("train-agg",), names=t.reports / "console.json"),
+        # A report against itself: every figure within the tolerance (make demo-check).
+        Step("compare-reports", ("compare-reports", "--committed", t.reports, "--fresh",
+                                 t.reports, "--out", t.comparison),
+             after=("eval-val",), names=t.comparison),
         Step("submit", ("submit", *decoder, "--agg-ckpt", t.agg_ckpt,
                         "--out", t.submission),
              after=("train-agg", "cache-queries-test"), names=t.submission),
@@ -382,6 +390,12 @@ def check_eval_val(t: Tree) -> None:
     assert all(Path(f).is_file() for f in report["figures"])
 
 
+def check_compare_reports(t: Tree) -> None:
+    result = json.loads(t.comparison.read_text())
+    assert result["rows"] and all(r["ok"] for r in result["rows"]) and not result["mismatches"]
+    assert {r["method"] for r in result["rows"]} >= {"single_frame", "learned_add"}
+
+
 def check_submit(t: Tree) -> None:
     from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 
@@ -408,7 +422,7 @@ CHECKS: dict[str, Callable[[Tree], None]] = {
     "train-bases": check_train_bases, "base-outputs": check_base_outputs,
     "cache-queries": check_cache_queries, "cache-ensemble": check_cache_ensemble,
     "train-agg": check_train_agg, "eval-val": check_eval_val, "submit": check_submit,
-    "replay": check_replay, "repro": check_repro,
+    "replay": check_replay, "repro": check_repro, "compare-reports": check_compare_reports,
 }
 
 

@@ -554,8 +554,8 @@ def _base_line(base: Mapping[str, Any], diag: Mapping[str, Any]) -> str:
     if c is None:
         return text + "."
     verdict = ("are **collapsed** by" if c["collapsed"] else "pass")
-    return (text + f"; at the latest frame its 6 modes {verdict} the collapse rule of "
-            f"`model/metrics.py` (minFDE6/minFDE1 {c['fde6_over_fde1']:.2f}, "
+    return (text + f"; at the latest frame its {len(c['win_shares'])} modes {verdict} the "
+            f"collapse rule of `model/metrics.py` (minFDE6/minFDE1 {c['fde6_over_fde1']:.2f}, "
             f"{c['effective_modes']:.2f} effective modes; see the diagnostics).")
 
 

@@ -11,6 +11,7 @@ from typing import Any
 from model.checkpoint import sha256_file
 from model.variant import get_variant
 from pipeline.evaluate.report import METRIC_LABELS, diagnostics_markdown, split_label
+from pipeline.files import shown_path
 from pipeline.repro.command import elapsed
 from pipeline.repro.profiles import REPO_ROOT, Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
@@ -65,10 +66,6 @@ def protocol_commit(protocol: str) -> str | None:
     return out or None
 
 
-def shown(path: Path) -> str:
-    """A path as a report names it: relative to the repository when inside it."""
-    return str(path.resolve().relative_to(REPO_ROOT)) if path.resolve().is_relative_to(
-        REPO_ROOT) else str(path)
 
 
 def summarise_run(run: VariantRun, base: Path, out: Path, co_primary_control: bool = False
@@ -103,7 +100,8 @@ def summarise_run(run: VariantRun, base: Path, out: Path, co_primary_control: bo
                             for n, g in gains.items()},
         "base_training": json.loads(base_metrics.read_text()) if base_metrics.is_file()
         else None,
-        "base": {"path": shown(base / "base.ckpt"), "sha256": sha256_file(base / "base.ckpt"),
+        "base": {"path": shown_path(base / "base.ckpt", REPO_ROOT),
+                 "sha256": sha256_file(base / "base.ckpt"),
                  "shipped": run.shipped is not None and run.shipped.path.parent == base},
         "figures": report["figures"],
         "decisive_check": decisive_check(json.loads(check.read_text())) if check.is_file()
