@@ -100,10 +100,10 @@ submit: $(STAMP)
 		--agg-ckpt $(CKPTS)/agg-40_70-$(AGG)/agg.ckpt --out $(REPORTS)/submission-40_70.parquet
 
 # The first run (README): protocol v2's shipped 50_60 base, its sha256 checked, on the demo's
-# own world (seed 2024, which that base never saw; 1000 train scenarios of which 10% carved
-# into `select`, 600 val): caches of every scored train agent, `add` and its latest-only
-# control trained and chosen on `select`, val scored once -> reports/demo/ (50_60-val.md and
-# the summary README.md). About 25 minutes on 2 cores from a fresh clone, `make setup`
+# own world (seed 2024, which that base never saw; 1200 train scenarios of which 15% carved
+# into `select`, 600 val): caches of every scored agent of train and `select`, `add` and its
+# latest-only control trained and chosen on `select`, val scored once -> reports/demo/
+# (50_60-val.md and the summary README.md). About 25 minutes on 2 cores from a fresh clone, `make setup`
 # included; a second run only rebuilds the report. `make demo-from-scratch` trains the demo's
 # own base with v2's recipe instead; `make demo-check` runs the demo into a scratch folder and
 # compares every row with the committed report (tolerances: pipeline/repro/compare.py).

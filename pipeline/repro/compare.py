@@ -150,11 +150,13 @@ def compare_reports(spec: CompareSpec) -> Path:
         {"committed": str(spec.committed), "fresh": str(spec.fresh), "tolerance": asdict(tol),
          "mismatches": mismatches, "rows": [asdict(r) for r in rows]}, indent=1) + "\n"))
     bad = [r for r in rows if not r.ok]
-    worst = max(rows, key=lambda r: abs(r.fresh - r.committed) / max(abs(r.committed), 1e-9))
+    worst = max(rows, default=None,
+                key=lambda r: abs(r.fresh - r.committed) / max(abs(r.committed), 1e-9))
+    largest = "" if worst is None else (
+        f" (largest relative difference: {worst.report} `{worst.method}` {worst.metric} "
+        f"{worst.committed:.4f} -> {worst.fresh:.4f})")
     print(f"compare-reports: {len(committed)} reports, {len(rows)} figures, {len(bad)} outside "
-          f"the tolerance, {len(mismatches)} exact fields differing (largest relative "
-          f"difference: {worst.report} `{worst.method}` {worst.metric} "
-          f"{worst.committed:.4f} -> {worst.fresh:.4f}) -> {out}")
+          f"the tolerance, {len(mismatches)} exact fields differing{largest} -> {out}")
     if bad or mismatches:
         named = mismatches + [f"{r.report} {r.method} {r.metric} {r.committed:.4f} -> "
                               f"{r.fresh:.4f}" for r in bad]

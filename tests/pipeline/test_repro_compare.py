@@ -3,7 +3,6 @@ failure that names the figure."""
 
 from __future__ import annotations
 
-import copy
 import json
 from pathlib import Path
 
@@ -71,7 +70,7 @@ def test_what_no_floating_point_moves_must_agree_exactly(tmp_path):
     on_val = report()
     on_val["selection"]["decoders"]["learned_add"] = on_val["selection"]["scored"]
     fewer = {**report(), "num_scenarios_scored": 599}
-    missing = copy.deepcopy(report())
+    missing = report()
     del missing["methods"]["learned_add"]
     for fresh, field in ((other_base, "base_sha256"), (on_val, "selection"),
                          (fewer, "num_scenarios_scored"), (missing, "methods")):
