@@ -103,8 +103,8 @@ submit: $(STAMP)
 # own world (seed 2024, which that base never saw; 1200 train scenarios of which 15% carved
 # into `select`, 600 val): caches of every scored agent of train and `select`, `add` and its
 # latest-only control trained and chosen on `select`, val scored once -> reports/demo/
-# (50_60-val.md and the summary README.md). About 25 minutes on 2 cores from a fresh clone, `make setup`
-# included; a second run only rebuilds the report. `make demo-from-scratch` trains the demo's
+# (50_60-val.md and the summary README.md). About 25 minutes on 2 cores from a fresh clone,
+# `make setup` included; a second run only rebuilds the report. `make demo-from-scratch` trains the demo's
 # own base with v2's recipe instead; `make demo-check` runs the demo into a scratch folder and
 # compares every row with the committed report (tolerances: pipeline/repro/compare.py).
 DEMO_WORK ?= $(DATA)/demo
