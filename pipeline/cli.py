@@ -38,6 +38,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench-agg": ("pipeline.bench.agg",
                   "benchmark aggregation training vs on-the-fly base"),
     "eval-val": ("pipeline.evaluate.command", "evaluate every method on val and write the report"),
+    "eval-study": ("pipeline.study.command",
+                   "study v3: each TempEns arm against its latest-only control, by seed"),
     "submit": ("pipeline.evaluate.submit", "write the AV2 test submission (40_70)"),
     "replay": ("pipeline.online.replay", "replay a scenario online and write a prediction GIF"),
     "bench-online": ("pipeline.bench.online", "benchmark online single-frame vs TE latency"),

@@ -92,7 +92,9 @@ def build_aggregation(hparams: Mapping[str, Any]) -> nn.Module:
         regions = torch.tensor(info.hparams["regions"], dtype=torch.float32)
         return ProposalAggregation(info.config, hparams["agg"], horizon, regions)
     return AggregationDecoder(info.config, hparams["agg"], horizon,
-                              zero_init=hparams.get("agg_init", "zero") == "zero")
+                              zero_init=hparams.get("agg_init", "zero") == "zero",
+                              inject=hparams.get("inject", "refine"),
+                              frame_dropout=hparams.get("frame_dropout", 0.0))
 
 
 def init_from_base(decoder: nn.Module, base_state: Mapping[str, Tensor]) -> None:
@@ -120,6 +122,11 @@ def save_aggregation(decoder: AggregationDecoder | ProposalAggregation, path: st
                "select_split": provenance.get("select_split", "val"),
                # cross_attn's init (decoders from before the choice were zero-initialised).
                "agg_init": provenance.get("agg_init", "zero"),
+               # Where the frames enter and the training's frame dropout (study v3); older
+               # decoders are the paper's refine-only ones, trained on every frame.
+               "inject": getattr(decoder, "inject", "refine"),
+               "frame_dropout": getattr(decoder, "frame_dropout", 0.0),
+               "seed": provenance.get("seed"),  # the training's, for a seed table
                "ensemble": [dict(m) for m in provenance.get("ensemble", ())]}
     return write_checkpoint(decoder, hparams, path)
 

@@ -14,7 +14,14 @@ them:
    scene context, and the heads.
 
 Parameter names are the base decoder's, so ``load_state_dict(base.decoder.state_dict(),
-strict=False)`` initialises every shared weight; only ``cross_attn`` adds a module.
+strict=False)`` initialises every shared weight; only ``cross_attn`` and the ``propose``
+injection add modules (``agg_*``).
+
+Where the frames enter (``inject``): ``refine`` is the paper's eq. 5-6, the cached queries
+reach the trajectories only through the refinement's offset on the detached proposal and
+``pi``. ``propose`` also adds a learned map of their sum to the proposal's initial mode
+queries, so earlier frames can move the proposed trajectories (``docs/propose.md``); the map
+starts at zero, so the decoder starts as the base's.
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ from model.layers import AttentionLayer
 from model.modules.decoder import DecoderInputs, QCNetDecoder
 
 AGGREGATIONS: tuple[str, ...] = ("add", "cross_attn", "mean")
+#: Where the aggregated cached queries enter the decoder.
+INJECTIONS: tuple[str, ...] = ("refine", "propose")
 
 
 class AggregationDecoder(QCNetDecoder):
@@ -41,15 +50,29 @@ class AggregationDecoder(QCNetDecoder):
             post-norm gains) rather than with its standard initialisation.
         horizon: the evaluated part of the F predicted steps (``variant.horizon_slice`` of
             the latest step); outputs and the loss cover only these H steps.
+        inject: one of ``INJECTIONS``.
+        frame_dropout: in training only, each earlier frame of each target is masked with
+            this probability (the latest frame never is); inference uses every valid frame.
     """
 
     def __init__(self, config: QCNetConfig, agg: str, horizon: slice,
-                 zero_init: bool = True) -> None:
+                 zero_init: bool = True, inject: str = "refine",
+                 frame_dropout: float = 0.0) -> None:
         super().__init__(config)
         if agg not in AGGREGATIONS:
             raise ValueError(f"unknown aggregation {agg!r}; choose one of {AGGREGATIONS}")
+        if inject not in INJECTIONS:
+            raise ValueError(f"unknown injection {inject!r}; choose one of {INJECTIONS}")
+        if not 0.0 <= frame_dropout < 1.0:
+            raise ValueError(f"frame_dropout must be in [0, 1), got {frame_dropout}")
         self.agg = agg
         self.horizon = horizon
+        self.inject = inject
+        self.frame_dropout = frame_dropout
+        if inject == "propose":
+            self.agg_propose_proj = torch.nn.Linear(config.hidden_dim, config.hidden_dim)
+            torch.nn.init.zeros_(self.agg_propose_proj.weight)
+            torch.nn.init.zeros_(self.agg_propose_proj.bias)
         if agg == "cross_attn":
             self.agg_attn_layer = AttentionLayer(
                 config.hidden_dim, config.num_heads, config.head_dim, config.dropout,
@@ -92,14 +115,27 @@ class AggregationDecoder(QCNetDecoder):
             mode_queries [B, K, D], loc_propose, scale_propose, loc_refine, scale_refine
             [B, K, H, 2], pi [B, K].
         """
+        if self.training and self.frame_dropout > 0:
+            frame_mask = self.drop_frames(frame_mask)
         graph = self.build_graph(inputs)
-        proposal = self.propose(inputs, graph)
+        start = None
+        if self.inject == "propose":
+            summed = torch.where(frame_mask[:, :, None, None], queries, 0.0).sum(dim=1)
+            start = self.mode_emb.weight + self.agg_propose_proj(summed)  # [B, K, D]
+        proposal = self.propose(inputs, graph, start)
         m = self.embed_proposal(proposal["loc_propose"])
         m = self.aggregate(m, queries, frame_mask)
         out = {**proposal, **self.refine(inputs, graph, m, proposal["loc_propose"])}
         for key in ("loc_propose", "scale_propose", "loc_refine", "scale_refine"):
             out[key] = out[key][:, :, self.horizon]
         return out
+
+    def drop_frames(self, frame_mask: Tensor) -> Tensor:
+        """frame_mask [B, M] with each earlier frame masked with probability
+        ``frame_dropout`` (torch's generator, so a seeded run draws the same masks)."""
+        keep = torch.rand(frame_mask.shape, device=frame_mask.device) >= self.frame_dropout
+        keep[:, -1] = True
+        return frame_mask & keep
 
     def aggregate(self, m: Tensor, queries: Tensor, frame_mask: Tensor) -> Tensor:
         """Combine the refinement queries with the cached ones of the valid frames.

@@ -257,8 +257,10 @@ class QCNetDecoder(nn.Module):
         m = self.embed_proposal(proposal["loc_propose"])
         return {**proposal, **self.refine(inputs, graph, m, proposal["loc_propose"])}
 
-    def propose(self, inputs: DecoderInputs, graph: DecoderGraph) -> dict[str, Tensor]:
-        """Recurrent proposal from the mode embeddings -> loc_propose, scale_propose [A, K, F, 2].
+    def propose(self, inputs: DecoderInputs, graph: DecoderGraph, start: Tensor | None = None
+                ) -> dict[str, Tensor]:
+        """Recurrent proposal from the mode embeddings (or ``start`` [A, K, H], initial mode
+        queries of each target) -> loc_propose, scale_propose [A, K, F, 2].
 
         Steps ``rho`` of R each emit F/R steps; locations and scales are cumulative sums.
         """
@@ -281,7 +283,8 @@ class QCNetDecoder(nn.Module):
                 strict=True,
             )
         ]
-        m = self.mode_emb.weight.unsqueeze(0).expand(num_targets, -1, -1)  # [A, K, H]
+        m = (self.mode_emb.weight.unsqueeze(0).expand(num_targets, -1, -1)  # [A, K, H]
+             if start is None else start)
         locs, scales = [], []
         for _ in range(cfg.num_recurrent_steps):
             for l_idx, ((st, rt), (sp, rp), (sa, ra)) in enumerate(prop):

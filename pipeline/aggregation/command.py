@@ -37,7 +37,7 @@ from model.aggregation.checkpoint import (
     read_base_decoder,
     save_aggregation,
 )
-from model.aggregation.decoder import AGGREGATIONS
+from model.aggregation.decoder import AGGREGATIONS, INJECTIONS
 from model.base import QCNET
 from model.bases import info_from_hparams
 from model.checkpoint import read_checkpoint, sha256_file
@@ -57,6 +57,7 @@ from pipeline.train.module import add_select_argument, add_trainer_arguments, ru
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
 # base's weight decay and cosine annealing, batch 32.
 AGG_INITS = ("standard", "zero")
+SELECT_AGENTS = ("focal", "cached")
 DEFAULTS = {"epochs": 8, "batch_size": 32, "lr": 2.5e-4, "weight_decay": 1e-4}
 
 
@@ -86,7 +87,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="cross_attn's aggregation layer: standard (its usual init) or "
                              "zero (post-norm gains 0: starts as the identity; they barely "
                              "open at the paper's learning rate, docs/repro.md)")
+    parser.add_argument("--inject", choices=INJECTIONS, default="refine",
+                        help="where the aggregated queries enter: refine (the paper's eq. "
+                             "5-6) or propose (also the proposal's initial mode queries, "
+                             "docs/propose.md)")
+    parser.add_argument("--frame-dropout", type=float, default=0.0,
+                        help="in training, mask each earlier frame with this probability "
+                             "(the latest never; inference uses every valid frame)")
     add_select_argument(parser)
+    parser.add_argument("--select-agents", choices=SELECT_AGENTS, default="focal",
+                        help="whom the selection split's minFDE scores: its focal agents, or "
+                             "every agent its cache holds (cache-queries --agents scored)")
     add_trainer_arguments(parser)
 
 
@@ -172,7 +183,10 @@ class TrainAggSpec:
     weight_decay: float = DEFAULTS["weight_decay"]
     max_train_samples: int | None = None
     agg_init: str = "standard"
+    inject: str = "refine"
+    frame_dropout: float = 0.0
     select_split: str = "val"
+    select_agents: str = "focal"
     resume: bool = False
     num_workers: int = 0
     accelerator: str = "auto"
@@ -197,6 +211,10 @@ def train_agg(args: TrainAggSpec) -> Path:
     """Train (or resume) the decoder; -> its ``agg.ckpt`` (the best epoch on select)."""
     started = time.perf_counter()
     check_input(args)
+    if not 0.0 <= args.frame_dropout < 1.0:
+        raise InputError(f"--frame-dropout {args.frame_dropout}: must be in [0, 1)")
+    if args.frame_dropout and args.input == "latest":
+        raise InputError("--frame-dropout needs earlier frames; --input latest has none")
     variant = get_variant(args.variant)
     kind = "" if args.input == "temporal" else f"{args.input}-"
     out = args.out or data_path("checkpoints") / f"agg-{variant.name}-{kind}{args.agg}"
@@ -210,9 +228,11 @@ def train_agg(args: TrainAggSpec) -> Path:
     base_sha = sha256_file(base_ckpt)
     base, base_state = read_base_decoder(base_ckpt)
     base.check_variant(variant, base_ckpt)
-    if base.kind != QCNET and (args.input in ENSEMBLE_INPUTS or args.agg not in MMTRANS_AGGS):
+    if base.kind != QCNET and (args.input in ENSEMBLE_INPUTS or args.agg not in MMTRANS_AGGS
+                               or args.inject != "refine" or args.frame_dropout):
         raise InputError(f"{base_ckpt} is an {base.kind} base: train-agg runs its --agg "
-                         f"{' or '.join(MMTRANS_AGGS)} with --input temporal or latest")
+                         f"{' or '.join(MMTRANS_AGGS)} with --input temporal or latest, "
+                         "--inject refine and no frame dropout")
     ensemble_root = args.ensemble_cache or args.cache / "ens"
     member_shas = [sha256_file(c) for c in args.ensemble_base_ckpts]
     common = (args.cache, variant)
@@ -226,6 +246,8 @@ def train_agg(args: TrainAggSpec) -> Path:
         "agg": args.agg, "variant": variant.name, "base_sha256": base_sha,
         "cache_fingerprint": train_fps[0], "val_cache_fingerprint": val_fps[0],
         "input": args.input, "select_split": args.select_split, "agg_init": args.agg_init,
+        "inject": args.inject, "frame_dropout": args.frame_dropout,
+        "select_agents": args.select_agents,
         # What the selection split is, not just its name: its shards' fingerprint.
         "select_shard_fingerprint": QueryCache(
             cache_path(args.cache, variant, args.select_split)).attrs["shard_fingerprint"],

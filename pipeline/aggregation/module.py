@@ -60,9 +60,13 @@ class AggregationModule(L.LightningModule):
                      prog_bar=name in ("minFDE", "single_minFDE"))
 
     def focal_metrics(self, out: dict, batch: CacheBatch) -> dict[str, torch.Tensor]:
-        """Per focal sample: the method's metrics and the single-frame baseline's (the base's
-        cached latest-frame trajectories and logits)."""
-        keep = (batch.category == FOCAL) & batch.gt_mask.any(dim=-1)
+        """Per scored sample: the method's metrics and the single-frame baseline's (the base's
+        cached latest-frame trajectories and logits). The focal agents are scored, or with
+        ``select_agents`` "cached" every agent the selection cache holds."""
+        scored = batch.category == FOCAL
+        if self.hparams.get("select_agents", "focal") == "cached":
+            scored = torch.ones_like(scored)
+        keep = scored & batch.gt_mask.any(dim=-1)
         gt, mask = batch.gt[keep], batch.gt_mask[keep]
         metrics = displacement_metrics(out["loc_refine"][keep], out["pi"][keep], gt, mask)
         single = displacement_metrics(batch.traj[keep, -1], batch.pi[keep, -1], gt, mask)

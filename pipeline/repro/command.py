@@ -18,19 +18,18 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from model.checkpoint import CheckpointError, read_checkpoint, sha256_file
 from model.errors import InputError, StageError
 from pipeline.aggregation.command import TrainAggSpec
 from pipeline.cache.command import CacheSpec
-from pipeline.cli import command_parser
 from pipeline.evaluate.command import EvalSpec
 from pipeline.files import atomic_copy, atomic_write
-from pipeline.options import data_path, spec_argv
+from pipeline.options import data_path
+from pipeline.repro.arms import arm_stages, keep_decoder, write_arms_study
 from pipeline.repro.profiles import PROFILES, REPO_ROOT, Profile, VariantRun
+from pipeline.repro.stage import Stage
 from pipeline.shards.command import ShardSpec
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.synth.command import SynthSpec
@@ -38,30 +37,6 @@ from pipeline.train.command import TrainBaseSpec
 from pipeline.train.diagnose import DiagnoseSpec
 
 SCORED_SPLIT = "val"
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One ``tempens`` command of the study, given as its typed spec."""
-
-    name: str
-    command: str
-    spec: Any  # the command's stage spec (SynthSpec, ShardSpec, TrainBaseSpec, ...)
-    output: Path  # exists once the stage is done
-    # One single-threaded process: consecutive such stages run side by side (--jobs).
-    single_process: bool = False
-    # A base training's committed state (``<keep>/checkpoints/last.ckpt`` and ``logs/``),
-    # which a bare machine resumes from; ``--save-state`` refreshes it (repository-relative).
-    keep: Path | None = None
-    # The seed table reads this phase's base: --save-state commits its base.ckpt and
-    # metrics.json once it is trained, for a bare machine has no other copy of the chosen
-    # epoch's weights (only last.ckpt travels, and the best epoch's file stays behind).
-    keep_base: bool = False
-
-    @property
-    def argv(self) -> tuple[str, ...]:
-        """The command line (its flags come from the command's own parser)."""
-        return (self.command, *spec_argv(command_parser(self.command), self.spec))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -203,11 +178,19 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
         for name, split in [*((v, s) for s in ("train", SELECT_SPLIT, SCORED_SPLIT)),
                             *((lag, SCORED_SPLIT) for lag in lagged)]:
             limit = run.train_cache_limit if split == "train" else None
-            agents = profile.select_agents if split == SELECT_SPLIT else None
+            agents = {SELECT_SPLIT: profile.select_agents,
+                      SCORED_SPLIT: profile.val_agents}.get(split)
             caches.append(Stage(f"cache-{name}-{split}", "cache-queries", CacheSpec(
                 name, split, base, shards, cache, agents=agents, device=profile.cache_device,
                 limit=limit),
                 cache / name / f"{split}.zarr"))
+        if profile.arms:
+            # The scored split's cache waits until its evaluation: decoders come first, as
+            # they are what a sitting commits.
+            scored = [c for c in caches if c.spec.split == SCORED_SPLIT]
+            plan += [*(c for c in caches if c not in scored),
+                     *arm_stages(profile, run, base, cache, shards, work, out, scored)]
+            continue
         decoders = [(f"train-agg-{v}-{suffix}", agg,
                      work / "checkpoints" / f"agg-{v}-{suffix}" / "agg.ckpt", extra)
                     for suffix, agg, extra in decoder_runs(run)]
@@ -352,6 +335,29 @@ def run_stage(stage: Stage, log: Path) -> dict:
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
+def run_plan(profile: Profile, plan: list[Stage], work: Path, jobs: int) -> None:
+    """Run the stages not done yet, consecutive single-process ones side by side."""
+    for group in side_by_side(plan):
+        record = read_record(work)
+        todo = []
+        for stage in group:
+            done = record.get(stage.name)
+            if done is not None and stage.output.exists():
+                print(f"repro: {stage.name}: done in an earlier run ({done['wall_s']:.0f} s)")
+            elif stage.output.exists() and not stage.keep_decoder and stage.command == "train-agg":
+                print(f"repro: {stage.name}: kept from an earlier sitting ({stage.output})")
+            else:
+                todo.append(stage)
+        with ThreadPoolExecutor(max(1, min(jobs, len(todo) or 1))) as pool:
+            done_now = pool.map(lambda s: run_stage(s, work / "logs" / f"{s.name}.log"), todo)
+            for stage, entry in zip(todo, done_now, strict=True):  # in order; raises the first
+                if stage.keep_decoder:
+                    kept = keep_decoder(profile, stage.spec.variant, stage.spec.out)
+                    print(f"repro: kept {kept}")
+                # Re-read: a run of another variant may have recorded stages meanwhile.
+                write_record(work, {**read_record(work), stage.name: entry})
+
+
 def run(args: argparse.Namespace) -> int:
     profile = PROFILES[args.profile]
     work = args.work or data_path("repro") / profile.name
@@ -385,26 +391,22 @@ def run(args: argparse.Namespace) -> int:
             print(f"{stage.name}: tempens {' '.join(stage.argv)}")
         return 0
     started = time.perf_counter()
-    record = read_record(work)
-    last = len(plan) if args.until is None else [s.name for s in plan].index(args.until) + 1
-    for group in side_by_side(plan[:last]):
-        todo = []
-        for stage in group:
-            done = record.get(stage.name)
-            if done is not None and stage.output.exists():
-                print(f"repro: {stage.name}: done in an earlier run ({done['wall_s']:.0f} s)")
-            else:
-                todo.append(stage)
-        with ThreadPoolExecutor(max(1, min(args.jobs, len(todo) or 1))) as pool:
-            done_now = pool.map(lambda s: run_stage(s, work / "logs" / f"{s.name}.log"), todo)
-            for stage, entry in zip(todo, done_now, strict=True):  # in order; raises the first
-                # Re-read: a run of another variant may have recorded stages meanwhile.
-                record = {**read_record(work), stage.name: entry}
-                write_record(work, record)
+    while True:
+        last = len(plan) if args.until is None else [s.name for s in plan].index(args.until) + 1
+        run_plan(profile, plan[:last], work, args.jobs)
+        if args.until is not None or args.seeds:
+            break
+        # A stage may have made a choice that plans more (study v3's frame-dropout arm).
+        replanned = stages(profile, work, out, variants, args.retrain_base)
+        if [s.name for s in replanned] == [s.name for s in plan]:
+            break
+        plan = replanned
     if args.until is not None:
         print(f"repro: stopped after {args.until} ({time.perf_counter() - started:.0f} s)")
         return 0
     from pipeline.repro.report import reported_stages, write_study
+
+    record = read_record(work)
 
     # The summary covers every variant already run, in the full plan's order. A variant run
     # in an earlier sitting, on a machine whose work folder is gone, keeps the stage times its
@@ -413,7 +415,10 @@ def run(args: argparse.Namespace) -> int:
     times = {**reported_stages(out), **record}
     bases = {r.variant: base_folder(r, work, args.retrain_base) for r in profile.runs}
     summary = {s.name: times[s.name] for s in everything if s.name in times}
-    md = write_study(profile, work, out, list(profile.runs), bases, summary)
+    if profile.arms:
+        md = write_arms_study(profile, out, summary)
+    else:
+        md = write_study(profile, work, out, list(profile.runs), bases, summary)
     print(f"repro: {profile.name}: {len(plan)} stages, {elapsed(summary) / 60:.1f} min of wall "
           f"time in all ({time.perf_counter() - started:.0f} s in this run) -> {md}")
     return 0

@@ -98,6 +98,16 @@ class Profile:
     # The study's generated summary, beside the eval reports (v2 keeps a written README).
     summary: str = "README.md"
     title: str = "Reproduction study"  # the summary's heading
+    # Study v3's arms (pipeline.repro.arms): the injection points, each trained with every
+    # seed of agg_seeds beside its latest-only control, with this aggregation; then the
+    # frame-dropout arm on the one chosen on select. Empty: the decoders of each run's aggs.
+    arms: tuple[str, ...] = ()
+    agg_seeds: tuple[int, ...] = ()
+    arm_agg: str = "add"
+    frame_dropout: float = 0.0
+    study_frames: tuple[int, ...] = (1, 2, 5, 10)  # frames-at-inference curve (eval-study)
+    # The scored split's cached targets (None: cache-queries' default, the focal agent).
+    val_agents: str | None = None
 
 
 CPU = Profile(
@@ -153,6 +163,18 @@ DEMO = replace(
                      aggs=("add",), shipped=V2.runs[0].shipped),),
     consistency=False, decisive_check=False, summary="README.md", title="Demo")
 
+#: Protocol v3 (docs/repro-v3.md): v2's world with val grown to 9000 scenarios (v2's 1000
+#: and 8000 new indices), v2's shipped bases, every scored agent of select and val, the
+#: refine and propose arms with 3 decoder seeds each beside their latest-only controls, and
+#: frame dropout on the injection point chosen on select.
+V3 = replace(
+    V2, name="v3", val=9000,
+    runs=tuple(replace(r, aggs=()) for r in V2.runs),
+    select_agents="scored", val_agents="scored", consistency=False, decisive_check=False,
+    co_primary_control=False, protocol="docs/repro-v3.md", summary="study.md",
+    title="Study v3", arms=("refine", "propose"), agg_seeds=(2023, 2024, 2025),
+    frame_dropout=0.5)
+
 #: For the test suite only: every stage on a handful of scenarios; its numbers mean nothing.
 TINY = Profile(
     name="tiny", train=10, val=4, select_fraction=0.2,
@@ -160,4 +182,9 @@ TINY = Profile(
                      aggs=("add", "cross_attn"), cross_attn_inits=("zero", "standard")),),
     agg_epochs=1, base_devices=1, n_resamples=50)
 
-PROFILES = {p.name: p for p in (CPU, GPU, V2, DEMO, TINY)}
+#: The test suite's v3: every stage of the arms on a handful of scenarios.
+TINY_ARMS = replace(TINY, name="tiny-arms", runs=(replace(TINY.runs[0], aggs=()),),
+                    select_agents="scored", val_agents="scored", arms=("refine", "propose"),
+                    agg_seeds=(1, 2), frame_dropout=0.5, study_frames=(1, 5))
+
+PROFILES = {p.name: p for p in (CPU, GPU, V2, V3, DEMO, TINY, TINY_ARMS)}

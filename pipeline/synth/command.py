@@ -4,7 +4,8 @@ Writes ``<out>/{train,val,test}/<scenario_id>/`` in the AV2 motion-forecasting l
 ``--format av1`` ``<out>/{train,val,test_obs}/data/<seq_id>.csv`` and ``<out>/map_files/`` in
 AV1's (``pipeline.synth.av1``), and ``<out>/synth.json`` with the generation parameters.
 Rerunning with the same parameters resumes (finished scenarios are skipped); other parameters
-on an existing output are refused.
+on an existing output are refused, except that ``--grow`` extends a world of the same seed to
+larger counts: the new scenarios are those of the new indices, the existing ones stay.
 
 Default size: 4000 training scenarios, enough for the small base model of the training stage,
 plus 500 validation and 500 test scenarios; at about 25 scenarios/s on two cores that takes a
@@ -70,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=2024, help="world seed (default: 2024)")
     parser.add_argument("--batch-size", type=int, default=50,
                         help="scenarios per Dask task (default: 50)")
+    parser.add_argument("--grow", action="store_true",
+                        help="extend an existing world of the same seed to counts no smaller "
+                             "than its own (the scenarios at the new indices are added)")
     add_cluster_arguments(parser)
 
 
@@ -80,11 +84,22 @@ def parameters(seed: int, counts: dict[str, int], format: str = "av2") -> dict:
             "version": SYNTH_VERSION, "seed": seed, "counts": counts}
 
 
-def prepare_output(out: Path, seed: int, counts: dict[str, int], format: str = "av2") -> None:
+def grows(found: dict, wanted: dict) -> bool:
+    """Whether ``wanted`` is ``found``'s world with no split smaller (``synth --grow``)."""
+    same = all(found.get(k) == wanted[k] for k in wanted if k != "counts")
+    counts = found.get("counts", {})
+    return same and set(counts) == set(wanted["counts"]) and all(
+        wanted["counts"][s] >= n for s, n in counts.items())
+
+
+def prepare_output(out: Path, seed: int, counts: dict[str, int], format: str = "av2",
+                   grow: bool = False) -> None:
     """Check the arguments and the output root, then record the parameters.
 
     Raises ValueError before anything is written when the counts or seed are invalid, the
-    root is not writable, or it holds something other than this very generation.
+    root is not writable, or it holds something other than this very generation (with
+    ``grow``: than this generation or a smaller one of the same seed, whose record then
+    takes the new counts).
     """
     for split, count in counts.items():
         if count < 0:
@@ -93,18 +108,21 @@ def prepare_output(out: Path, seed: int, counts: dict[str, int], format: str = "
         raise ValueError(f"--seed must be >= 0, got {seed}")
     wanted = parameters(seed, counts, format)
     record = out / "synth.json"
+    grown = False
     if out.exists():
         if not out.is_dir():
             raise ValueError(f"{out} exists and is not a directory")
         if record.exists():
             found = json.loads(record.read_text())
+            if grow and found != wanted and grows(found, wanted):
+                found, grown = wanted, True  # the record is rewritten below
             if found != wanted:
                 raise ValueError(
                     f"{out} holds a world generated with seed {found.get('seed')}, counts "
                     f"{found.get('counts')} ({found.get('format')}, generator version "
                     f"{found.get('version')}), not seed {seed}, counts {counts} "
                     f"({wanted['format']}, version {SYNTH_VERSION}); remove it or choose "
-                    f"another --out")
+                    f"another --out{'' if grow else ' (--grow extends it to larger counts)'}")
         elif any(out.iterdir()):
             raise ValueError(f"{out} is not empty and holds no synth.json; choose another --out")
     existing = next(p for p in (out, *out.parents) if p.exists())
@@ -117,7 +135,7 @@ def prepare_output(out: Path, seed: int, counts: dict[str, int], format: str = "
     try:
         for folder in FORMATS[format].folders:
             (out / folder).mkdir(parents=True, exist_ok=True)
-        if not record.exists():  # a resumed world keeps its record untouched
+        if grown or not record.exists():  # a resumed world keeps its record untouched
             tmp = out / ".synth.json.tmp"
             tmp.write_text(json.dumps(wanted, indent=2, sort_keys=True) + "\n")
             os.replace(tmp, record)
@@ -141,12 +159,13 @@ class SynthSpec:
     batch_size: int = 50  # scenarios per Dask task
     format: str = "av2"  # a key of FORMATS; with "av1", test counts test_obs sequences
     cluster: ClusterSpec = ClusterSpec()
+    grow: bool = False  # extend a smaller world of the same seed
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SynthSpec:
         out = args.out if args.out is not None else synth_root(args.format)
         return cls(out, args.seed, *(getattr(args, s) for s in SPLITS), args.batch_size,
-                   args.format, ClusterSpec.from_args(args))
+                   args.format, ClusterSpec.from_args(args), args.grow)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -167,7 +186,7 @@ def generate(spec: SynthSpec) -> None:
               for split, option in zip(world.splits, SPLITS, strict=True)}
     if spec.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {spec.batch_size}")
-    prepare_output(spec.out, spec.seed, counts, spec.format)
+    prepare_output(spec.out, spec.seed, counts, spec.format, spec.grow)
     total = sum(counts.values())
     started = time.perf_counter()
     written = skipped = 0

@@ -241,7 +241,7 @@ def test_list_and_bad_options(tmp_path, capsys):
 
 
 def test_profiles_follow_the_protocol():
-    assert set(PROFILES) == {"cpu", "gpu", "v2", "demo", "tiny"}
+    assert set(PROFILES) == {"cpu", "gpu", "v2", "v3", "demo", "tiny", "tiny-arms"}
     assert CPU.val >= 1000 and round(CPU.train * (1 - CPU.select_fraction)) >= 2000
     main_run = CPU.runs[0]
     assert main_run.variant == "50_60" and main_run.train_cache_limit is None
@@ -307,8 +307,9 @@ def test_a_shipped_base_is_used_only_with_its_hash(tmp_path, monkeypatch, capsys
 
 
 def test_the_v2_profile_is_protocol_v2():
-    from pipeline.repro.profiles import V2
-    others = {p.world_seed for p in PROFILES.values() if p is not V2}
+    from pipeline.repro.profiles import V2, V3
+    # v3 grows v2's own world by design (docs/repro-v3.md); no other profile touches it.
+    others = {p.world_seed for p in PROFILES.values() if p not in (V2, V3)}
     assert V2.world_seed == 6113 and V2.world_seed not in others
     assert V2.protocol == "docs/repro-v2.md" and {r.variant for r in V2.runs} == {"50_60", "40_70"}
     plan = {s.name: s for s in stages(V2, Path("w"), Path("o"), ["50_60"], True)}

@@ -125,3 +125,89 @@ def test_cross_attn_init_choice(make_decoder, base, variant):
     for branch in ("attn_postnorm", "ff_postnorm"):
         assert not getattr(zero.agg_attn_layer, branch).weight.any()
         assert (getattr(standard.agg_attn_layer, branch).weight == 1).all()
+
+
+def propose_decoder(base, variant, **options) -> AggregationDecoder:
+    from model.aggregation.checkpoint import init_from_base
+    decoder = AggregationDecoder(base.config, "add", variant.horizon_slice(variant.latest_step),
+                                 inject="propose", **options)
+    init_from_base(decoder, base.decoder.state_dict())
+    return decoder.eval()
+
+
+def test_propose_starts_as_refine_and_its_frames_move_the_proposal(make_decoder, base,
+                                                                   cache_batch, variant):
+    decoder = propose_decoder(base, variant)
+    with torch.no_grad():
+        out = decoder(cache_batch)
+        refine = make_decoder("add")(cache_batch)
+    for key in out:  # the projection starts at zero: the same decoder as refine's
+        assert torch.equal(out[key], refine[key]), key
+    with torch.no_grad():
+        torch.nn.init.normal_(decoder.agg_propose_proj.weight, std=0.05)  # a trained map
+        moved = decoder(cache_batch)
+        other = decoder(with_queries(cache_batch, torch.randn_like(cache_batch.mode_queries)))
+    assert not torch.allclose(moved["loc_propose"], out["loc_propose"])
+    assert not torch.allclose(other["loc_propose"], moved["loc_propose"])
+    loss = aggregation_loss(decoder.train()(cache_batch), cache_batch.gt, cache_batch.gt_mask)
+    loss["total"].backward()
+    assert decoder.agg_propose_proj.weight.grad.abs().sum() > 0
+
+
+def test_propose_ignores_masked_frames(base, cache_batch, variant):
+    decoder = propose_decoder(base, variant)
+    with torch.no_grad():
+        torch.nn.init.normal_(decoder.agg_propose_proj.weight, std=0.05)
+        mask = cache_batch.frame_mask.clone()
+        mask[:, :-2] = False
+        garbage = torch.where(mask[:, :, None, None], cache_batch.mode_queries, float("nan"))
+        a = decoder(with_queries(cache_batch, garbage, mask))
+        b = decoder(with_queries(cache_batch, cache_batch.mode_queries, mask))
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_frame_dropout_masks_earlier_frames_in_training_only(make_decoder, base, variant):
+    decoder = AggregationDecoder(base.config, "add", variant.horizon_slice(variant.latest_step),
+                                 frame_dropout=0.5)
+    mask = torch.ones(4000, 10, dtype=torch.bool)
+    torch.manual_seed(0)
+    dropped = decoder.drop_frames(mask)
+    assert dropped[:, -1].all()  # the latest frame is never masked
+    assert abs((~dropped[:, :-1]).float().mean().item() - 0.5) < 0.02
+    torch.manual_seed(0)
+    assert torch.equal(decoder.drop_frames(mask), dropped)  # the seed fixes the masks
+    never = mask.clone()
+    never[:, :5] = False
+    assert not (decoder.drop_frames(never) & ~never).any()  # absent frames stay absent
+
+
+def test_frame_dropout_leaves_inference_alone(base, cache_batch, variant):
+    horizon = variant.horizon_slice(variant.latest_step)
+    plain = AggregationDecoder(base.config, "add", horizon)
+    dropout = AggregationDecoder(base.config, "add", horizon, frame_dropout=0.5)
+    dropout.load_state_dict(plain.state_dict())
+    for module in dropout.modules():  # only the frame masks differ between train and eval
+        if isinstance(module, torch.nn.Dropout):
+            module.p = 0.0
+    with torch.no_grad():
+        a, b = plain.eval()(cache_batch), dropout.eval()(cache_batch)
+        torch.manual_seed(3)
+        trained = dropout.train()(cache_batch)
+        torch.manual_seed(3)
+        masked = with_queries(cache_batch, cache_batch.mode_queries,
+                              dropout.drop_frames(cache_batch.frame_mask))
+        expected = dropout.eval()(masked)
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+        torch.testing.assert_close(trained[key], expected[key])
+    assert not torch.allclose(trained["loc_refine"], b["loc_refine"])
+
+
+@pytest.mark.parametrize("options,match", [({"inject": "both"}, "unknown injection"),
+                                           ({"frame_dropout": 1.0}, "frame_dropout"),
+                                           ({"frame_dropout": -0.1}, "frame_dropout")])
+def test_bad_injection_options_are_refused(base, variant, options, match):
+    with pytest.raises(ValueError, match=match):
+        AggregationDecoder(base.config, "add", variant.horizon_slice(variant.latest_step),
+                           **options)

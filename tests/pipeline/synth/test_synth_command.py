@@ -107,3 +107,34 @@ def test_foreign_folder_is_refused(tmp_path):
     with pytest.raises(ValueError, match="holds no synth.json"):
         prepare_output(tmp_path, 1, {"train": 1, "val": 0, "test": 0})
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
+
+
+def test_grow_adds_the_new_indices_and_keeps_the_rest(tmp_path, capsys):
+    small, big = tmp_path / "small", tmp_path / "big"
+    assert main(["synth", "--out", str(small), "--seed", "5", "--train", "2", "--val", "1",
+                 "--test", "0"]) == 0
+    kept = _snapshot(small)
+    assert main(["synth", "--out", str(small), "--seed", "5", "--train", "2", "--val", "3",
+                 "--test", "0"]) == 2  # without --grow another count is refused
+    assert "--grow extends it" in capsys.readouterr().err
+    assert main(["synth", "--out", str(small), "--seed", "5", "--train", "2", "--val", "3",
+                 "--test", "0", "--grow"]) == 0
+    assert main(["synth", "--out", str(big), "--seed", "5", "--train", "2", "--val", "3",
+                 "--test", "0"]) == 0
+    grown = _snapshot(small)
+    assert all(grown[path] == data for path, data in kept.items() if path.name != "synth.json")
+    assert grown == _snapshot(big)  # the same world as one generated at the larger size
+    assert json.loads((small / "synth.json").read_text())["counts"]["val"] == 3
+
+
+@pytest.mark.parametrize("counts", [{"train": 1, "val": 3, "test": 0},  # a smaller split
+                                    {"train": 2, "val": 3}])  # another set of splits
+def test_grow_refuses_to_shrink_or_change_the_world(tmp_path, counts):
+    root = tmp_path / "world"
+    prepare_output(root, 5, {"train": 2, "val": 1, "test": 0})
+    before = _snapshot(root)
+    with pytest.raises(ValueError, match="holds a world generated with seed 5"):
+        prepare_output(root, 5, counts, grow=True)
+    with pytest.raises(ValueError, match="holds a world generated with seed 5"):
+        prepare_output(root, 6, {"train": 2, "val": 3, "test": 0}, grow=True)
+    assert _snapshot(root) == before

@@ -1,0 +1,113 @@
+"""Study v3's stages (``docs/repro-v3.md``): each injection point's TempEns decoders and
+latest-only controls, one pair per seed; the choice on ``select`` of the injection point the
+frame-dropout arm trains on; that arm; and ``eval-study`` on val.
+
+A trained decoder is kept under ``data/weights/<profile>-agg-<variant>/<name>/`` (its
+``agg.ckpt``, weights and record only, and ``metrics.json``), to commit: a bare machine uses
+a kept decoder instead of training it again, so the study resumes across sittings.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from model.checkpoint import sha256_file
+from pipeline.aggregation.command import TrainAggSpec
+from pipeline.files import atomic_copy, atomic_write
+from pipeline.repro.profiles import REPO_ROOT, Profile, VariantRun
+from pipeline.repro.stage import Stage
+from pipeline.shards.layout import SELECT_SPLIT
+from pipeline.study.command import StudySpec
+
+
+def kept_folder(profile: Profile, variant: str) -> Path:
+    """Where a profile's trained decoders of one variant are committed."""
+    return REPO_ROOT / "data" / "weights" / f"{profile.name}-agg-{variant}"
+
+
+def decoder_name(inject: str, seed: int, control: bool, dropout: bool = False) -> str:
+    """A decoder's folder: ``<inject>[-dropout|-latest]-s<seed>``."""
+    return f"{inject}{'-latest' if control else ''}{'-dropout' if dropout else ''}-s{seed}"
+
+
+def choice(path: Path) -> str | None:
+    """The injection point chosen on ``select`` (``eval-study``'s JSON), None before."""
+    return json.loads(path.read_text())["choice"] if path.is_file() else None
+
+
+def keep_decoder(profile: Profile, variant: str, run_folder: Path) -> str:
+    """Copy a trained decoder's ``agg.ckpt`` and ``metrics.json`` to its kept folder and
+    list its sha256 in ``SHA256SUMS``; -> what was done, in a line."""
+    folder = kept_folder(profile, variant)
+    target = folder / run_folder.name
+    target.mkdir(parents=True, exist_ok=True)
+    for name in ("agg.ckpt", "metrics.json"):
+        atomic_copy(run_folder / name, target / name)
+    sums = sorted(f"{sha256_file(p)}  {p.relative_to(folder)}"
+                  for p in folder.glob("*/agg.ckpt"))
+    atomic_write(folder / "SHA256SUMS", lambda tmp: tmp.write_text("\n".join(sums) + "\n"))
+    return f"{run_folder.name} -> {target.relative_to(REPO_ROOT)} (commit it)"
+
+
+def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shards: Path,
+               work: Path, out: Path, val_caches: list[Stage]) -> list[Stage]:
+    """The decoders, the choice, the dropout arm (once the choice is made), ``val_caches``
+    and the val evaluation of one variant; a kept decoder is used, not retrained."""
+    v = run.variant
+
+    def trainer(inject: str, seed: int, control: bool, dropout: bool = False) -> Stage:
+        name = decoder_name(inject, seed, control, dropout)
+        kept = kept_folder(profile, v) / name / "agg.ckpt"
+        folder = work / "checkpoints" / f"agg-{v}-{name}"
+        spec = TrainAggSpec(
+            cache, variant=v, agg=profile.arm_agg, base_ckpt=base, out=folder, seed=seed,
+            epochs=profile.agg_epochs, select_split=SELECT_SPLIT, select_agents="cached",
+            inject=inject, input="latest" if control else "temporal",
+            frame_dropout=profile.frame_dropout if dropout else 0.0,
+            accelerator=profile.accelerator, devices="1")
+        return Stage(f"train-agg-{v}-{name}", "train-agg", spec,
+                     kept if kept.is_file() else folder / "agg.ckpt", single_process=True,
+                     keep_decoder=not kept.is_file())
+
+    plan = [trainer(inject, seed, control) for inject in profile.arms
+            for seed in profile.agg_seeds for control in (False, True)]
+    chosen_json = out / f"{v}-{SELECT_SPLIT}.json"
+    plan.append(Stage(f"choose-{v}", "eval-study", StudySpec(
+        base, tuple(s.output for s in plan), cache, shards, variant=v, split=SELECT_SPLIT,
+        frames=profile.study_frames, name=f"{v}-{SELECT_SPLIT}", out=out,
+        n_resamples=profile.n_resamples), chosen_json))
+    chosen = choice(chosen_json)
+    if chosen is None:
+        return plan  # the dropout arm and the evaluation are planned once the choice is made
+    plan += [trainer(chosen, seed, False, dropout=True) for seed in profile.agg_seeds]
+    decoders = tuple(s.output for s in plan if s.command == "train-agg")
+    plan += val_caches
+    plan.append(Stage(f"eval-{v}", "eval-study", StudySpec(
+        base, decoders, cache, shards, variant=v, split="val", frames=profile.study_frames,
+        name=f"{v}-val", out=out, agents_out=work / f"{v}-val-agents.npz",
+        n_resamples=profile.n_resamples), out / f"{v}-val.json"))
+    return plan
+
+
+def write_arms_study(profile: Profile, out: Path, times: dict[str, dict]) -> Path:
+    """``<out>/<summary>``: each variant's val and ``select`` reports as eval-study wrote
+    them, and the stage times; -> its path."""
+    from pipeline.repro.command import elapsed
+
+    lines = [f"# {profile.title}", "",
+             f"Protocol: [{profile.protocol}](../../{profile.protocol}). Generated by "
+             f"`tempens repro --profile {profile.name}`; every figure is eval-study's.", ""]
+    for run in profile.runs:
+        for split in ("val", SELECT_SPLIT):
+            report = out / f"{run.variant}-{split}.md"
+            if report.is_file():
+                lines += [report.read_text(), ""]
+    lines += ["## Stages", "", "| stage | wall, min |", "|---|---|"]
+    lines += [f"| {name} | {entry['wall_s'] / 60:.1f} |" for name, entry in times.items()]
+    lines += ["", f"{elapsed(times) / 60:.1f} min of wall time in all (side-by-side stages "
+                  "counted once).", ""]
+    path = out / profile.summary
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda tmp: tmp.write_text("\n".join(lines)))
+    return path

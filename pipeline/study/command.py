@@ -1,0 +1,295 @@
+"""``tempens eval-study``: study v3's arms, each TempEns decoder against its latest-only
+control, over every agent a split's cache holds (``docs/repro-v3.md``).
+
+A decoder's role comes from its record: ``--input latest`` ones are controls, the others
+TempEns decoders; its arm is its injection point (``refine``, ``propose``) and, when trained
+with frame dropout, ``+dropout``, which shares its injection point's controls. Decoders pair
+by their training seed. Every agent is scored with av2's metrics once per decoder, and each
+TempEns decoder again with only its latest m frames valid (``--frames``). The intervals
+resample scenarios (``pipeline.study.stats``); the JSON keeps the per-agent minFDE6 of
+each row beside the summary, so an analysis can be redone without the decoders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.aggregation.checkpoint import load_aggregation
+from model.checkpoint import sha256_file
+from model.errors import InputError
+from model.variant import get_variant
+from pipeline.cache.reader import QueryCache, expected_provenance
+from pipeline.cache.store import cache_path
+from pipeline.evaluate.baselines import softmax
+from pipeline.evaluate.command import FOCAL
+from pipeline.evaluate.metrics import agent_metrics, kept_agents
+from pipeline.files import atomic_write, shown_path
+from pipeline.options import (
+    add_base_ckpt,
+    add_cache,
+    add_device,
+    add_shards,
+    add_variant,
+    spec_from_args,
+)
+from pipeline.study.report import study_markdown
+from pipeline.study.stats import Clusters, seeded_difference
+
+METRICS = ("minFDE6", "MR6", "minADE6", "brier_minFDE6")
+SINGLE = "single_frame"
+CONTROL, TEMPENS = "control", "tempens"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_variant(parser)
+    parser.add_argument("--split", default="val", help="a split with ground truth")
+    add_cache(parser)
+    add_shards(parser)
+    add_base_ckpt(parser, help="the base checkpoint the cache was built with")
+    parser.add_argument("--decoders", type=Path, nargs="+", required=True,
+                        help="trained decoders (agg.ckpt): TempEns ones and their latest-only "
+                             "controls, paired by seed")
+    parser.add_argument("--frames", type=int, nargs="+", default=[1, 2, 5, 10],
+                        help="score each TempEns decoder with only its latest m frames valid")
+    parser.add_argument("--name", default=None, help="report stem (default study-<variant>-"
+                                                     "<split>)")
+    parser.add_argument("--out", type=Path, default=Path("reports"))
+    parser.add_argument("--agents-out", type=Path, default=None,
+                        help="also write every row's per-agent minFDE6 here (.npz)")
+    parser.add_argument("--batch-size", type=int, default=256)
+    add_device(parser, help="where the decoders run")
+    parser.add_argument("--n-resamples", type=int, default=2000)
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    """Study v3's analysis of one variant's decoders on one split."""
+
+    base_ckpt: Path
+    decoders: tuple[Path, ...]
+    cache: Path
+    shards: Path
+    variant: str = "50_60"
+    split: str = "val"
+    frames: tuple[int, ...] = (1, 2, 5, 10)
+    name: str | None = None
+    out: Path = Path("reports")
+    agents_out: Path | None = None  # the per-agent minFDE6 of every row (.npz)
+    batch_size: int = 256
+    device: str = "cpu"
+    n_resamples: int = 2000
+
+
+@dataclass
+class Decoder:
+    path: Path
+    arm: str
+    role: str
+    seed: int | None
+    module: torch.nn.Module
+
+    @property
+    def label(self) -> str:
+        """The decoder's row: ``<arm>/<role>/s<seed>``."""
+        return f"{self.arm}/{self.role}/s{self.seed}"
+
+
+def arm_of(hparams: dict) -> tuple[str, str]:
+    """(arm, role) of a decoder's record."""
+    if hparams["input"] not in ("temporal", "latest"):
+        raise InputError(f"a {hparams['input']}-ensemble decoder is not an arm of the study")
+    inject = hparams.get("inject", "refine")
+    if hparams["input"] == "latest":
+        return inject, CONTROL
+    return inject + ("+dropout" if hparams.get("frame_dropout", 0.0) else ""), TEMPENS
+
+
+def load_arms(spec: StudySpec, base_sha: str) -> list[Decoder]:
+    """The decoders, checked: one per (arm, role, seed), each TempEns seed with its control."""
+    decoders, seen = [], {}
+    for path in spec.decoders:
+        module, hparams = load_aggregation(path, expect_base_sha=base_sha)
+        if hparams["variant"] != spec.variant:
+            raise InputError(f"{path}: trained for variant {hparams['variant']}, not "
+                             f"{spec.variant}")
+        arm, role = arm_of(hparams)
+        key = (arm, role, hparams.get("seed"))
+        if key in seen:
+            raise InputError(f"{path}: a second {role} of arm {arm} with seed {key[2]} "
+                             f"(the first: {seen[key]})")
+        seen[key] = path
+        decoders.append(Decoder(path, arm, role, hparams.get("seed"), module.to(spec.device)))
+    controls = {(d.arm, d.seed) for d in decoders if d.role == CONTROL}
+    for d in decoders:
+        if d.role == TEMPENS and (d.arm.split("+")[0], d.seed) not in controls:
+            raise InputError(f"{d.path}: no latest-only control of {d.arm.split('+')[0]} with "
+                             f"seed {d.seed} among --decoders")
+    if not any(d.role == TEMPENS for d in decoders):
+        raise InputError("--decoders: no TempEns decoder (all are --input latest controls)")
+    return decoders
+
+
+def limit_frames(frame_mask: torch.Tensor, m: int) -> torch.Tensor:
+    """``frame_mask [B, M]`` with only its latest ``m`` frames left valid."""
+    mask = frame_mask.clone()
+    if m < mask.shape[1]:
+        mask[:, :mask.shape[1] - m] = False
+    return mask
+
+
+@torch.inference_mode()
+def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
+          batch_size: int, device: str) -> dict[str, dict[str, np.ndarray]]:
+    """Row -> metric -> per-agent values over the agents with a valid ground-truth step;
+    also ``agents``: scenario_id, category. Rows: ``single_frame``, ``<path>`` of each
+    decoder's ``label`` (all frames; a control its latest), ``<label>@m`` for a TempEns one
+    at m frames."""
+    parts: dict[str, dict[str, list]] = {}
+
+    def add(row: str, traj: torch.Tensor, pi: torch.Tensor, gt, gt_mask) -> None:
+        metrics = agent_metrics(traj.cpu().numpy(), softmax(pi.cpu().numpy()), gt, gt_mask)
+        for metric in METRICS:
+            parts.setdefault(row, {}).setdefault(metric, []).append(metrics[metric])
+
+    num_frames = None
+    for start in tqdm(range(0, len(cache), batch_size), desc="eval-study", unit="batch"):
+        batch = cache.read(np.arange(start, min(start + batch_size, len(cache))))
+        keep = kept_agents(batch.gt_mask.numpy())
+        gt, gt_mask = batch.gt.numpy(), batch.gt_mask.numpy()
+        num_frames = batch.frame_mask.shape[1]
+        agents = parts.setdefault("agents", {})
+        agents.setdefault("scenario_id", []).append(np.asarray(batch.scenario_id)[keep])
+        agents.setdefault("category", []).append(batch.category.numpy()[keep])
+        add(SINGLE, batch.traj[:, -1], batch.pi[:, -1], gt, gt_mask)
+        on_device = batch.to(device)
+        for d in decoders:
+            counts = (1,) if d.role == CONTROL else sorted({*frames, num_frames})
+            for m in counts:
+                out = d.module(dataclasses.replace(
+                    on_device, frame_mask=limit_frames(on_device.frame_mask, m)))
+                row = d.label if m == num_frames or d.role == CONTROL else f"{d.label}@{m}"
+                add(row, out["loc_refine"], out["pi"], gt, gt_mask)
+    return {row: {k: np.concatenate(v) for k, v in cols.items()} for row, cols in parts.items()}
+
+
+def summarise(rows: dict, decoders: list[Decoder], frames: tuple[int, ...], num_frames: int,
+              n_resamples: int, subset: np.ndarray) -> dict:
+    """Means, (a) and (b) of every arm over the agents ``subset`` (bool [A])."""
+    ids = rows["agents"]["scenario_id"][subset]
+    clusters = Clusters.of(ids)
+
+    def values(row: str, metric: str = "minFDE6") -> np.ndarray:
+        return rows[row][metric][subset]
+
+    single = {m: float(values(SINGLE, m).mean()) for m in METRICS}
+    arms = {}
+    for arm in dict.fromkeys(d.arm for d in decoders if d.role == TEMPENS):
+        mine = sorted((d for d in decoders if d.arm == arm and d.role == TEMPENS),
+                      key=lambda d: str(d.seed))
+        seeds = [d.seed for d in mine]
+        control_of = {d.seed: d for d in decoders
+                      if d.role == CONTROL and d.arm == arm.split("+")[0]}
+        tempens = np.stack([values(d.label) for d in mine])
+        control = np.stack([values(control_of[s].label) for s in seeds])
+        b = seeded_difference(tempens, control, clusters, n_resamples)
+        a = seeded_difference(tempens, np.broadcast_to(values(SINGLE), tempens.shape),
+                              clusters, n_resamples)
+        curve = {}
+        for m in sorted({*frames, num_frames}):
+            at_m = tempens if m == num_frames else np.stack(
+                [values(f"{d.label}@{m}") for d in mine])
+            curve[str(m)] = {"minFDE6": float(at_m.mean()),
+                             "vs_all_frames": seeded_difference(
+                                 at_m, tempens, clusters, n_resamples).to_dict()}
+        arms[arm] = {
+            "seeds": seeds,
+            "decoders": {str(d.seed): {"tempens": shown_path(d.path),
+                                       "control": shown_path(control_of[d.seed].path)}
+                         for d in mine},
+            "tempens": {m: float(np.mean([values(d.label, m).mean() for d in mine]))
+                        for m in METRICS},
+            "control": {m: float(np.mean([values(control_of[s].label, m).mean()
+                                          for s in seeds])) for m in METRICS},
+            "b": {**b.to_dict(), "agent_sd": float((tempens - control).mean(axis=0).std(ddof=1))},
+            "a": a.to_dict(),
+            "frames": curve,
+        }
+    return {"agents": int(subset.sum()), "scenarios": clusters.count,
+            "agents_per_scenario": float(subset.sum() / max(clusters.count, 1)),
+            "single_frame": single, "mde_target": 0.01 * single["minFDE6"], "arms": arms}
+
+
+def choose(summary: dict) -> str:
+    """The injection point whose TempEns decoders have the lowest seed-mean minFDE6 (the
+    frame-dropout arm is trained on the one chosen on ``select``)."""
+    plain = {arm: row["tempens"]["minFDE6"] for arm, row in summary["arms"].items()
+             if "+" not in arm}
+    return min(plain, key=plain.get)
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with path.open("wb") as sink:  # a file object: numpy would append .npz to a name
+        np.savez_compressed(sink, **arrays)
+
+
+def run(args: argparse.Namespace) -> int:
+    evaluate_study(spec_from_args(StudySpec, args))
+    return 0
+
+
+def evaluate_study(spec: StudySpec) -> Path:
+    """Score the arms, write ``<out>/<name>.{json,md}``; -> the JSON's path."""
+    started = time.perf_counter()
+    variant = get_variant(spec.variant)
+    bad = [m for m in spec.frames if not 1 <= m <= variant.num_frames]
+    if bad:
+        raise InputError(f"--frames {bad}: each must be in 1..{variant.num_frames}")
+    base_sha = sha256_file(spec.base_ckpt)
+    expect = expected_provenance(spec.base_ckpt, spec.shards, spec.split, variant)
+    cache = QueryCache(cache_path(spec.cache, variant, spec.split), expect)
+    if not cache.has_gt:
+        raise InputError(f"{cache.path}: the {spec.split} split has no ground truth")
+    decoders = load_arms(spec, base_sha)
+    rows = score(cache, decoders, tuple(spec.frames), spec.batch_size, spec.device)
+    everyone = np.ones(rows["agents"]["category"].shape, bool)
+    focal = rows["agents"]["category"] == FOCAL
+    summary = {
+        "variant": variant.name, "split": spec.split, "cache": shown_path(cache.path),
+        "shard_fingerprint": cache.attrs["shard_fingerprint"],
+        "base": {"path": shown_path(spec.base_ckpt), "sha256": base_sha},
+        "frames": sorted({*spec.frames, variant.num_frames}),
+        "n_resamples": spec.n_resamples,
+        "scored": summarise(rows, decoders, spec.frames, variant.num_frames,
+                            spec.n_resamples, everyone),
+        "focal": summarise(rows, decoders, spec.frames, variant.num_frames,
+                           spec.n_resamples, focal),
+    }
+    summary["choice"] = choose(summary["scored"])
+    name = spec.name or f"study-{variant.name}-{spec.split}"
+    spec.out.mkdir(parents=True, exist_ok=True)
+    js, md = spec.out / f"{name}.json", spec.out / f"{name}.md"
+    atomic_write(js, lambda tmp: tmp.write_text(json.dumps(summary, indent=1)))
+    if spec.agents_out is not None:
+        per_agent = {"scenario_id": rows["agents"]["scenario_id"],
+                     "category": rows["agents"]["category"],
+                     **{f"{row}:minFDE6": cols["minFDE6"] for row, cols in rows.items()
+                        if row != "agents"}}
+        spec.agents_out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(spec.agents_out, lambda tmp: write_npz(tmp, per_agent))
+    text = study_markdown(summary)
+    atomic_write(md, lambda tmp: tmp.write_text(text))
+    print(text)
+    scored = summary["scored"]
+    print(f"eval-study: {variant.name}/{spec.split}: {scored['agents']} agents of "
+          f"{scored['scenarios']} scenarios, {len(decoders)} decoders in "
+          f"{time.perf_counter() - started:.0f} s -> {md}, {js}")
+    return js

@@ -1,0 +1,141 @@
+"""``eval-study`` and train-agg's v3 options end to end on the real fixtures, tiny base."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from av2_testing import replicate_fixtures, tiny_base_config
+
+from model.aggregation.checkpoint import (
+    init_from_base,
+    load_aggregation,
+    read_base_decoder,
+    save_aggregation,
+)
+from model.aggregation.decoder import AggregationDecoder
+from model.checkpoint import save_base, sha256_file
+from model.errors import InputError
+from model.qcnet import QCNet
+from model.variant import V50_60
+from pipeline.cli import main
+from pipeline.study.command import StudySpec, evaluate_study, limit_frames
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("study")
+    av2 = root / "av2"
+    replicate_fixtures(av2 / "train", 1, tag="train")
+    replicate_fixtures(av2 / "val", 2, tag="val")
+    assert main(["shards", "--root", str(av2), "--out", str(root / "shards"),
+                 "--workers", "1"]) == 0
+    torch.manual_seed(0)
+    ckpt = save_base(QCNet(tiny_base_config(V50_60)), root / "base.ckpt")
+    for split in ("train", "val"):
+        assert main(["cache-queries", "--variant", "50_60", "--split", split, "--base-ckpt",
+                     str(ckpt), "--shards", str(root / "shards"), "--out", str(root / "cache"),
+                     "--agents", "scored", "--workers", "1"]) == 0
+    return root, ckpt
+
+
+def untrained(root, ckpt, name: str, seed: int, inject: str = "refine", input: str = "temporal",
+              dropout: float = 0.0, perturb: float = 0.0):
+    """A decoder record as train-agg writes it, initialised from the base (and moved by
+    ``perturb`` so that arms differ)."""
+    info, state = read_base_decoder(ckpt)
+    decoder = AggregationDecoder(info.config, "add", V50_60.horizon_slice(V50_60.latest_step),
+                                 inject=inject, frame_dropout=dropout)
+    init_from_base(decoder, state)
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        for p in decoder.to_loc_refine_pos.parameters():
+            p.add_(perturb * torch.randn_like(p))
+    return save_aggregation(decoder, root / "decoders" / f"{name}.ckpt", {
+        "variant": "50_60", "base_sha256": sha256_file(ckpt), "cache_fingerprint": "untrained",
+        "val_cache_fingerprint": "untrained", "input": input, "seed": seed})
+
+
+def arms(root, ckpt):
+    return [untrained(root, ckpt, f"refine-s{s}", s, perturb=0.01) for s in (1, 2)] + \
+        [untrained(root, ckpt, f"refine-latest-s{s}", s, input="latest") for s in (1, 2)] + \
+        [untrained(root, ckpt, "propose-s1", 1, inject="propose", perturb=0.02),
+         untrained(root, ckpt, "propose-latest-s1", 1, inject="propose", input="latest"),
+         untrained(root, ckpt, "refine-dropout-s1", 1, dropout=0.5, perturb=0.03)]
+
+
+def test_train_agg_records_the_injection_dropout_and_selection(world, tmp_path):
+    root, ckpt = world
+    out = tmp_path / "propose"
+    assert main(["train-agg", "--variant", "50_60", "--cache", str(root / "cache"),
+                 "--base-ckpt", str(ckpt), "--out", str(out), "--epochs", "1",
+                 "--inject", "propose", "--frame-dropout", "0.5", "--select-agents", "cached",
+                 "--seed", "5", "--accelerator", "cpu", "--devices", "1"]) == 0
+    decoder, hparams = load_aggregation(out / "agg.ckpt", expect_base_sha=sha256_file(ckpt))
+    assert (hparams["inject"], hparams["frame_dropout"], hparams["seed"]) == ("propose", 0.5, 5)
+    assert decoder.inject == "propose" and decoder.frame_dropout == 0.5
+    # The projection trained away from its zero start.
+    assert decoder.agg_propose_proj.weight.abs().sum() > 0
+
+
+@pytest.mark.parametrize("extra,match", [
+    (["--frame-dropout", "0.5", "--input", "latest"], "needs earlier frames"),
+    (["--frame-dropout", "1.5"], "must be in"),
+])
+def test_train_agg_refuses_bad_dropout(world, tmp_path, extra, match):
+    root, ckpt = world
+    with pytest.raises(InputError, match=match):
+        main(["train-agg", "--variant", "50_60", "--cache", str(root / "cache"), "--base-ckpt",
+              str(ckpt), "--out", str(tmp_path / "x"), *extra])
+    assert not (tmp_path / "x").exists()
+
+
+def test_eval_study_scores_every_arm_seed_and_frame_count(world):
+    root, ckpt = world
+    decoders = arms(root, ckpt)
+    spec = StudySpec(ckpt, tuple(decoders), root / "cache", root / "shards", frames=(1, 5),
+                     out=root / "reports", agents_out=root / "agents.npz", n_resamples=100)
+    summary = json.loads(evaluate_study(spec).read_text())
+    scored, focal = summary["scored"], summary["focal"]
+    assert set(scored["arms"]) == {"refine", "propose", "refine+dropout"}
+    assert scored["agents"] > focal["agents"] == focal["scenarios"] == scored["scenarios"]
+    refine = scored["arms"]["refine"]
+    assert refine["seeds"] == [1, 2] and refine["b"]["seeds"] == 2
+    assert set(refine["frames"]) == {"1", "5", "10"}
+    assert refine["frames"]["10"]["vs_all_frames"]["difference"] == 0.0
+    # (b) is the TempEns mean minus the control mean, over the same agents and seeds.
+    assert refine["b"]["difference"] == pytest.approx(
+        refine["tempens"]["minFDE6"] - refine["control"]["minFDE6"])
+    assert scored["arms"]["refine+dropout"]["b"]["seeds"] == 1
+    assert summary["choice"] in ("refine", "propose")
+    agents = np.load(root / "agents.npz")
+    assert len(agents["scenario_id"]) == scored["agents"]
+    assert "refine/tempens/s1@1:minFDE6" in agents.files
+    md = (root / "reports" / "study-50_60-val.md").read_text()
+    assert "Focal agents only" in md and "m=1" in md and "`refine+dropout`" in md
+
+
+def test_a_control_fed_m_frames_is_the_latest_only_row(world):
+    """m = 1 of a TempEns decoder reads exactly what its control reads."""
+    mask = torch.ones(3, 10, dtype=torch.bool)
+    assert limit_frames(mask, 1).sum(dim=1).tolist() == [1, 1, 1]
+    assert limit_frames(mask, 1)[:, -1].all()
+    assert torch.equal(limit_frames(mask, 10), mask)
+
+
+def test_eval_study_refuses_an_arm_without_its_control(world, tmp_path):
+    root, ckpt = world
+    decoders = arms(root, ckpt)
+    spec = StudySpec(ckpt, (decoders[0],), root / "cache", root / "shards", out=tmp_path)
+    with pytest.raises(InputError, match="no latest-only control of refine with seed 1"):
+        evaluate_study(spec)
+    twice = StudySpec(ckpt, (decoders[0], decoders[0]), root / "cache", root / "shards",
+                      out=tmp_path)
+    with pytest.raises(InputError, match="a second tempens of arm refine"):
+        evaluate_study(twice)
+    with pytest.raises(InputError, match="--frames"):
+        evaluate_study(StudySpec(ckpt, tuple(decoders), root / "cache", root / "shards",
+                                 frames=(0,), out=tmp_path))
+    assert not any(tmp_path.iterdir())
