@@ -207,9 +207,10 @@ demo-av1: $(STAMP)
 # Resumable: a second run only rebuilds the report. REPRO_PROFILE=cpu is version 1
 # (docs/repro.md, reports/repro/), REPRO_PROFILE=gpu its larger study for a GPU,
 # REPRO_PROFILE=v3 study v3 (docs/repro-v3.md: the refine, propose and frame-dropout arms on
-# v2's bases; its trained decoders are kept in data/weights/v3-agg-*). A profile with a shipped base starts
-# from it after checking its sha256; `make repro-base` retrains that base with the profile's
-# recipe (the variant's train-base stage only; its run folder is resumable). `make
+# v2's bases; its trained decoders are kept in data/weights/v3-agg-*). A profile with a
+# shipped base starts from it after checking its sha256; `make repro-base` retrains that base
+# with the profile's recipe (the variant's train-base stage only; its run folder is
+# resumable). `make
 # repro-seeds` trains the base recipe's further seeds and applies the seed rule (v2's R2).
 # `make repro-save-state` copies base trainings' last states to data/weights, for
 # the end of a sitting (REPRO_ARGS=--seeds for the seed table's).
