@@ -83,7 +83,8 @@ class Profile:
     base_open_shards: int | None = None
     cache_device: str = "cpu"
     # The selection split's cached targets (cache-queries --agents; None: its default, the
-    # focal agent): "scored" chooses the epochs on every scored agent, several per scenario.
+    # focal agent). The decoders choose their epochs on select's focal agents unless the arms
+    # (study v3) train them with --select-agents cached, every agent the cache holds.
     select_agents: str | None = None
     n_resamples: int = 2000
     protocol: str = "docs/repro.md"  # the protocol the profile carries out
@@ -152,7 +153,8 @@ V2 = Profile(
 
 #: ``make demo``: v2's shipped 50_60 base, checked by its sha256, on the demo's own world
 #: (seed 2024, which v2's base never saw), ``select`` carved from train, every scored agent
-#: of train and ``select`` cached (the epochs are chosen on some 800 agents, not 180), ``add``
+#: of train and ``select`` cached (the decoders still choose their epochs on select's 180
+#: focal agents: train-agg's default ``--select-agents focal``), ``add``
 #: and its latest-only control chosen on ``select``, val's focal agents scored once.
 #: Sized to 30 minutes on 2 cores from a fresh clone. ``--retrain-base`` (``make
 #: demo-from-scratch``) trains its own base with v2's recipe for ``base_epochs`` instead.

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from distributed import as_completed
 from tqdm import tqdm
 
 from model.aggregation.checkpoint import load_aggregation
@@ -29,6 +30,7 @@ from model.errors import InputError
 from model.variant import get_variant
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
+from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.evaluate.baselines import softmax
 from pipeline.evaluate.command import FOCAL
 from pipeline.evaluate.metrics import agent_metrics, kept_agents
@@ -68,6 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     add_device(parser, help="where the decoders run")
     parser.add_argument("--n-resamples", type=int, default=2000)
+    add_cluster_arguments(parser)
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,7 @@ class StudySpec:
     batch_size: int = 256
     device: str = "cpu"
     n_resamples: int = 2000
+    cluster: ClusterSpec = ClusterSpec()  # the decoders run on Dask, one part of val a task
 
 
 @dataclass
@@ -147,12 +151,17 @@ def limit_frames(frame_mask: torch.Tensor, m: int) -> torch.Tensor:
 
 
 @torch.inference_mode()
-def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
-          batch_size: int, device: str) -> dict[str, dict[str, np.ndarray]]:
-    """Row -> metric -> per-agent values over the agents with a valid ground-truth step;
-    also ``agents``: scenario_id, category. Rows: ``single_frame``, ``<path>`` of each
-    decoder's ``label`` (all frames; a control its latest), ``<label>@m`` for a TempEns one
-    at m frames."""
+def score_range(cache_path: Path, expect: dict, decoders: list[tuple[str, str, Path]],
+                frames: tuple[int, ...], lo: int, hi: int, batch_size: int, device: str,
+                threads: int = 1) -> dict[str, dict[str, np.ndarray]]:
+    """Samples ``lo:hi`` of the cache: row -> metric -> per-agent values over those with a
+    valid ground-truth step, and ``agents``: scenario_id, category. Rows: ``single_frame``,
+    each decoder's ``label`` (all frames; a control its latest), ``<label>@m`` for a TempEns
+    one at m frames. ``decoders``: (label, role, agg.ckpt) of each. One Dask task."""
+    torch.set_num_threads(threads)
+    cache = QueryCache(cache_path, expect)
+    modules = [(label, role, load_aggregation(path)[0].to(device))
+               for label, role, path in decoders]
     parts: dict[str, dict[str, list]] = {}
 
     def add(row: str, traj: torch.Tensor, pi: torch.Tensor, gt, gt_mask) -> None:
@@ -160,9 +169,8 @@ def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
         for metric in METRICS:
             parts.setdefault(row, {}).setdefault(metric, []).append(metrics[metric])
 
-    num_frames = None
-    for start in tqdm(range(0, len(cache), batch_size), desc="eval-study", unit="batch"):
-        batch = cache.read(np.arange(start, min(start + batch_size, len(cache))))
+    for start in range(lo, hi, batch_size):
+        batch = cache.read(np.arange(start, min(start + batch_size, hi)))
         keep = kept_agents(batch.gt_mask.numpy())
         gt, gt_mask = batch.gt.numpy(), batch.gt_mask.numpy()
         num_frames = batch.frame_mask.shape[1]
@@ -171,14 +179,36 @@ def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
         agents.setdefault("category", []).append(batch.category.numpy()[keep])
         add(SINGLE, batch.traj[:, -1], batch.pi[:, -1], gt, gt_mask)
         on_device = batch.to(device)
-        for d in decoders:
-            counts = (1,) if d.role == CONTROL else sorted({*frames, num_frames})
-            for m in counts:
-                out = d.module(dataclasses.replace(
+        for label, role, module in modules:
+            for m in (1,) if role == CONTROL else sorted({*frames, num_frames}):
+                out = module(dataclasses.replace(
                     on_device, frame_mask=limit_frames(on_device.frame_mask, m)))
-                row = d.label if m == num_frames or d.role == CONTROL else f"{d.label}@{m}"
+                row = label if m == num_frames or role == CONTROL else f"{label}@{m}"
                 add(row, out["loc_refine"], out["pi"], gt, gt_mask)
     return {row: {k: np.concatenate(v) for k, v in cols.items()} for row, cols in parts.items()}
+
+
+def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
+          batch_size: int, device: str, cluster: ClusterSpec, part_size: int = 2048
+          ) -> dict[str, dict[str, np.ndarray]]:
+    """``score_range`` over the whole cache in parts of ``part_size`` samples, on Dask;
+    the parts' rows concatenated in the cache's order."""
+    plan = [(d.label, d.role, d.path) for d in decoders]
+    ranges = [(lo, min(lo + part_size, len(cache))) for lo in range(0, len(cache), part_size)]
+    with dask_client(cluster, device) as client:
+        part_of = {client.submit(score_range, cache.path, cache.provenance, plan, frames, lo,
+                                 hi, batch_size, device, cluster.threads_per_worker,
+                                 pure=False): i for i, (lo, hi) in enumerate(ranges)}
+        done = {}
+        with tqdm(total=len(cache), desc="eval-study", unit="agent") as bar:
+            for future in as_completed(list(part_of)):
+                i = part_of[future]
+                done[i] = future.result()
+                bar.update(ranges[i][1] - ranges[i][0])
+                future.release()
+    ordered = [done[i] for i in range(len(ranges))]
+    return {row: {k: np.concatenate([part[row][k] for part in ordered]) for k in cols}
+            for row, cols in ordered[0].items()}
 
 
 def summarise(rows: dict, decoders: list[Decoder], frames: tuple[int, ...], num_frames: int,
@@ -259,7 +289,8 @@ def evaluate_study(spec: StudySpec) -> Path:
     if not cache.has_gt:
         raise InputError(f"{cache.path}: the {spec.split} split has no ground truth")
     decoders = load_arms(spec, base_sha)
-    rows = score(cache, decoders, tuple(spec.frames), spec.batch_size, spec.device)
+    rows = score(cache, decoders, tuple(spec.frames), spec.batch_size, spec.device,
+                 spec.cluster)
     everyone = np.ones(rows["agents"]["category"].shape, bool)
     focal = rows["agents"]["category"] == FOCAL
     summary = {

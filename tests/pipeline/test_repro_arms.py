@@ -75,3 +75,31 @@ def test_a_kept_decoder_is_used_and_not_retrained(tmp_path, monkeypatch):
     ("refine", 3, False, True, "refine-dropout-s3")])
 def test_decoder_names(inject, seed, control, dropout, name):
     assert arms.decoder_name(inject, seed, control, dropout) == name
+
+
+def test_the_tiny_arms_study_runs_end_to_end(tmp_path, monkeypatch):
+    from pipeline.cli import main
+    from pipeline.repro.profiles import PROFILES
+
+    monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
+    work, out = tmp_path / "work", tmp_path / "out"
+    profile = PROFILES["tiny-arms"]
+    assert main(["repro", "--profile", "tiny-arms", "--work", str(work), "--out",
+                 str(out)]) == 0
+    record = json.loads((work / "stages.json").read_text())
+    chosen = json.loads((out / f"50_60-{SELECT_SPLIT}.json").read_text())["choice"]
+    dropout = [f"train-agg-50_60-{chosen}-dropout-s{s}" for s in profile.agg_seeds]
+    assert {"choose-50_60", "cache-50_60-val", "eval-50_60", *dropout} <= set(record)
+    report = json.loads((out / "50_60-val.json").read_text())
+    assert set(report["scored"]["arms"]) == {"refine", "propose", f"{chosen}+dropout"}
+    assert report["scored"]["arms"]["propose"]["seeds"] == list(profile.agg_seeds)
+    assert set(report["scored"]["arms"]["refine"]["frames"]) == {"1", "5", "10"}
+    kept = tmp_path / "repo" / "data" / "weights" / "tiny-arms-agg-50_60"
+    assert len(list(kept.glob("*/agg.ckpt"))) == 10
+    assert len((kept / "SHA256SUMS").read_text().splitlines()) == 10
+    assert "## Study v3, 50_60 on `val`" in (out / profile.summary).read_text()
+    # A bare machine (no run folders) finds every decoder kept and trains none.
+    plan = stages(profile, tmp_path / "bare", out, ["50_60"])
+    trainers = [s for s in plan if s.command == "train-agg"]
+    assert len(trainers) == 10
+    assert all(s.output.is_relative_to(kept) and not s.keep_decoder for s in trainers)
