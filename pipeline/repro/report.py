@@ -15,6 +15,7 @@ from pipeline.files import shown_path
 from pipeline.repro.command import elapsed
 from pipeline.repro.profiles import REPO_ROOT, Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
+from pipeline.study.stats import MDE_FACTOR, Z_975
 from pipeline.train.diagnose import SEED_SPREAD
 
 PRIMARY = ("learned_add", "minFDE6")
@@ -43,9 +44,10 @@ def decision(diff: dict[str, float]) -> str:
         return "improvement (the whole 95% interval is below 0)"
     if diff["low"] > 0:
         return "degradation (the whole 95% interval is above 0)"
-    half = (diff["high"] - diff["low"]) / 2
-    return (f"no resolved difference (the interval includes 0; half-width {half:.3f}, the "
-            "smallest effect this size could have seen)")
+    # The bootstrap interval's half-width read as 1.96 standard errors.
+    mde = MDE_FACTOR * (diff["high"] - diff["low"]) / 2 / Z_975
+    return (f"no resolved difference (the interval includes 0; the smallest effect this size "
+            f"detects with 80% power is {mde:.3f} m)")
 
 
 def _diff(d: dict[str, float], metric: str) -> str:

@@ -461,3 +461,12 @@ def test_save_state_copies_a_base_trainings_last_state_to_its_committed_folder(
         main(argv)
     assert torch.load(kept / "checkpoints" / "last.ckpt")["epoch"] == 4
     assert not list((kept / "checkpoints").glob(".*"))
+
+
+def test_a_null_reads_with_its_minimum_detectable_effect():
+    from pipeline.repro.report import decision
+    # Half-width 0.098 m = 1.96 standard errors of 0.05 m: the 80%-power MDE is 2.80 x 0.05.
+    said = decision({"difference": 0.01, "low": -0.088, "high": 0.108})
+    assert said.startswith("no resolved difference") and "0.140 m" in said
+    assert decision({"difference": -0.2, "low": -0.3, "high": -0.1}).startswith("improvement")
+    assert decision({"difference": 0.2, "low": 0.1, "high": 0.3}).startswith("degradation")
