@@ -2,7 +2,7 @@
 latest-only controls, one pair per seed; the choice on ``select`` of the injection point the
 frame-dropout arm trains on; that arm; and ``eval-study`` on val.
 
-A trained decoder is kept under ``data/weights/<profile>-agg-<variant>/<name>/`` (its
+A trained decoder is kept under ``data/weights/<profile>-agg-<variant>/<run folder>/`` (its
 ``agg.ckpt``, weights and record only, and ``metrics.json``), to commit: a bare machine uses
 a kept decoder instead of training it again, so the study resumes across sittings.
 """
@@ -58,8 +58,8 @@ def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shard
 
     def trainer(inject: str, seed: int, control: bool, dropout: bool = False) -> Stage:
         name = decoder_name(inject, seed, control, dropout)
-        kept = kept_folder(profile, v) / name / "agg.ckpt"
         folder = work / "checkpoints" / f"agg-{v}-{name}"
+        kept = kept_folder(profile, v) / folder.name / "agg.ckpt"  # as keep_decoder names it
         spec = TrainAggSpec(
             cache, variant=v, agg=profile.arm_agg, base_ckpt=base, out=folder, seed=seed,
             epochs=profile.agg_epochs, select_split=SELECT_SPLIT, select_agents="cached",

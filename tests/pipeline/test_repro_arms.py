@@ -56,18 +56,23 @@ def test_the_plan_waits_for_the_choice_then_adds_dropout_and_val(tmp_path, monke
 
 def test_a_kept_decoder_is_used_and_not_retrained(tmp_path, monkeypatch):
     monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
-    run_folder = tmp_path / "checkpoints" / "refine-s2023"
+
+    def stage():
+        return {s.name: s for s in stages(V3, tmp_path, tmp_path / "out", ["50_60"])}[
+            "train-agg-50_60-refine-s2023"]
+
+    run_folder = stage().spec.out  # where train-agg writes it
+    assert stage().keep_decoder and stage().output == run_folder / "agg.ckpt"
     run_folder.mkdir(parents=True)
     (run_folder / "agg.ckpt").write_bytes(b"weights")
     (run_folder / "metrics.json").write_text("{}")
     said = arms.keep_decoder(V3, "50_60", run_folder)
-    kept = tmp_path / "repo" / "data" / "weights" / "v3-agg-50_60" / "refine-s2023"
+    kept = tmp_path / "repo" / "data" / "weights" / "v3-agg-50_60" / run_folder.name
     assert "commit it" in said and (kept / "agg.ckpt").read_bytes() == b"weights"
     sums = (kept.parent / "SHA256SUMS").read_text()
-    assert sums.endswith("  refine-s2023/agg.ckpt\n")
-    stage = {s.name: s for s in stages(V3, tmp_path, tmp_path / "out", ["50_60"])}[
-        "train-agg-50_60-refine-s2023"]
-    assert stage.output == kept / "agg.ckpt" and not stage.keep_decoder
+    assert sums.endswith(f"  {run_folder.name}/agg.ckpt\n")
+    # The next plan (a bare machine's too) reads the kept file and trains nothing.
+    assert stage().output == kept / "agg.ckpt" and not stage().keep_decoder
 
 
 @pytest.mark.parametrize("inject,seed,control,dropout,name", [
