@@ -73,11 +73,13 @@ train-base: $(STAMP)
 	$(TEMPENS) train-base --variant $(VARIANT) --config $(CONFIG) --shards $(SHARDS) \
 		--out $(dir $(BASE_CKPT)) $(BASE_DEVICES) $(TRAIN_BASE_ARGS)
 
+# train, the `select` split when the shards have one (train-agg then chooses its epoch on
+# it), and val.
 cache-queries: $(STAMP)
-	$(TEMPENS) cache-queries --variant $(VARIANT) --split train --base-ckpt $(BASE_CKPT) \
-		--shards $(SHARDS) --out $(CACHE) $(CACHE_ARGS)
-	$(TEMPENS) cache-queries --variant $(VARIANT) --split val --base-ckpt $(BASE_CKPT) \
-		--shards $(SHARDS) --out $(CACHE) $(CACHE_ARGS)
+	for split in train select val; do \
+		if [ $$split = select ] && [ ! -f $(SHARDS)/select/manifest.json ]; then continue; fi; \
+		$(TEMPENS) cache-queries --variant $(VARIANT) --split $$split --base-ckpt $(BASE_CKPT) \
+			--shards $(SHARDS) --out $(CACHE) $(CACHE_ARGS) || exit 1; done
 
 train-agg: $(STAMP)
 	$(TEMPENS) train-agg --variant $(VARIANT) --agg $(AGG) --cache $(CACHE) \

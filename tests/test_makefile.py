@@ -57,3 +57,18 @@ def test_the_demo_runs_the_demo_profile_and_its_check_compares_with_the_committe
     assert run[run.index("--out") + 1] == compare[compare.index("--fresh") + 1]
     for name, *args in (demo, scratch, run, compare):
         command_parser(name).parse_args(args)
+
+
+@pytest.mark.parametrize("carved", [True, False])
+def test_make_cache_queries_caches_select_when_the_shards_have_it(tmp_path, carved):
+    if carved:
+        (tmp_path / "select").mkdir()
+        (tmp_path / "select" / "manifest.json").write_text("{}")
+    out = subprocess.run(["make", "--no-print-directory", "cache-queries", "TEMPENS=echo",
+                          f"SHARDS={tmp_path}", "STAMP="], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout
+    calls = [line.split() for line in out.splitlines() if line.startswith("cache-queries")]
+    splits = [c[c.index("--split") + 1] for c in calls]
+    assert splits == (["train", "select", "val"] if carved else ["train", "val"])
+    for call in calls:
+        command_parser("cache-queries").parse_args(call[1:])

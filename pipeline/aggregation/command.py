@@ -20,7 +20,7 @@ import json
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import lightning as L
@@ -52,7 +52,14 @@ from pipeline.ensemble.cache import open_ensemble
 from pipeline.ensemble.dataset import EnsembleCacheDataset
 from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
 from pipeline.options import add_base_ckpt, add_cache, add_variant, data_path, spec_from_args
-from pipeline.train.module import add_select_argument, add_trainer_arguments, run_outputs
+from pipeline.shards.layout import SELECT_SPLIT
+from pipeline.train.module import (
+    add_select_argument,
+    add_trainer_arguments,
+    choose_select_split,
+    run_outputs,
+)
+from pipeline.train.quiet import quiet_training
 
 # The paper's fine-tuning recipe: half the base's learning rate, 8 epochs, AdamW with the
 # base's weight decay and cosine annealing, batch 32.
@@ -147,11 +154,12 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
                           get_variant(hparams["variant"]))
     checkpoints, saving, loggers = run_outputs(out)
     trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
-    trainer = L.Trainer(callbacks=saving, logger=loggers, deterministic=True,
-                        reload_dataloaders_every_n_epochs=1, **trainer_args)
-    module = AggregationModule(hparams)
-    init_from_base(module.net, base_state)
-    trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else None)
+    with quiet_training():
+        trainer = L.Trainer(callbacks=saving, logger=loggers, deterministic=True,
+                            reload_dataloaders_every_n_epochs=1, **trainer_args)
+        module = AggregationModule(hparams)
+        init_from_base(module.net, base_state)
+        trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else None)
     best = checkpoints.best_model_path or str(last)
     best_module = AggregationModule.load_from_checkpoint(best, map_location="cpu",
                                                          weights_only=False)
@@ -185,7 +193,7 @@ class TrainAggSpec:
     agg_init: str = "standard"
     inject: str = "refine"
     frame_dropout: float = 0.0
-    select_split: str = "val"
+    select_split: str | None = None  # None: select when its cache exists, else val
     select_agents: str = "focal"
     resume: bool = False
     num_workers: int = 0
@@ -216,6 +224,9 @@ def train_agg(args: TrainAggSpec) -> Path:
     if args.frame_dropout and args.input == "latest":
         raise InputError("--frame-dropout needs earlier frames; --input latest has none")
     variant = get_variant(args.variant)
+    has_select = (cache_path(args.cache, variant, SELECT_SPLIT) / "zarr.json").is_file()
+    args = replace(args, select_split=choose_select_split(args.select_split, has_select,
+                                                          "train-agg"))
     kind = "" if args.input == "temporal" else f"{args.input}-"
     out = args.out or data_path("checkpoints") / f"agg-{variant.name}-{kind}{args.agg}"
     final = out / "agg.ckpt"

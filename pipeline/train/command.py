@@ -21,6 +21,7 @@ from model.mmtrans.config import MMTransConfig
 from model.variant import Variant, get_variant
 from pipeline.files import atomic_copy
 from pipeline.options import add_shards, add_variant, data_path
+from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.shards.reader import ShardStore
 from pipeline.train.clock import TrainingClock
 from pipeline.train.data import WindowDataModule
@@ -31,8 +32,10 @@ from pipeline.train.module import (
     BaseModule,
     add_select_argument,
     add_trainer_arguments,
+    choose_select_split,
     run_outputs,
 )
+from pipeline.train.quiet import quiet_training
 from pipeline.train.seeding import EpochSeed
 
 # Per-configuration training defaults: `full` is the reference AV2 recipe (8 GPUs x 4),
@@ -109,7 +112,7 @@ class TrainBaseSpec:
     epoch_seeds: bool = False
     open_shards: int = 8
     overrides: tuple[str, ...] = field(default=(), metadata={"dest": "set"})  # NAME=VALUE
-    select_split: str = "val"
+    select_split: str | None = None  # None: select when the shards have it, else val
     resume: bool = False
     resume_from: Path | None = None
     num_workers: int = 0
@@ -237,6 +240,9 @@ def train_base(spec: TrainBaseSpec) -> Path:
     A run whose ``base.ckpt`` exists is left alone unless ``spec.resume``.
     """
     started = time.perf_counter()
+    spec = dataclasses.replace(spec, select_split=choose_select_split(
+        spec.select_split, (spec.shards / SELECT_SPLIT / "manifest.json").is_file(),
+        "train-base"))
     variant = get_variant(spec.variant)
     recipe = RECIPES[spec.config]
     out = spec.run_folder
@@ -270,7 +276,8 @@ def train_base(spec: TrainBaseSpec) -> Path:
     start = resume_point(spec, out)
     if start is not None and spec.resume_from is not None and start == str(spec.resume_from):
         adopt_logs(spec.resume_from, out)
-    trainer.fit(module, datamodule=data, ckpt_path=start)
+    with quiet_training():
+        trainer.fit(module, datamodule=data, ckpt_path=start)
     if trainer.is_global_zero:  # the other DDP processes only trained
         last = out / "checkpoints" / "last.ckpt"
         if start is not None and not last.exists():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import lightning as L
@@ -23,6 +24,7 @@ from model.metrics import (
     to_agent_frame,
 )
 from model.qcnet import QCNet
+from pipeline.shards.layout import SELECT_SPLIT
 
 FOCAL = TrackCategory.FOCAL_TRACK.value  # the agents validation scores
 #: Which agents training predicts: all (the reference) or AV2's scored and focal tracks.
@@ -196,10 +198,24 @@ def add_trainer_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_select_argument(parser: argparse.ArgumentParser) -> None:
     """Where checkpoints are chosen: a split apart from the reported one (see ``shards
-    --select-fraction``); the default, val, is what a user without a carved split has."""
-    parser.add_argument("--select-split", default="val",
+    --select-fraction``); by default ``select`` when there is one (``choose_select_split``)."""
+    parser.add_argument("--select-split", default=None,
                         help="split whose latest-frame minFDE6 chooses the best epoch "
-                             "(e.g. select, carved from train by `shards --select-fraction`)")
+                             "(default: select, carved from train by `shards "
+                             "--select-fraction`, when present; else val, with a warning)")
+
+
+def choose_select_split(requested: str | None, has_select: bool, command: str) -> str:
+    """The split that chooses the epoch: ``requested``, else ``select`` when it exists, else
+    val, with a one-line warning on stderr that the choice then sees the reported split."""
+    if requested is not None:
+        return requested
+    if has_select:
+        return SELECT_SPLIT
+    print(f"tempens {command}: warning: no '{SELECT_SPLIT}' split (carve one with `tempens "
+          f"shards --select-fraction 0.1`): choosing the epoch on val, which a report on "
+          f"val will say", file=sys.stderr)
+    return "val"
 
 
 def run_outputs(out: Path) -> tuple[ModelCheckpoint, list[ModelCheckpoint], list[Logger]]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from model.qcnet import QCNet
 from model.variant import V50_60
 from pipeline.cli import main
 from pipeline.study.command import StudySpec, evaluate_study, limit_frames
+from pipeline.train.quiet import BENIGN
 
 
 @pytest.fixture(scope="module")
@@ -31,10 +33,10 @@ def world(tmp_path_factory):
     replicate_fixtures(av2 / "train", 1, tag="train")
     replicate_fixtures(av2 / "val", 2, tag="val")
     assert main(["shards", "--root", str(av2), "--out", str(root / "shards"),
-                 "--workers", "1"]) == 0
+                 "--select-fraction", "0.25", "--workers", "1"]) == 0
     torch.manual_seed(0)
     ckpt = save_base(QCNet(tiny_base_config(V50_60)), root / "base.ckpt")
-    for split in ("train", "val"):
+    for split in ("train", "select", "val"):
         assert main(["cache-queries", "--variant", "50_60", "--split", split, "--base-ckpt",
                      str(ckpt), "--shards", str(root / "shards"), "--out", str(root / "cache"),
                      "--agents", "scored", "--workers", "1"]) == 0
@@ -66,15 +68,20 @@ def arms(root, ckpt):
          untrained(root, ckpt, "refine-dropout-s1", 1, dropout=0.5, perturb=0.03)]
 
 
-def test_train_agg_records_the_injection_dropout_and_selection(world, tmp_path):
+def test_train_agg_records_the_injection_dropout_and_selection(world, tmp_path, capsys):
     root, ckpt = world
     out = tmp_path / "propose"
     assert main(["train-agg", "--variant", "50_60", "--cache", str(root / "cache"),
                  "--base-ckpt", str(ckpt), "--out", str(out), "--epochs", "1",
                  "--inject", "propose", "--frame-dropout", "0.5", "--select-agents", "cached",
                  "--seed", "5", "--accelerator", "cpu", "--devices", "1"]) == 0
+    err = capsys.readouterr().err
+    assert "warning" not in err
+    # A tiny training prints its summary line and none of the known-benign warnings.
+    assert not [pattern for pattern, _ in BENIGN if re.search(pattern, err)]
     decoder, hparams = load_aggregation(out / "agg.ckpt", expect_base_sha=sha256_file(ckpt))
     assert (hparams["inject"], hparams["frame_dropout"], hparams["seed"]) == ("propose", 0.5, 5)
+    assert hparams["select_split"] == "select"  # the default, since the cache has select
     assert decoder.inject == "propose" and decoder.frame_dropout == 0.5
     # The projection trained away from its zero start.
     assert decoder.agg_propose_proj.weight.abs().sum() > 0
@@ -139,3 +146,18 @@ def test_eval_study_refuses_an_arm_without_its_control(world, tmp_path):
         evaluate_study(StudySpec(ckpt, tuple(decoders), root / "cache", root / "shards",
                                  frames=(0,), out=tmp_path))
     assert not any(tmp_path.iterdir())
+
+
+def test_train_agg_without_a_select_cache_chooses_on_val_and_says_so(world, tmp_path, capsys):
+    root, ckpt = world
+    cache = tmp_path / "cache" / "50_60"
+    cache.mkdir(parents=True)
+    for split in ("train", "val"):  # the same caches, without select's
+        (cache / f"{split}.zarr").symlink_to(root / "cache" / "50_60" / f"{split}.zarr")
+    out = tmp_path / "agg"
+    assert main(["train-agg", "--variant", "50_60", "--cache", str(tmp_path / "cache"),
+                 "--base-ckpt", str(ckpt), "--out", str(out), "--epochs", "1",
+                 "--accelerator", "cpu", "--devices", "1"]) == 0
+    [line] = [x for x in capsys.readouterr().err.splitlines() if "warning" in x]
+    assert line.startswith("tempens train-agg: warning: no 'select' split")
+    assert load_aggregation(out / "agg.ckpt")[1]["select_split"] == "val"
