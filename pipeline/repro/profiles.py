@@ -137,16 +137,15 @@ V2 = Profile(
                      # reports/repro-v2/README.md).
                      shipped=ShippedBase("data/weights/v2-base-50_60-s2023", "799944f47f6777"
                                          "cef419dd5fc7fcd3cd27c154c2e5bb85e79ff1a868692f2f0a"),
-                     resume_from="data/weights/v2-base-50_60-s2023/checkpoints/last.ckpt",
                      base_schedule=(24, 32), seed_table=(2024, 2025),
                      seed_table_epoch_seeds=True),  # Amendment 5
           # 40_70: one warmup-cosine over 32 epochs from scratch (Amendment 4). Its base is
-          # epoch 28's; a retrain resumes from the committed state after epoch 24.
+          # epoch 28's. Both runs' resume states left the tree when they shipped (issue 40;
+          # data/weights/README.md), so a retrain starts from scratch.
           VariantRun("40_70", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=("add", "mean", "cross_attn"),
                      shipped=ShippedBase("data/weights/v2-base-40_70-s2023", "dc98e68207a5a8"
-                                         "a61b10cae479bea5e15c51f59cbb26208cd2e730cbae78f8a6"),
-                     resume_from="data/weights/v2-base-40_70-s2023/checkpoints/last.ckpt")),
+                                         "a61b10cae479bea5e15c51f59cbb26208cd2e730cbae78f8a6"))),
     base_train_agents="all", base_warmup=0.05, base_clip=5.0, base_open_shards=8,
     protocol="docs/repro-v2.md", consistency=True, decisive_check=True,
     co_primary_control=True, summary="study.md")

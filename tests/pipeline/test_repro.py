@@ -354,7 +354,7 @@ def test_the_demo_runs_from_v2s_shipped_base_and_selects_nothing_on_val():
     assert {t.base_ckpt for t in trained} == {run.shipped.path}
     assert plan["cache-50_60-train"].spec.limit is None  # every train scenario
     assert plan["cache-50_60-train"].spec.agents is None  # train's default: every scored agent
-    assert plan["cache-50_60-select"].spec.agents == "scored"  # epochs chosen on all of them
+    assert plan["cache-50_60-select"].spec.agents == "scored"  # cached; epochs read its focal
     assert plan["cache-50_60-val"].spec.agents is None  # val's default: the focal agent
     assert plan["eval-50_60"].spec.split == "val"
     # From scratch: v2's recipe, its own run folder, chosen on select.

@@ -1,0 +1,58 @@
+"""The repository stays light: tracked weights are weights only, and no file is over 8 MB,
+except the resume states of the runs ``data/weights/README.md`` lists as in flight."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+MAX_BYTES = 8 * 1024 * 1024
+#: What a shipped checkpoint may hold: its weights and its record.
+WEIGHTS_ONLY = {"state_dict", "hyper_parameters"}
+
+
+def tracked() -> list[Path]:
+    try:
+        out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True,
+                             check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    return [ROOT / name for name in out.decode().split("\0") if name]
+
+
+def in_flight() -> list[Path]:
+    """The folders of the README's "Runs in flight" list."""
+    text = (ROOT / "data" / "weights" / "README.md").read_text()
+    section = text.split("## Runs in flight", 1)[1].split("\n## ", 1)[0]
+    return [ROOT / "data" / "weights" / m.strip("/")
+            for m in re.findall(r"^- `([^`]+)`", section, flags=re.M)]
+
+
+def excused(path: Path) -> bool:
+    return path.name == "last.ckpt" and any(f in path.parents for f in in_flight())
+
+
+def test_the_in_flight_list_names_existing_folders():
+    assert all(folder.is_dir() for folder in in_flight())
+
+
+def test_no_tracked_file_is_over_8_mb():
+    big = [(str(p.relative_to(ROOT)), p.stat().st_size) for p in tracked()
+           if p.is_file() and p.stat().st_size > MAX_BYTES and not excused(p)]
+    assert big == []
+
+
+def test_tracked_checkpoints_are_weights_only():
+    heavy = []
+    for path in (p for p in tracked() if p.suffix == ".ckpt" and p.is_file()):
+        if excused(path):
+            continue
+        keys = set(torch.load(path, map_location="cpu", weights_only=False, mmap=True))
+        if keys - WEIGHTS_ONLY:
+            heavy.append((str(path.relative_to(ROOT)), sorted(keys - WEIGHTS_ONLY)))
+    assert heavy == []
