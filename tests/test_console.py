@@ -119,6 +119,14 @@ class Tree:
         return self.agg / "agg.ckpt"
 
     @property
+    def control_ckpt(self) -> Path:
+        return self.root / "agg-latest" / "agg.ckpt"
+
+    @property
+    def study(self) -> Path:
+        return self.root / "study"
+
+    @property
     def reports(self) -> Path:
         return self.root / "eval"
 
@@ -220,6 +228,16 @@ def chain(t: Tree) -> list[Step]:
                            "--epochs", "1", "--batch-size", "32", "--select-split", "val",
                            *trainer),
              after=("cache-queries-train", "cache-queries-val"), names=t.agg_ckpt),
+        # The same recipe fed the latest frame alone: the control eval-study pairs it with.
+        Step("train-agg-latest", ("train-agg", "--variant", "40_70", "--agg", "add",
+                                  "--cache", t.cache, "--base-ckpt", t.base_ckpt, "--out",
+                                  t.control_ckpt.parent, "--input", "latest", "--epochs", "1",
+                                  "--batch-size", "32", "--select-split", "val", *trainer),
+             after=("cache-queries-train", "cache-queries-val"), names=t.control_ckpt),
+        Step("eval-study", ("eval-study", *decoder, "--split", "val", "--decoders", t.agg_ckpt,
+                            t.control_ckpt, "--frames", "1", "--out", t.study,
+                            "--n-resamples", "20", "--workers", "1"),
+             after=("train-agg", "train-agg-latest"), names=t.study / "study-40_70-val.json"),
         Step("train-bases", ("train-bases", "--seeds", *map(str, SEEDS), "--out-root", t.bases,
                              "--", *base(V50_60), *trainer),
              after=("shards",), summary="train-bases: 2 of 2 members", names=t.bases),
@@ -383,6 +401,14 @@ def check_train_agg(t: Tree) -> None:
         "add", "40_70", "val")
 
 
+def check_eval_study(t: Tree) -> None:
+    summary = json.loads((t.study / "study-40_70-val.json").read_text())
+    refine = summary["scored"]["arms"]["refine"]
+    assert refine["seeds"] == [2023] and set(refine["frames"]) == {"1", "10"}
+    assert summary["focal"]["agents"] == COUNTS["val"]  # one focal agent per scenario
+    assert (t.study / "study-40_70-val.md").read_text().startswith("## Study v3, 40_70")
+
+
 def check_eval_val(t: Tree) -> None:
     report = json.loads((t.reports / "console.json").read_text())
     assert "learned_add" in report["methods"] and report["variant"]["name"] == "40_70"
@@ -421,8 +447,9 @@ CHECKS: dict[str, Callable[[Tree], None]] = {
     "train-base": check_train_base, "diagnose-base": check_diagnose_base,
     "train-bases": check_train_bases, "base-outputs": check_base_outputs,
     "cache-queries": check_cache_queries, "cache-ensemble": check_cache_ensemble,
-    "train-agg": check_train_agg, "eval-val": check_eval_val, "submit": check_submit,
-    "replay": check_replay, "repro": check_repro, "compare-reports": check_compare_reports,
+    "train-agg": check_train_agg, "eval-val": check_eval_val, "eval-study": check_eval_study,
+    "submit": check_submit, "replay": check_replay, "repro": check_repro,
+    "compare-reports": check_compare_reports,
 }
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -225,8 +226,8 @@ def train_agg(args: TrainAggSpec) -> Path:
         raise InputError("--frame-dropout needs earlier frames; --input latest has none")
     variant = get_variant(args.variant)
     has_select = (cache_path(args.cache, variant, SELECT_SPLIT) / "zarr.json").is_file()
-    args = replace(args, select_split=choose_select_split(args.select_split, has_select,
-                                                          "train-agg"))
+    select, warning = choose_select_split(args.select_split, has_select, "train-agg")
+    args = replace(args, select_split=select)
     kind = "" if args.input == "temporal" else f"{args.input}-"
     out = args.out or data_path("checkpoints") / f"agg-{variant.name}-{kind}{args.agg}"
     final = out / "agg.ckpt"
@@ -269,6 +270,8 @@ def train_agg(args: TrainAggSpec) -> Path:
         "base_hparams": base.hparams, "lr": args.lr, "weight_decay": args.weight_decay,
         "T_max": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
     }
+    if warning:
+        print(warning, file=sys.stderr)
     metrics = fit(hparams, base_state, CacheDataModule(train, val, args.num_workers, args.seed),
                   out, resume=args.resume, accelerator=args.accelerator, devices=args.devices,
                   num_nodes=args.num_nodes)

@@ -6,6 +6,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -240,9 +241,10 @@ def train_base(spec: TrainBaseSpec) -> Path:
     A run whose ``base.ckpt`` exists is left alone unless ``spec.resume``.
     """
     started = time.perf_counter()
-    spec = dataclasses.replace(spec, select_split=choose_select_split(
+    select, warning = choose_select_split(
         spec.select_split, (spec.shards / SELECT_SPLIT / "manifest.json").is_file(),
-        "train-base"))
+        "train-base")
+    spec = dataclasses.replace(spec, select_split=select)
     variant = get_variant(spec.variant)
     recipe = RECIPES[spec.config]
     out = spec.run_folder
@@ -276,6 +278,8 @@ def train_base(spec: TrainBaseSpec) -> Path:
     start = resume_point(spec, out)
     if start is not None and spec.resume_from is not None and start == str(spec.resume_from):
         adopt_logs(spec.resume_from, out)
+    if warning:
+        print(warning, file=sys.stderr)
     with quiet_training():
         trainer.fit(module, datamodule=data, ckpt_path=start)
     if trainer.is_global_zero:  # the other DDP processes only trained

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import lightning as L
@@ -205,17 +204,18 @@ def add_select_argument(parser: argparse.ArgumentParser) -> None:
                              "--select-fraction`, when present; else val, with a warning)")
 
 
-def choose_select_split(requested: str | None, has_select: bool, command: str) -> str:
+def choose_select_split(requested: str | None, has_select: bool, command: str
+                        ) -> tuple[str, str | None]:
     """The split that chooses the epoch: ``requested``, else ``select`` when it exists, else
-    val, with a one-line warning on stderr that the choice then sees the reported split."""
+    val; and, for val by default, the one-line warning to print once the inputs are checked
+    (an error about them comes first, alone)."""
     if requested is not None:
-        return requested
+        return requested, None
     if has_select:
-        return SELECT_SPLIT
-    print(f"tempens {command}: warning: no '{SELECT_SPLIT}' split (carve one with `tempens "
-          f"shards --select-fraction 0.1`): choosing the epoch on val, which a report on "
-          f"val will say", file=sys.stderr)
-    return "val"
+        return SELECT_SPLIT, None
+    return "val", (f"tempens {command}: warning: no '{SELECT_SPLIT}' split (carve one with "
+                   f"`tempens shards --select-fraction 0.1`): choosing the epoch on val, "
+                   f"which a report on val will say")
 
 
 def run_outputs(out: Path) -> tuple[ModelCheckpoint, list[ModelCheckpoint], list[Logger]]:
