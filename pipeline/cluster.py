@@ -95,6 +95,8 @@ def dask_client(cluster: ClusterSpec, device: str | None = None) -> Iterator[Cli
             yield client
         return
     n_workers = cluster.workers or os.cpu_count() or 1
+    # Any free port for the scheduler's HTTP server: its default, 8787, is taken by the
+    # first of two stages that run at once, and the second warns about it.
     with LocalCluster(n_workers=n_workers, threads_per_worker=cluster.threads_per_worker,
-                      processes=True, dashboard_address=None) as local, Client(local) as client:
+                      processes=True, dashboard_address=":0") as local, Client(local) as client:
         yield client

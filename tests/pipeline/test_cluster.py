@@ -40,3 +40,15 @@ def test_each_worker_process_sees_only_its_gpu() -> None:
     with pinned_cluster(envs, 1) as cluster, Client(cluster) as client:
         seen = client.run(_visible)
     assert sorted(seen.values()) == ["7", "9"]
+
+
+def test_two_local_clusters_at_once_do_not_warn_about_a_port():
+    import warnings
+
+    from pipeline.cluster import ClusterSpec, dask_client
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with dask_client(ClusterSpec(workers=1)) as a, dask_client(ClusterSpec(workers=1)) as b:
+            assert a.submit(sum, [1, 2]).result() == b.submit(sum, [3]).result() == 3
+    assert not [w for w in seen if "already in use" in str(w.message)]
