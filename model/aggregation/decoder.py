@@ -40,6 +40,12 @@ AGGREGATIONS: tuple[str, ...] = ("add", "cross_attn", "mean")
 INJECTIONS: tuple[str, ...] = ("refine", "propose")
 
 
+def frame_sum(queries: Tensor, frame_mask: Tensor) -> Tensor:
+    """queries [B, M, K, D] summed over the valid frames of frame_mask [B, M] -> [B, K, D]
+    (eq. 5); ``where``, not a product, so a masked frame's NaN stays out."""
+    return torch.where(frame_mask[:, :, None, None], queries, 0.0).sum(dim=1)
+
+
 class AggregationDecoder(QCNetDecoder):
     """Cached mode queries of M frames + the latest frame's scene -> K trajectories.
 
@@ -120,8 +126,7 @@ class AggregationDecoder(QCNetDecoder):
         graph = self.build_graph(inputs)
         start = None
         if self.inject == "propose":
-            summed = torch.where(frame_mask[:, :, None, None], queries, 0.0).sum(dim=1)
-            start = self.mode_emb.weight + self.agg_propose_proj(summed)  # [B, K, D]
+            start = self.mode_emb.weight + self.agg_propose_proj(frame_sum(queries, frame_mask))
         proposal = self.propose(inputs, graph, start)
         m = self.embed_proposal(proposal["loc_propose"])
         m = self.aggregate(m, queries, frame_mask)
@@ -141,14 +146,13 @@ class AggregationDecoder(QCNetDecoder):
         """Combine the refinement queries with the cached ones of the valid frames.
 
         m [B, K, D], queries [B, M, K, D], frame_mask [B, M] -> [B, K, D]. Masked frames
-        contribute nothing whatever they hold (``where``, not a product, so NaN stays out).
+        contribute nothing whatever they hold (``frame_sum``).
         """
-        valid = frame_mask[:, :, None, None]
         if self.agg == "add":
-            return m + torch.where(valid, queries, 0.0).sum(dim=1)
+            return m + frame_sum(queries, frame_mask)
         if self.agg == "mean":
             count = frame_mask.sum(dim=1).clamp(min=1).to(m.dtype)[:, None, None]
-            return m + torch.where(valid, queries, 0.0).sum(dim=1) / count
+            return m + frame_sum(queries, frame_mask) / count
         num_frames, k, h = queries.shape[1:]
         # Every mode query of a target attends to all K modes of its valid frames: one edge
         # per (frame, mode) into the target, shared by its K destination replicas.

@@ -15,7 +15,7 @@ from pipeline.files import shown_path
 from pipeline.repro.command import elapsed
 from pipeline.repro.profiles import REPO_ROOT, Profile, VariantRun
 from pipeline.shards.layout import SELECT_SPLIT
-from pipeline.study.stats import MDE_FACTOR, Z_975
+from pipeline.study.stats import MDE_FACTOR, Z_975, reading
 from pipeline.train.diagnose import SEED_SPREAD
 
 PRIMARY = ("learned_add", "minFDE6")
@@ -39,15 +39,16 @@ CLOSED_GAIN_RMS = 0.05
 
 
 def decision(diff: dict[str, float]) -> str:
-    """The protocol's reading of a paired interval (negative is better)."""
-    if diff["high"] < 0:
-        return "improvement (the whole 95% interval is below 0)"
-    if diff["low"] > 0:
-        return "degradation (the whole 95% interval is above 0)"
+    """The protocol's reading of a paired interval (negative is better), with its reason."""
+    said = reading(diff["low"], diff["high"])
+    if said == "improvement":
+        return f"{said} (the whole 95% interval is below 0)"
+    if said == "degradation":
+        return f"{said} (the whole 95% interval is above 0)"
     # The bootstrap interval's half-width read as 1.96 standard errors.
     mde = MDE_FACTOR * (diff["high"] - diff["low"]) / 2 / Z_975
-    return (f"no resolved difference (the interval includes 0; the smallest effect this size "
-            f"detects with 80% power is {mde:.3f} m)")
+    return (f"{said} (the interval includes 0; the smallest effect this size detects with 80% "
+            f"power is {mde:.3f} m)")
 
 
 def _diff(d: dict[str, float], metric: str) -> str:

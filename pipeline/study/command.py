@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from av2.datasets.motion_forecasting.data_schema import TrackCategory
 from distributed import as_completed
 from tqdm import tqdm
 
@@ -32,7 +33,6 @@ from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.evaluate.baselines import softmax
-from pipeline.evaluate.command import FOCAL
 from pipeline.evaluate.metrics import agent_metrics, kept_agents
 from pipeline.files import atomic_write, shown_path
 from pipeline.options import (
@@ -49,6 +49,7 @@ from pipeline.study.stats import Clusters, seeded_difference
 METRICS = ("minFDE6", "MR6", "minADE6", "brier_minFDE6")
 SINGLE = "single_frame"
 CONTROL, TEMPENS = "control", "tempens"
+FOCAL = TrackCategory.FOCAL_TRACK.value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,18 +94,24 @@ class StudySpec:
     cluster: ClusterSpec = ClusterSpec()  # the decoders run on Dask, one part of val a task
 
 
-@dataclass
+@dataclass(frozen=True)
 class Decoder:
+    """A decoder's place in the study, from its record (the Dask tasks load its weights)."""
+
     path: Path
     arm: str
     role: str
     seed: int | None
-    module: torch.nn.Module
 
     @property
     def label(self) -> str:
         """The decoder's row: ``<arm>/<role>/s<seed>``."""
         return f"{self.arm}/{self.role}/s{self.seed}"
+
+    @property
+    def injection(self) -> str:
+        """Its injection point: the arm whose controls it is compared with."""
+        return self.arm.split("+")[0]
 
 
 def arm_of(hparams: dict) -> tuple[str, str]:
@@ -118,10 +125,11 @@ def arm_of(hparams: dict) -> tuple[str, str]:
 
 
 def load_arms(spec: StudySpec, base_sha: str) -> list[Decoder]:
-    """The decoders, checked: one per (arm, role, seed), each TempEns seed with its control."""
+    """The decoders, checked (each loads, strictly, on this base): one per (arm, role,
+    seed), each TempEns seed with its control."""
     decoders, seen = [], {}
     for path in spec.decoders:
-        module, hparams = load_aggregation(path, expect_base_sha=base_sha)
+        _, hparams = load_aggregation(path, expect_base_sha=base_sha)
         if hparams["variant"] != spec.variant:
             raise InputError(f"{path}: trained for variant {hparams['variant']}, not "
                              f"{spec.variant}")
@@ -131,11 +139,11 @@ def load_arms(spec: StudySpec, base_sha: str) -> list[Decoder]:
             raise InputError(f"{path}: a second {role} of arm {arm} with seed {key[2]} "
                              f"(the first: {seen[key]})")
         seen[key] = path
-        decoders.append(Decoder(path, arm, role, hparams.get("seed"), module.to(spec.device)))
+        decoders.append(Decoder(path, arm, role, hparams.get("seed")))
     controls = {(d.arm, d.seed) for d in decoders if d.role == CONTROL}
     for d in decoders:
-        if d.role == TEMPENS and (d.arm.split("+")[0], d.seed) not in controls:
-            raise InputError(f"{d.path}: no latest-only control of {d.arm.split('+')[0]} with "
+        if d.role == TEMPENS and (d.injection, d.seed) not in controls:
+            raise InputError(f"{d.path}: no latest-only control of {d.injection} with "
                              f"seed {d.seed} among --decoders")
     if not any(d.role == TEMPENS for d in decoders):
         raise InputError("--decoders: no TempEns decoder (all are --input latest controls)")
@@ -157,7 +165,8 @@ def score_range(cache_path: Path, expect: dict, decoders: list[tuple[str, str, P
     """Samples ``lo:hi`` of the cache: row -> metric -> per-agent values over those with a
     valid ground-truth step, and ``agents``: scenario_id, category. Rows: ``single_frame``,
     each decoder's ``label`` (all frames; a control its latest), ``<label>@m`` for a TempEns
-    one at m frames. ``decoders``: (label, role, agg.ckpt) of each. One Dask task."""
+    one at each m of ``frames`` but the last (all M). ``decoders``: (label, role, agg.ckpt)
+    of each. One Dask task."""
     torch.set_num_threads(threads)
     cache = QueryCache(cache_path, expect)
     modules = [(label, role, load_aggregation(path)[0].to(device))
@@ -173,17 +182,16 @@ def score_range(cache_path: Path, expect: dict, decoders: list[tuple[str, str, P
         batch = cache.read(np.arange(start, min(start + batch_size, hi)))
         keep = kept_agents(batch.gt_mask.numpy())
         gt, gt_mask = batch.gt.numpy(), batch.gt_mask.numpy()
-        num_frames = batch.frame_mask.shape[1]
         agents = parts.setdefault("agents", {})
         agents.setdefault("scenario_id", []).append(np.asarray(batch.scenario_id)[keep])
         agents.setdefault("category", []).append(batch.category.numpy()[keep])
         add(SINGLE, batch.traj[:, -1], batch.pi[:, -1], gt, gt_mask)
         on_device = batch.to(device)
         for label, role, module in modules:
-            for m in (1,) if role == CONTROL else sorted({*frames, num_frames}):
+            for m in (1,) if role == CONTROL else frames:
                 out = module(dataclasses.replace(
                     on_device, frame_mask=limit_frames(on_device.frame_mask, m)))
-                row = label if m == num_frames or role == CONTROL else f"{label}@{m}"
+                row = label if m == frames[-1] or role == CONTROL else f"{label}@{m}"
                 add(row, out["loc_refine"], out["pi"], gt, gt_mask)
     return {row: {k: np.concatenate(v) for k, v in cols.items()} for row, cols in parts.items()}
 
@@ -211,9 +219,10 @@ def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
             for row, cols in ordered[0].items()}
 
 
-def summarise(rows: dict, decoders: list[Decoder], frames: tuple[int, ...], num_frames: int,
-              n_resamples: int, subset: np.ndarray) -> dict:
-    """Means, (a) and (b) of every arm over the agents ``subset`` (bool [A])."""
+def summarise(rows: dict, decoders: list[Decoder], frames: tuple[int, ...], n_resamples: int,
+              subset: np.ndarray) -> dict:
+    """Means, (a) and (b) of every arm over the agents ``subset`` (bool [A]); ``frames``
+    ascending, the last all M."""
     ids = rows["agents"]["scenario_id"][subset]
     clusters = Clusters.of(ids)
 
@@ -227,15 +236,15 @@ def summarise(rows: dict, decoders: list[Decoder], frames: tuple[int, ...], num_
                       key=lambda d: str(d.seed))
         seeds = [d.seed for d in mine]
         control_of = {d.seed: d for d in decoders
-                      if d.role == CONTROL and d.arm == arm.split("+")[0]}
+                      if d.role == CONTROL and d.arm == mine[0].injection}
         tempens = np.stack([values(d.label) for d in mine])
         control = np.stack([values(control_of[s].label) for s in seeds])
         b = seeded_difference(tempens, control, clusters, n_resamples)
         a = seeded_difference(tempens, np.broadcast_to(values(SINGLE), tempens.shape),
                               clusters, n_resamples)
         curve = {}
-        for m in sorted({*frames, num_frames}):
-            at_m = tempens if m == num_frames else np.stack(
+        for m in frames:
+            at_m = tempens if m == frames[-1] else np.stack(
                 [values(f"{d.label}@{m}") for d in mine])
             curve[str(m)] = {"minFDE6": float(at_m.mean()),
                              "vs_all_frames": seeded_difference(
@@ -289,20 +298,18 @@ def evaluate_study(spec: StudySpec) -> Path:
     if not cache.has_gt:
         raise InputError(f"{cache.path}: the {spec.split} split has no ground truth")
     decoders = load_arms(spec, base_sha)
-    rows = score(cache, decoders, tuple(spec.frames), spec.batch_size, spec.device,
-                 spec.cluster)
+    frames = tuple(sorted({*spec.frames, variant.num_frames}))  # the last: every frame
+    rows = score(cache, decoders, frames, spec.batch_size, spec.device, spec.cluster)
     everyone = np.ones(rows["agents"]["category"].shape, bool)
     focal = rows["agents"]["category"] == FOCAL
     summary = {
         "variant": variant.name, "split": spec.split, "cache": shown_path(cache.path),
         "shard_fingerprint": cache.attrs["shard_fingerprint"],
         "base": {"path": shown_path(spec.base_ckpt), "sha256": base_sha},
-        "frames": sorted({*spec.frames, variant.num_frames}),
+        "frames": list(frames),
         "n_resamples": spec.n_resamples,
-        "scored": summarise(rows, decoders, spec.frames, variant.num_frames,
-                            spec.n_resamples, everyone),
-        "focal": summarise(rows, decoders, spec.frames, variant.num_frames,
-                           spec.n_resamples, focal),
+        "scored": summarise(rows, decoders, frames, spec.n_resamples, everyone),
+        "focal": summarise(rows, decoders, frames, spec.n_resamples, focal),
     }
     summary["choice"] = choose(summary["scored"])
     name = spec.name or f"study-{variant.name}-{spec.split}"

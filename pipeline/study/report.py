@@ -5,14 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-
-def verdict(d: Mapping[str, float]) -> str:
-    """The protocol's reading of an interval."""
-    if d["high"] < 0:
-        return "improvement"
-    if d["low"] > 0:
-        return "degradation"
-    return "no resolved difference"
+from pipeline.study.stats import reading
 
 
 def _diff(d: Mapping[str, float], base: float) -> str:
@@ -38,9 +31,10 @@ def _block(title: str, part: Mapping[str, Any]) -> list[str]:
     for arm, row in part["arms"].items():
         b, a = row["b"], row["a"]
         seed_sd = "n/a (1 seed)" if b["seeds"] < 2 else f"{b['seed_sd']:.3f}"
+        said = reading(b["low"], b["high"])
         lines.append(
             f"| `{arm}` | {b['seeds']} | {row['tempens']['minFDE6']:.3f} | "
-            f"{row['control']['minFDE6']:.3f} | {_diff(b, base)} | {verdict(b)} | "
+            f"{row['control']['minFDE6']:.3f} | {_diff(b, base)} | {said} | "
             f"{_mde(b, base)} | {b['mde_val']:.3f} | {seed_sd} | {b['design_effect']:.2f} | "
             f"{_diff(a, base)} |")
     return lines

@@ -61,13 +61,24 @@ def cluster_means(values: NDArray, clusters: Clusters, n_resamples: int = N_RESA
 
 
 def design_effect(values: NDArray, clusters: Clusters, n_resamples: int = N_RESAMPLES,
-                  seed: int = SEED) -> float:
+                  seed: int = SEED, means: NDArray | None = None) -> float:
     """How much clustering inflates the variance of the mean of ``values [A]``: the cluster
-    bootstrap's variance over the variance the A agents would give as independent draws."""
+    bootstrap's variance over the variance the A agents would give as independent draws.
+    ``means``: that bootstrap's resampled means of ``values``, when already drawn."""
     values = np.asarray(values, dtype=np.float64)
     naive = values.var(ddof=1) / values.size
-    boot = cluster_means(values[:, None], clusters, n_resamples, seed)[:, 0].var(ddof=1)
-    return float(boot / naive) if naive > 0 else float("nan")
+    if means is None:
+        means = cluster_means(values[:, None], clusters, n_resamples, seed)[:, 0]
+    return float(means.var(ddof=1) / naive) if naive > 0 else float("nan")
+
+
+def reading(low: float, high: float) -> str:
+    """The protocols' reading of a 95% interval of a difference (negative is better)."""
+    if high < 0:
+        return "improvement"
+    if low > 0:
+        return "degradation"
+    return "no resolved difference"
 
 
 @dataclass(frozen=True)
@@ -137,7 +148,7 @@ def seeded_difference(arm: NDArray, control: NDArray, clusters: Clusters,
         difference=float(diff.mean()), se_val=float(boot[:, 0].std(ddof=1)),
         seed_sd=float(per_seed.std(ddof=1)) if len(per_seed) > 1 else float("nan"),
         seeds=len(per_seed), agents=diff.shape[1], scenarios=clusters.count,
-        design_effect=design_effect(diff.mean(axis=0), clusters, n_resamples, seed),
+        design_effect=design_effect(diff.mean(axis=0), clusters, means=boot[:, 0]),
         per_seed=tuple(map(float, per_seed)), per_seed_low=tuple(map(float, low)),
         per_seed_high=tuple(map(float, high)))
 
