@@ -120,6 +120,8 @@ def save_aggregation(decoder: AggregationDecoder | ProposalAggregation, path: st
                "input": provenance.get("input", ENSEMBLE_DEFAULTS["input"]),
                # The split whose minFDE chose the checkpoint (val for older checkpoints).
                "select_split": provenance.get("select_split", "val"),
+               # Whom that minFDE scored: the split's focal agents, or every cached one.
+               "select_agents": provenance.get("select_agents", "focal"),
                # cross_attn's init (decoders from before the choice were zero-initialised).
                "agg_init": provenance.get("agg_init", "zero"),
                # Where the frames enter and the training's frame dropout (study v3); older

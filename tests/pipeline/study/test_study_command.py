@@ -82,6 +82,7 @@ def test_train_agg_records_the_injection_dropout_and_selection(world, tmp_path, 
     decoder, hparams = load_aggregation(out / "agg.ckpt", expect_base_sha=sha256_file(ckpt))
     assert (hparams["inject"], hparams["frame_dropout"], hparams["seed"]) == ("propose", 0.5, 5)
     assert hparams["select_split"] == "select"  # the default, since the cache has select
+    assert hparams["select_agents"] == "cached"
     assert decoder.inject == "propose" and decoder.frame_dropout == 0.5
     # The projection trained away from its zero start.
     assert decoder.agg_propose_proj.weight.abs().sum() > 0
