@@ -2,7 +2,7 @@
 
 A stage reads a base checkpoint through ``base_info`` (its kind, its architecture's
 hyperparameters as a cache's provenance records them, and the shapes it produces) and runs
-it through the kind's own code: QCNet's encoder and decoder (``model.qcnet``), mmTrans's
+it through the kind's own code: QCNet's encoder and decoder (``model.qcnet.network``), mmTrans's
 scenes and proposals (``model.mmtrans.modes``). Only the kind's checkpoint format, its
 mode features and its decoder differ; the shards, the cache's store, the aggregation's
 training loop and the evaluation are shared.
@@ -17,16 +17,10 @@ from typing import Any
 import torch
 
 from model.base import MMTRANS, QCNET
-from model.checkpoint import (
-    BaseMismatchError,
-    CheckpointError,
-    check_base_variant,
-    checkpoint_kind,
-    load_base,
-    read_checkpoint,
-)
-from model.config import QCNetConfig
+from model.checkpoint import BaseMismatchError, CheckpointError, checkpoint_kind, read_checkpoint
 from model.mmtrans.checkpoint import load_mmtrans, mmtrans_hparams, read_mmtrans_config
+from model.qcnet.checkpoint import check_base_variant, load_base
+from model.qcnet.config import QCNetConfig
 from model.variant import Variant
 
 

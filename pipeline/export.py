@@ -14,10 +14,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.batch import collate
-from model.checkpoint import load_base
-from model.config import QCNetConfig
 from model.errors import InputError
+from model.qcnet.batch import collate
+from model.qcnet.checkpoint import load_base
+from model.qcnet.config import QCNetConfig
 from model.variant import BENCHMARK_OBSERVED, V50_60
 from pipeline.errors import ScenarioError
 from pipeline.options import data_path

@@ -17,8 +17,8 @@ from shared_fixtures import require
 from model.aggregation.batch import CacheBatch
 from model.aggregation.checkpoint import init_from_base
 from model.aggregation.decoder import AggregationDecoder
-from model.config import QCNetConfig
-from model.qcnet import QCNet
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 from model.variant import V50_60, Variant
 from pipeline.aggregation.frames import assemble, frame_batches
 from pipeline.shards.scenario import load_scenario

@@ -56,7 +56,7 @@ def tiny_base_config(variant):
     """
     import dataclasses
 
-    from model.config import QCNetConfig
+    from model.qcnet.config import QCNetConfig
 
     return dataclasses.replace(
         QCNetConfig.for_variant(variant, "small"), hidden_dim=16, num_freq_bands=4,

@@ -14,8 +14,8 @@ import zarr
 from av2_testing import tiny_base_config
 from shared_fixtures import AV2_FIXTURES
 
-from model.checkpoint import save_base
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import save_base
+from model.qcnet.network import QCNet
 from model.variant import V50_60
 
 REPO = Path(__file__).resolve().parents[1]

@@ -23,10 +23,11 @@ from model.aggregation.checkpoint import (
     save_aggregation,
 )
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import BaseMismatchError, check_base_variant, save_base, sha256_file
-from model.modules.decoder import QCNetDecoder
-from model.modules.encoder import QCNetEncoder
-from model.qcnet import QCNet
+from model.checkpoint import BaseMismatchError, sha256_file
+from model.qcnet.checkpoint import check_base_variant, save_base
+from model.qcnet.modules.decoder import QCNetDecoder
+from model.qcnet.modules.encoder import QCNetEncoder
+from model.qcnet.network import QCNet
 from model.variant import V40_70, V50_60
 from pipeline.cli import main
 

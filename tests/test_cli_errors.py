@@ -13,9 +13,10 @@ import torch
 import zarr
 from av2_testing import tiny_base_config
 
-from model.checkpoint import save_base, sha256_file
+from model.checkpoint import sha256_file
 from model.errors import InputError, StageError
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import save_base
+from model.qcnet.network import QCNet
 from model.variant import V50_60
 from pipeline.cache.store import KIND, provenance
 from pipeline.cli import exit_code

@@ -33,8 +33,9 @@ from PIL import Image
 from shared_fixtures import AV2_FIXTURES, require
 
 from model.aggregation.checkpoint import load_aggregation
-from model.checkpoint import load_base, sha256_file
-from model.config import QCNetConfig
+from model.checkpoint import sha256_file
+from model.qcnet.checkpoint import load_base
+from model.qcnet.config import QCNetConfig
 from model.variant import V40_70, V50_60, Variant
 from pipeline.cli import COMMANDS
 from pipeline.ensemble.members import member_cache_root

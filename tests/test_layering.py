@@ -56,11 +56,11 @@ def test_model_imports_nothing_from_pipeline():
 
 
 def test_checker_reports_one_added_edge():
-    clean = "import torch\nfrom model.config import QCNetConfig\n"
-    assert forbidden_imports(clean, "model.qcnet") == []
+    clean = "import torch\nfrom model.qcnet.config import QCNetConfig\n"
+    assert forbidden_imports(clean, "model.qcnet.network") == []
     inside = clean + "\ndef f():\n    from pipeline.shards.scenario import load_scenario\n"
-    assert forbidden_imports(inside, "model.qcnet") == [(5, "pipeline.shards.scenario")]
-    assert forbidden_imports("import pipeline.cli as cli\n", "model.qcnet") == [
+    assert forbidden_imports(inside, "model.qcnet.network") == [(5, "pipeline.shards.scenario")]
+    assert forbidden_imports("import pipeline.cli as cli\n", "model.qcnet.network") == [
         (1, "pipeline.cli")]
     # Relative: from model/online/predictor.py, ``...pipeline`` climbs to the top level.
     relative = "from ...pipeline.errors import InputError\nfrom ..config import X\n"
@@ -108,3 +108,13 @@ def test_pipeline_subpackages_import_without_loops():
     assert "pipeline.cache" in graph.get("pipeline.aggregation", set())
     assert cycles(graph) == []
     assert cycles({"a": {"b"}, "b": {"a"}}) == [["a", "b", "a"], ["b", "a", "b"]]
+
+
+def test_model_subpackages_are_two_bases_and_one_method():
+    """The method (``aggregation``) imports both bases (``qcnet``, ``mmtrans``); neither base
+    imports the method, and no subpackage imports one that imports it."""
+    graph = subpackage_graph("model")
+    assert {"model.qcnet", "model.mmtrans"} <= graph["model.aggregation"]
+    assert "model.aggregation" not in graph.get("model.mmtrans", set())
+    assert "model.aggregation" not in graph.get("model.qcnet", set())
+    assert cycles(graph) == []

@@ -16,19 +16,27 @@ def test_it_is_short():
 
 
 def test_the_folder_map_is_the_code():
+    """Every package of model/ and pipeline/, at any depth, is in the map, and every folder
+    and file the map names exists (two spaces of indent per level; other lines continue)."""
     block = README[README.index("## Where the method lives"):]
     block = block[block.index("```") + 3:]
     block = block[:block.index("```")]
-    mapped, top = set(), None
+    folders, files, path = set(), set(), []
     for line in block.strip().splitlines():
         name = line.split()[0]
-        if not line.startswith(" "):
-            top = name.rstrip("/")
+        if not name.endswith(("/", ".py")):
+            continue  # a description running over two lines
+        depth = (len(line) - len(line.lstrip())) // 2
+        del path[depth:]
+        if name.endswith("/"):
+            path.append(name.rstrip("/"))
+            folders.add("/".join(path))
         else:
-            mapped.add(f"{top}/{name.rstrip('/')}")
+            files.add("/".join([*path, name]))
     packages = {str(p.parent.relative_to(ROOT)) for top in ("model", "pipeline")
-                for p in (ROOT / top).glob("*/__init__.py")}
-    assert mapped == packages
+                for p in (ROOT / top).rglob("__init__.py")}
+    assert folders == packages | {"model", "pipeline"}
+    assert all((ROOT / f).is_file() for f in files), files
 
 
 def test_commands_and_targets_exist():

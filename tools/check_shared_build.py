@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.checkpoint import load_base, sha256_file
+from model.checkpoint import sha256_file
+from model.qcnet.checkpoint import load_base
 from model.variant import get_variant
 from pipeline.cache.writer import PartBuilder
 from pipeline.shards.reader import ShardStore

@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import Tensor
 
-from model.modules.decoder import DecoderInputs
+from model.qcnet.modules.decoder import DecoderInputs
 
 
 @dataclass

@@ -23,22 +23,22 @@ import torch
 from torch import Tensor, nn
 
 from model.aggregation.decoder import AggregationDecoder
+from model.aggregation.proposal import ProposalAggregation
 from model.base import MMTRANS
 from model.bases import BaseInfo, info_from_hparams
 from model.checkpoint import (
     BaseMismatchError,
     CheckpointError,
-    check_base_variant,
     check_state_dict,
     checkpoint_kind,
     load_strict,
     read_checkpoint,
     write_checkpoint,
 )
-from model.config import QCNetConfig
-from model.mmtrans.aggregation import ProposalAggregation
 from model.mmtrans.proposal_head import ProposalHead
-from model.modules.decoder import QCNetDecoder
+from model.qcnet.checkpoint import check_base_variant
+from model.qcnet.config import QCNetConfig
+from model.qcnet.modules.decoder import QCNetDecoder
 from model.variant import Variant, get_variant
 
 _PREFIX = "decoder."

@@ -31,9 +31,9 @@ from torch import Tensor
 
 from model.aggregation.batch import CacheBatch
 from model.aggregation.losses import aggregation_loss
-from model.config import QCNetConfig
-from model.layers import AttentionLayer
-from model.modules.decoder import DecoderInputs, QCNetDecoder
+from model.qcnet.config import QCNetConfig
+from model.qcnet.layers import AttentionLayer
+from model.qcnet.modules.decoder import DecoderInputs, QCNetDecoder
 
 AGGREGATIONS: tuple[str, ...] = ("add", "cross_attn", "mean")
 #: Where the aggregated cached queries enter the decoder.

@@ -1,6 +1,6 @@
 """The base's training loss on cached ground truth.
 
-``model.losses.qcnet_loss`` reads its targets from a collated shard batch. The cache already
+``model.qcnet.losses.qcnet_loss`` reads its targets from a collated shard batch. The cache already
 holds them in each target's frame at the latest step, so we hand ``qcnet_loss`` the batch of
 agents that sit at that frame's origin facing +x: its frame change is then the identity, and
 the formulas (winner on the proposal, Laplace NLL of proposal and refinement, mixture NLL on
@@ -14,8 +14,8 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from model.config import QCNetConfig
-from model.losses import qcnet_loss
+from model.qcnet.config import QCNetConfig
+from model.qcnet.losses import qcnet_loss
 
 
 @lru_cache(maxsize=8)

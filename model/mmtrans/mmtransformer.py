@@ -9,13 +9,13 @@ import torch
 from torch import Tensor, nn
 
 from model.errors import InputError
-from model.layers import MLPLayer
 from model.mmtrans.config import MMTransConfig
 from model.mmtrans.keys import POSITIONAL_TABLE_KEY, convert_public_state_dict
 from model.mmtrans.map_aggregator import MapAggregator
 from model.mmtrans.motion_extractor import MotionExtractor
 from model.mmtrans.proposal_head import ProposalHead
 from model.mmtrans.social_constructor import SocialConstructor
+from model.qcnet.layers import MLPLayer
 
 
 class MMTransOutput(NamedTuple):

@@ -7,9 +7,9 @@ import math
 import torch
 from torch import Tensor, nn
 
-from model.layers import MLPLayer
 from model.mmtrans.config import MMTransConfig
 from model.mmtrans.transformer import TransformerDecoder, TransformerEncoder, sinusoidal_table
+from model.qcnet.layers import MLPLayer
 
 
 class MotionExtractor(nn.Module):

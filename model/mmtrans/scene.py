@@ -1,4 +1,4 @@
-"""mmTransformer's inputs from a collated batch of shard windows (``model.batch.collate``).
+"""mmTransformer's inputs from a collated batch of shard windows (``model.qcnet.batch.collate``).
 
 The windows are the ones every base reads (``pipeline.shards.windows.cut_window``); this
 module turns them into mmTransformer's target-centric scenes, following its public

@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from model.layers import MLPLayer
 from model.mmtrans.config import MMTransConfig
 from model.mmtrans.transformer import TransformerEncoder
+from model.qcnet.layers import MLPLayer
 
 
 class SocialConstructor(nn.Module):

@@ -21,14 +21,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from model.batch import to_device
 from model.geometry import angle_between, norm2d, unit_vector
-from model.graph import MAX_NEIGHBORS, radius_graph, radius_search
-from model.layers import FourierEmbedding
-from model.layers.attention_layer import AttentionLayer, SrcKV
-from model.modules.agent_encoder import AgentEncoder
-from model.modules.map_encoder import relative_pose
-from model.qcnet import QCNet
+from model.qcnet.batch import to_device
+from model.qcnet.graph import MAX_NEIGHBORS, radius_graph, radius_search
+from model.qcnet.layers import FourierEmbedding
+from model.qcnet.layers.attention_layer import AttentionLayer, SrcKV
+from model.qcnet.modules.agent_encoder import AgentEncoder
+from model.qcnet.modules.map_encoder import relative_pose
+from model.qcnet.network import QCNet
 
 MAP_KEYS: tuple[str, ...] = (
     "map_polygon__position", "map_polygon__orientation", "map_polygon__type",

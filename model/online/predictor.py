@@ -41,10 +41,7 @@ import torch
 from torch import Tensor
 
 from model.aggregation.decoder import AggregationDecoder
-from model.config import NUM_AGENT_TYPES
 from model.errors import InputError
-from model.layers.attention_layer import SrcKV
-from model.modules.decoder import DecoderInputs
 from model.online.incremental import (
     SENTINEL_XY,
     MapContext,
@@ -52,7 +49,10 @@ from model.online.incremental import (
     encode_map,
     encode_step,
 )
-from model.qcnet import QCNet
+from model.qcnet.config import NUM_AGENT_TYPES
+from model.qcnet.layers.attention_layer import SrcKV
+from model.qcnet.modules.decoder import DecoderInputs
+from model.qcnet.network import QCNet
 
 Encoding = Literal["incremental", "full"]
 

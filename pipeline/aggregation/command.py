@@ -39,11 +39,11 @@ from model.aggregation.checkpoint import (
     save_aggregation,
 )
 from model.aggregation.decoder import AGGREGATIONS, INJECTIONS
+from model.aggregation.proposal import AGGREGATIONS as MMTRANS_AGGS
 from model.base import QCNET
 from model.bases import info_from_hparams
 from model.checkpoint import read_checkpoint, sha256_file
 from model.errors import InputError
-from model.mmtrans.aggregation import AGGREGATIONS as MMTRANS_AGGS
 from model.variant import Variant, get_variant
 from pipeline.aggregation.module import AggregationModule, CacheDataModule
 from pipeline.cache.dataset import RankedCacheDataset

@@ -16,11 +16,11 @@ import torch
 from torch import Tensor
 
 from model.aggregation.batch import CacheBatch
-from model.batch import collate
-from model.losses import agent_frame_targets
 from model.metrics import to_agent_frame
-from model.modules.decoder import DecoderInputs
-from model.qcnet import QCNet
+from model.qcnet.batch import collate
+from model.qcnet.losses import agent_frame_targets
+from model.qcnet.modules.decoder import DecoderInputs
+from model.qcnet.network import QCNet
 from model.variant import Variant
 from pipeline.cache.writer import TARGET_CATEGORIES
 from pipeline.shards.scenario import ScenarioRecord

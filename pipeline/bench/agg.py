@@ -27,9 +27,9 @@ from model.aggregation.batch import CacheBatch
 from model.aggregation.checkpoint import init_from_base
 from model.aggregation.decoder import AGGREGATIONS, AggregationDecoder
 from model.aggregation.losses import aggregation_loss
-from model.batch import to_device
-from model.config import QCNetConfig
-from model.qcnet import QCNet
+from model.qcnet.batch import to_device
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 from model.variant import Variant, get_variant
 from pipeline.aggregation.frames import assemble, frame_batches
 from pipeline.bench.harness import (

@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def qcnet_forward(setting: dict[str, Any]) -> dict[str, Any]:
     """QCNet's eval forward per parity scene (median over repeats), in this process."""
-    from model.batch import collate
+    from model.qcnet.batch import collate
     from pipeline.bench.model import _build_model, _scene
 
     torch.set_num_threads(setting["threads"])
@@ -65,10 +65,10 @@ def qcnet_forward(setting: dict[str, Any]) -> dict[str, Any]:
 
 def mmtrans_forward(setting: dict[str, Any]) -> dict[str, Any]:
     """mmTransformer's scene building and eval forward per AV1 window, in this process."""
-    from model.batch import collate
     from model.mmtrans.config import MMTransConfig
     from model.mmtrans.mmtransformer import MMTransformer
     from model.mmtrans.scene import build_scenes
+    from model.qcnet.batch import collate
     from model.variant import VAV1
     from pipeline.shards.reader import ShardStore
     from pipeline.shards.windows import cut_window

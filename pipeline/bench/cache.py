@@ -38,11 +38,11 @@ import torch
 import zarr
 from zarr.codecs import BloscCodec, ZstdCodec
 
-from model.batch import collate, to_device
-from model.budget import DEFAULT_BATCH_EDGES, window_edges
-from model.checkpoint import save_base
-from model.config import QCNetConfig
-from model.qcnet import QCNet
+from model.qcnet.batch import collate, to_device
+from model.qcnet.budget import DEFAULT_BATCH_EDGES, window_edges
+from model.qcnet.checkpoint import save_base
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 from model.variant import AV2, Variant, dataset_variants, get_variant
 from pipeline.bench.harness import (
     add_out,

@@ -28,9 +28,9 @@ import numpy as np
 import torch
 from distributed import Client, LocalCluster
 
-from model.checkpoint import save_base
-from model.config import QCNetConfig
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import save_base
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 from model.variant import get_variant
 from pipeline.bench import online
 from pipeline.bench.agg import time_epoch

@@ -54,9 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _build_model(fixtures: Path, size: str) -> torch.nn.Module:
-    from model.checkpoint import load_base
-    from model.config import QCNetConfig
-    from model.qcnet import QCNet
+    from model.qcnet.checkpoint import load_base
+    from model.qcnet.config import QCNetConfig
+    from model.qcnet.network import QCNet
     from model.variant import V50_60
 
     ckpt = fixtures / "qcnet_av2_random.ckpt"
@@ -75,8 +75,8 @@ def _scene(fixtures: Path, scenario: str) -> dict[str, np.ndarray]:
 def measure_setting(setting: dict[str, Any]) -> dict[str, Any]:
     """Run one setting (scenario, threads, mode, size, fixtures, repeats, warmup, device) in
     this process and return its timings."""
-    from model.batch import collate, to_device
-    from model.losses import qcnet_loss
+    from model.qcnet.batch import collate, to_device
+    from model.qcnet.losses import qcnet_loss
 
     torch.set_num_threads(setting["threads"])
     device = torch.device(setting.get("device", "cpu"))
@@ -117,8 +117,8 @@ def memory_growth(setting: dict[str, Any]) -> dict[str, Any]:
     Scenes of different sizes in a shuffled order are what fragments an allocator, so each
     epoch visits all of them, one per step, in a new order.
     """
-    from model.batch import collate
-    from model.losses import qcnet_loss
+    from model.qcnet.batch import collate
+    from model.qcnet.losses import qcnet_loss
 
     torch.set_num_threads(setting["threads"])
     fixtures = Path(setting["fixtures"])

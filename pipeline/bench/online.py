@@ -41,12 +41,12 @@ from av2.datasets.motion_forecasting.data_schema import TrackCategory
 
 from model.aggregation.checkpoint import init_from_base
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import load_base
-from model.config import QCNetConfig
 from model.errors import InputError
 from model.metrics import displacement_metrics
 from model.online.predictor import Encoding, Frame, OnlinePredictor, Prediction
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import load_base
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 from model.variant import Variant, get_variant
 from pipeline.bench.harness import (
     AV2_VAL,

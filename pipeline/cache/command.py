@@ -26,9 +26,9 @@ from tqdm import tqdm
 
 from model.base import QCNET
 from model.bases import load_frozen
-from model.budget import DEFAULT_BATCH_EDGES
 from model.checkpoint import sha256_file
 from model.errors import InputError, StageError
+from model.qcnet.budget import DEFAULT_BATCH_EDGES
 from model.variant import BENCHMARK_OBSERVED, Variant, get_variant
 from pipeline.cache.store import (
     EMBEDDING_DTYPES,

@@ -31,7 +31,7 @@ from model.aggregation.batch import CacheBatch
 from model.base import kind_of
 from model.bases import base_info
 from model.checkpoint import sha256_file
-from model.modules.decoder import DecoderInputs, QCNetDecoder
+from model.qcnet.modules.decoder import DecoderInputs, QCNetDecoder
 from model.variant import Variant
 from pipeline.cache.store import (
     GT_FIELDS,

@@ -5,9 +5,9 @@ focal and scored with ``agents="scored"``) that the base predicts there (observe
 current step, ``mask_dst``) and, where ground truth exists, with a valid step in the
 evaluation interval. The base runs in eval mode on the variant's M frame windows, in one
 of two builds (``BUILDS``): ``shared`` (the default) encodes the scenario's map once and each
-agent-step once for all M frames (``model.frames``), then decodes the M frames; ``plain``,
+agent-step once for all M frames (``model.qcnet.frames``), then decodes the M frames; ``plain``,
 the reference, runs the whole base on each window, several windows per forward (as many as
-fit the edge budget, see ``model.budget``). Both give the same tensors (a test compares
+fit the edge budget, see ``model.qcnet.budget``). Both give the same tensors (a test compares
 them). For each target the task keeps the refined mode queries,
 the mode logits and ``loc_refine`` sliced to the horizon and moved from that frame's agent
 frame into the latest one. From the latest frame it keeps the decoder inputs of the targets
@@ -35,14 +35,14 @@ from torch import Tensor
 
 from model.base import MMTRANS, QCNET
 from model.bases import BaseInfo, info_from_hparams, load_frozen
-from model.batch import collate, to_device
-from model.budget import plan_batches, window_edges
-from model.config import QCNetConfig
-from model.frames import FrameTiming, encode_frames
-from model.graph import MAX_NEIGHBORS, radius_search
 from model.mmtrans.modes import mode_features
-from model.modules.decoder import DecoderInputs
-from model.qcnet import QCNet
+from model.qcnet.batch import collate, to_device
+from model.qcnet.budget import plan_batches, window_edges
+from model.qcnet.config import QCNetConfig
+from model.qcnet.frames import FrameTiming, encode_frames
+from model.qcnet.graph import MAX_NEIGHBORS, radius_search
+from model.qcnet.modules.decoder import DecoderInputs
+from model.qcnet.network import QCNet
 from model.variant import Variant, get_variant
 from pipeline.cache.store import (
     GT_FIELDS,
@@ -90,7 +90,7 @@ class PartTask:
     windows_per_batch: int | None  # cap on windows per forward (None: the budget only)
     sample_block: int
     threads: int | None = None  # torch intra-op threads of the worker (None: leave as is)
-    batch_edges: int | None = None  # encoder edges per forward (``model.budget``)
+    batch_edges: int | None = None  # encoder edges per forward (``model.qcnet.budget``)
     build: str = "shared"  # one of BUILDS
 
     @property
@@ -272,7 +272,7 @@ def shared_forward(model: QCNet, windows: Sequence[dict], device: str,
                    batch_edges: int | None = None
                    ) -> tuple[DecoderInputs, dict[str, Tensor]]:
     """``base_forward`` on one scenario's M frame windows, encoded together
-    (``model.frames.encode_frames``): the same outputs."""
+    (``model.qcnet.frames.encode_frames``): the same outputs."""
     timing = timing if timing is not None else Timing()
     parts = FrameTiming()
     batch, scene = encode_frames(model, windows, device, parts, batch_edges)
@@ -286,7 +286,7 @@ class PartBuilder:
 
     ``add(scenario_id, record)`` takes a scenario's M windows. The ``shared`` build runs
     them at once (``shared_forward``). The ``plain`` build queues them; a forward runs once
-    the queue holds more than the next batch of ``model.budget.plan_batches`` (at most
+    the queue holds more than the next batch of ``model.qcnet.budget.plan_batches`` (at most
     ``batch_edges`` encoder edges and ``windows_per_batch`` windows; the rest at
     ``finish``). Either way the batches depend only on the part's scenarios and the budget,
     never on memory at run time, and so does every float.

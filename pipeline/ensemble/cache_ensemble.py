@@ -16,8 +16,8 @@ import dataclasses
 import time
 from pathlib import Path
 
-from model.checkpoint import check_base_variant, read_base_config
 from model.errors import InputError
+from model.qcnet.checkpoint import check_base_variant, read_base_config
 from model.variant import get_variant
 from pipeline.cache import command as cache_queries
 from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client

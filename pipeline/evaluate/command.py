@@ -30,10 +30,10 @@ from model.aggregation.checkpoint import (
     load_aggregation,
 )
 from model.aggregation.decoder import AggregationDecoder
+from model.aggregation.proposal import ProposalAggregation
 from model.bases import BaseInfo, base_info
 from model.checkpoint import sha256_file
 from model.errors import InputError
-from model.mmtrans.aggregation import ProposalAggregation
 from model.variant import Variant, get_variant
 from pipeline.cache.reader import QueryCache, cache_fingerprint, expected_provenance
 from pipeline.cache.store import cache_path

@@ -30,11 +30,12 @@ from PIL import Image
 
 from model.aggregation.checkpoint import check_aggregation, init_from_base, load_aggregation
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import CheckpointError, check_base_variant, load_base, sha256_file
-from model.config import QCNetConfig
+from model.checkpoint import CheckpointError, sha256_file
 from model.errors import InputError
 from model.online.predictor import Frame, OnlinePredictor, Prediction
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import check_base_variant, load_base
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 from model.variant import Variant, get_variant
 from pipeline.errors import ScenarioError
 from pipeline.online.scenes import record_frames

@@ -14,11 +14,12 @@ from pathlib import Path
 import lightning as L
 
 from model.base import BASE_KINDS, MMTRANS, QCNET
-from model.checkpoint import CheckpointError, read_checkpoint, save_base
-from model.config import QCNetConfig
+from model.checkpoint import CheckpointError, read_checkpoint
 from model.errors import InputError
 from model.mmtrans.checkpoint import mmtrans_hparams, read_mmtrans_config, save_mmtrans
 from model.mmtrans.config import MMTransConfig
+from model.qcnet.checkpoint import save_base
+from model.qcnet.config import QCNetConfig
 from model.variant import Variant, get_variant
 from pipeline.files import atomic_copy
 from pipeline.options import add_shards, add_variant, data_path

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler, Subset
 
-from model.batch import collate
+from model.qcnet.batch import collate
 from model.variant import Variant
 from pipeline.shards.reader import WindowDataset
 
@@ -19,7 +19,7 @@ META_KEYS = ("scenario_id", "current_step", "total_steps")
 
 
 def collate_windows(scenes: Sequence[dict[str, np.ndarray]]) -> dict:
-    """``model.batch.collate`` plus the windows' scenario ids, current steps and scenario
+    """``model.qcnet.batch.collate`` plus the windows' scenario ids, current steps and scenario
     lengths (lists), and ``agent__steps_left`` [A]: the steps each agent's scenario has after
     its window's current step (the loss's endpoint)."""
     meta = {k: [s[k].item() for s in scenes] for k in META_KEYS}

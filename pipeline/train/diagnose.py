@@ -15,8 +15,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from model.checkpoint import load_base
 from model.metrics import collapse_flag
+from model.qcnet.checkpoint import load_base
 from model.variant import get_variant
 from pipeline.files import atomic_write
 from pipeline.options import add_shards, add_variant, spec_from_args

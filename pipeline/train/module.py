@@ -13,8 +13,6 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, Logger
 from torch import nn
 
-from model.config import QCNetConfig
-from model.losses import qcnet_loss
 from model.metrics import (
     collapse_flag,
     constant_velocity,
@@ -22,7 +20,9 @@ from model.metrics import (
     mode_coverage,
     to_agent_frame,
 )
-from model.qcnet import QCNet
+from model.qcnet.config import QCNetConfig
+from model.qcnet.losses import qcnet_loss
+from model.qcnet.network import QCNet
 from pipeline.shards.layout import SELECT_SPLIT
 
 FOCAL = TrackCategory.FOCAL_TRACK.value  # the agents validation scores

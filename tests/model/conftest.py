@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from qcnet_testing import CHECKPOINT, load_expected, load_features, synthetic_scene
 
-from model.checkpoint import load_base
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import load_base
+from model.qcnet.network import QCNet
 
 
 @pytest.fixture(scope="session")

@@ -9,12 +9,12 @@ from qcnet_testing import synthetic_scene
 
 from model.aggregation.checkpoint import init_from_base
 from model.aggregation.decoder import AggregationDecoder
-from model.batch import collate
-from model.config import QCNetConfig
-from model.losses import qcnet_loss
-from model.modules.decoder import DecoderInputs
 from model.online.incremental import map_batch
-from model.qcnet import QCNet
+from model.qcnet.batch import collate
+from model.qcnet.config import QCNetConfig
+from model.qcnet.losses import qcnet_loss
+from model.qcnet.modules.decoder import DecoderInputs
+from model.qcnet.network import QCNet
 from model.variant import V50_60
 from pipeline.online.scenes import synthetic_map
 

@@ -25,9 +25,9 @@ def test_base_outputs_equal_the_reference(tmp_path):
 
 
 def test_base_outputs_refuses_a_40_70_checkpoint(tmp_path):
-    from model.checkpoint import save_base
-    from model.config import QCNetConfig
-    from model.qcnet import QCNet
+    from model.qcnet.checkpoint import save_base
+    from model.qcnet.config import QCNetConfig
+    from model.qcnet.network import QCNet
     from model.variant import V40_70
 
     ckpt = save_base(QCNet(QCNetConfig.for_variant(V40_70, "small")), tmp_path / "b.ckpt")

@@ -11,7 +11,8 @@ from model.aggregation.checkpoint import (
     read_base_decoder,
     save_aggregation,
 )
-from model.checkpoint import CheckpointError, save_base
+from model.checkpoint import CheckpointError
+from model.qcnet.checkpoint import save_base
 
 PROVENANCE = {"variant": "50_60", "base_sha256": "a" * 64, "cache_fingerprint": "c" * 64,
               "val_cache_fingerprint": "v" * 64}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from model.aggregation.losses import aggregation_loss
-from model.losses import agent_frame_targets, qcnet_loss
+from model.qcnet.losses import agent_frame_targets, qcnet_loss
 
 
 def test_equals_the_base_loss_on_its_own_batch(base, frames):

@@ -5,18 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.checkpoint import (
-    CheckpointError,
-    load_base,
-    read_base_config,
-    save_base,
-    write_checkpoint,
-)
-from model.config import QCNetConfig
+from model.checkpoint import CheckpointError, write_checkpoint
 from model.mmtrans.checkpoint import load_mmtrans, save_mmtrans
 from model.mmtrans.config import MMTransConfig
 from model.mmtrans.mmtransformer import MMTransformer
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import load_base, read_base_config, save_base
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 
 SMALL = MMTransConfig(hidden_dim=32, ff_dim=64, position_dim=16, summary_dim=32, head_dim=32,
                       subgraph_width=8)

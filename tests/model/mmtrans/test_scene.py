@@ -9,12 +9,12 @@ import pytest
 import torch
 from av1_testing import AGENT_ID, LATE_ID, OTHER_ID, write_city_map, write_sequence
 
-from model.batch import collate
 from model.errors import InputError
 from model.mmtrans import scene as mmscene
 from model.mmtrans.config import MMTransConfig
 from model.mmtrans.mmtransformer import MMTransformer
 from model.mmtrans.scene import SceneRules, build_scenes, resample
+from model.qcnet.batch import collate
 from model.variant import VAV1
 from pipeline.av1.reader import read_city_map, read_sequence
 from pipeline.shards.av1_record import to_record

@@ -8,7 +8,7 @@ import torch
 from model.aggregation.decoder import AggregationDecoder
 from model.metrics import to_agent_frame
 from model.online.predictor import OnlinePredictor, Prediction
-from model.qcnet import QCNet
+from model.qcnet.network import QCNet
 from model.variant import Variant
 from pipeline.aggregation.frames import assemble, frame_batches
 from pipeline.online.scenes import record_frames

@@ -9,7 +9,7 @@ from device_testing import DeviceAudit
 
 from model.aggregation.decoder import AggregationDecoder
 from model.online.predictor import OnlinePredictor
-from model.qcnet import QCNet
+from model.qcnet.network import QCNet
 from model.variant import Variant
 from pipeline.online.scenes import synthetic_drive, synthetic_map
 

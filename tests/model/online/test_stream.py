@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model.online.predictor import Frame, FrameError, OnlinePredictor
-from model.qcnet import QCNet
+from model.qcnet.network import QCNet
 from pipeline.online.scenes import synthetic_drive, synthetic_map
 
 

@@ -14,9 +14,9 @@ from model.aggregation.checkpoint import (
     load_aggregation,
     read_base_decoder,
 )
+from model.aggregation.proposal import ProposalAggregation
 from model.checkpoint import sha256_file
 from model.errors import InputError
-from model.mmtrans.aggregation import ProposalAggregation
 from model.variant import VAV1
 from pipeline.cache.reader import QueryCache
 from pipeline.cli import main

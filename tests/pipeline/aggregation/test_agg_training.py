@@ -7,8 +7,9 @@ import torch
 
 from model.aggregation.checkpoint import ProvenanceError, load_aggregation, read_base_decoder
 from model.aggregation.losses import aggregation_loss
-from model.checkpoint import save_base, sha256_file
-from model.modules import encoder as encoder_module
+from model.checkpoint import sha256_file
+from model.qcnet.checkpoint import save_base
+from model.qcnet.modules import encoder as encoder_module
 from pipeline.aggregation.command import fit
 from pipeline.aggregation.module import AggregationModule, CacheDataModule
 from pipeline.cache.dataset import RankedCacheDataset

@@ -16,7 +16,7 @@ from model.aggregation.checkpoint import init_from_base
 from model.aggregation.decoder import AggregationDecoder
 from model.errors import InputError
 from model.online.predictor import OnlinePredictor
-from model.qcnet import QCNet
+from model.qcnet.network import QCNet
 from model.variant import Variant
 from pipeline.bench.online import SETTINGS, compare, run_streams
 from pipeline.cli import main

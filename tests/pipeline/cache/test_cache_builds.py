@@ -12,11 +12,11 @@ import torch
 import zarr
 from cache_testing import TEST_CONFIG, cache_args
 
-from model.batch import collate
-from model.checkpoint import save_base
-from model.config import QCNetConfig
-from model.frames import encode_frames, restart_steps, union_window
-from model.qcnet import QCNet
+from model.qcnet.batch import collate
+from model.qcnet.checkpoint import save_base
+from model.qcnet.config import QCNetConfig
+from model.qcnet.frames import encode_frames, restart_steps, union_window
+from model.qcnet.network import QCNet
 from model.variant import V40_70, V50_60, Variant, get_variant
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cli import main

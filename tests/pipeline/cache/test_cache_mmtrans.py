@@ -12,11 +12,11 @@ import torch
 from av1_testing import small_mmtrans_config
 from cache_testing import checksums
 
-from model.batch import collate
 from model.errors import InputError
 from model.mmtrans.checkpoint import save_mmtrans
 from model.mmtrans.mmtransformer import MMTransformer
 from model.mmtrans.modes import mode_features
+from model.qcnet.batch import collate
 from model.variant import VAV1
 from pipeline.cache.reader import QueryCache, expected_provenance
 from pipeline.cache.store import DECODER_INPUT_FIELDS

@@ -10,9 +10,9 @@ import torch
 import zarr
 from cache_testing import make_base
 
-from model.batch import collate
-from model.checkpoint import load_base
 from model.metrics import displacement_metrics
+from model.qcnet.batch import collate
+from model.qcnet.checkpoint import load_base
 from model.variant import V40_70, V50_60
 from pipeline.cache.reader import QueryCache, base_outputs, expected_provenance
 from pipeline.cache.store import CacheFormatError, CacheMismatchError

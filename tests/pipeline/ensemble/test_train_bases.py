@@ -7,8 +7,9 @@ import argparse
 import pytest
 from av2_testing import train_val_shards
 
-from model.checkpoint import load_base, sha256_file
+from model.checkpoint import sha256_file
 from model.errors import InputError
+from model.qcnet.checkpoint import load_base
 from pipeline.cli import main
 from pipeline.ensemble import train_bases
 from pipeline.ensemble.members import forwarded

@@ -60,9 +60,9 @@ def test_eval_val_reports_table_viii_rows_with_av1_metrics(mmtrans_base, mmtrans
 
 def test_eval_val_refuses_a_qcnet_base_for_the_mmtrans_cache(mmtrans_base, mmtrans_caches,
                                                              decoders, tmp_path):
-    from model.checkpoint import save_base
-    from model.config import QCNetConfig
-    from model.qcnet import QCNet
+    from model.qcnet.checkpoint import save_base
+    from model.qcnet.config import QCNetConfig
+    from model.qcnet.network import QCNet
 
     qcnet = save_base(QCNet(QCNetConfig.for_variant(VAV1)), tmp_path / "qcnet.ckpt")
     args = eval_args(mmtrans_base, mmtrans_caches, tmp_path, decoders)

@@ -13,8 +13,9 @@ from av2_testing import replicate_fixtures, tiny_base_config
 
 from model.aggregation.checkpoint import init_from_base, read_base_decoder, save_aggregation
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import save_base, sha256_file
-from model.qcnet import QCNet
+from model.checkpoint import sha256_file
+from model.qcnet.checkpoint import save_base
+from model.qcnet.network import QCNet
 from model.variant import BENCHMARK_OBSERVED, V40_70, V50_60
 from pipeline.cache.store import CacheMismatchError
 from pipeline.cli import main

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from model.aggregation.decoder import AggregationDecoder
-from model.config import QCNetConfig
+from model.qcnet.config import QCNetConfig
 from model.variant import V50_60
 from pipeline.evaluate.diagnostics import (
     base_coverage,

@@ -11,9 +11,10 @@ import torch
 from av2_testing import replicate_fixtures, tiny_base_config
 
 from model.aggregation.checkpoint import ProvenanceError, check_ensemble, load_aggregation
-from model.checkpoint import save_base, sha256_file
+from model.checkpoint import sha256_file
 from model.errors import InputError
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import save_base
+from model.qcnet.network import QCNet
 from model.variant import V50_60
 from pipeline.cache.reader import QueryCache, cache_fingerprint
 from pipeline.cache.store import cache_path

@@ -13,8 +13,9 @@ from shared_fixtures import require
 
 from model.aggregation.checkpoint import init_from_base, save_aggregation
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import save_base, sha256_file
-from model.qcnet import QCNet
+from model.checkpoint import sha256_file
+from model.qcnet.checkpoint import save_base
+from model.qcnet.network import QCNet
 from model.variant import V50_60
 from pipeline.cli import main
 

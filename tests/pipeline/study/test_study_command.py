@@ -17,9 +17,10 @@ from model.aggregation.checkpoint import (
     save_aggregation,
 )
 from model.aggregation.decoder import AggregationDecoder
-from model.checkpoint import save_base, sha256_file
+from model.checkpoint import sha256_file
 from model.errors import InputError
-from model.qcnet import QCNet
+from model.qcnet.checkpoint import save_base
+from model.qcnet.network import QCNet
 from model.variant import V50_60
 from pipeline.cli import main
 from pipeline.study.command import StudySpec, evaluate_study, limit_frames

@@ -15,8 +15,9 @@ import pytest
 import torch
 from av2_testing import train_val_shards
 
-from model.checkpoint import CheckpointError, load_base
-from model.config import QCNetConfig
+from model.checkpoint import CheckpointError
+from model.qcnet.checkpoint import load_base
+from model.qcnet.config import QCNetConfig
 from model.variant import TOTAL_STEPS, V50_60, VAV1
 from pipeline.cli import main
 from pipeline.train import command

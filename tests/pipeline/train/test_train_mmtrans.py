@@ -9,9 +9,10 @@ import torch
 from av1_testing import write_city_map, write_sequence
 
 from model.base import MMTRANS
-from model.checkpoint import CheckpointError, load_base
+from model.checkpoint import CheckpointError
 from model.errors import InputError
 from model.mmtrans.checkpoint import load_mmtrans
+from model.qcnet.checkpoint import load_base
 from pipeline.cli import main
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from model.config import (
+from model.geometry import angle_between, norm2d, unit_vector, wrap_angle
+from model.qcnet.config import (
     NUM_PL2PL_TYPES,
     NUM_POINT_SIDES,
     NUM_POINT_TYPES,
@@ -13,9 +14,8 @@ from model.config import (
     NUM_POLYGON_TYPES,
     QCNetConfig,
 )
-from model.geometry import angle_between, norm2d, unit_vector, wrap_angle
-from model.graph import MAX_NEIGHBORS, coalesce_max, radius_graph
-from model.layers import AttentionLayer, FourierEmbedding
+from model.qcnet.graph import MAX_NEIGHBORS, coalesce_max, radius_graph
+from model.qcnet.layers import AttentionLayer, FourierEmbedding
 
 
 def relative_pose(
@@ -62,7 +62,7 @@ class MapEncoder(nn.Module):
         self.pl2pl_layers = nn.ModuleList(layer(False) for _ in range(config.num_map_layers))
 
     def forward(self, batch: dict) -> Tensor:
-        """Batch (see ``model.batch.collate``) -> polygon encodings ``x_pl`` [P, H]."""
+        """Batch (see ``model.qcnet.batch.collate``) -> polygon encodings ``x_pl`` [P, H]."""
         pos_pt = batch["map_point__position"][:, :2]
         orient_pt = batch["map_point__orientation"]
         pos_pl = batch["map_polygon__position"][:, :2]

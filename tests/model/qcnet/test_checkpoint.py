@@ -9,9 +9,10 @@ import torch
 from qcnet_testing import CHECKPOINT, PARITY_DIR
 from shared_fixtures import require
 
-from model.checkpoint import CheckpointError, load_base, save_base, sha256_file
-from model.config import QCNetConfig
-from model.qcnet import QCNet
+from model.checkpoint import CheckpointError, sha256_file
+from model.qcnet.checkpoint import load_base, save_base
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 from model.variant import V40_70, V50_60
 
 ALIASED_LAYERS = (

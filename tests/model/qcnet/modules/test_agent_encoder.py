@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from model.modules.agent_encoder import temporal_edges
+from model.qcnet.modules.agent_encoder import temporal_edges
 
 
 def test_temporal_edges_match_brute_force():
@@ -25,9 +25,9 @@ def test_temporal_edges_match_brute_force():
 def test_skipping_steps_outside_the_receptive_field_changes_no_output(features, monkeypatch):
     from qcnet_testing import AUSTIN
 
-    from model.batch import collate
-    from model.config import QCNetConfig
-    from model.qcnet import QCNet
+    from model.qcnet.batch import collate
+    from model.qcnet.config import QCNetConfig
+    from model.qcnet.network import QCNet
     from model.variant import V50_60
 
     config = QCNetConfig.for_variant(V50_60, "small")

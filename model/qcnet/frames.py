@@ -35,10 +35,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from model.batch import collate, to_device
-from model.budget import plan_batches, window_edges
-from model.config import QCNetConfig
-from model.qcnet import QCNet
+from model.qcnet.batch import collate, to_device
+from model.qcnet.budget import plan_batches, window_edges
+from model.qcnet.config import QCNetConfig
+from model.qcnet.network import QCNet
 
 
 def restart_steps(config: QCNetConfig) -> range:
@@ -115,7 +115,7 @@ def encode_frames(model: QCNet, windows: Sequence[dict], device: torch.device | 
     The scene encoding is what ``model.encoder`` gives the collated windows wherever the
     decoder reads it: ``x_pl`` [M*P, H] and, at each window's last ``t2m`` steps, ``x_a``
     [sum A, T, H] (earlier steps are zeros). The restarted prefixes are encoded in batches
-    of at most ``batch_edges`` encoder edges (``model.budget``; None: all in one).
+    of at most ``batch_edges`` encoder edges (``model.qcnet.budget``; None: all in one).
     """
     timing = timing if timing is not None else FrameTiming()
     config = model.config

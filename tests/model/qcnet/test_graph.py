@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-import model.graph as graph
-from model.graph import (
+import model.qcnet.graph as graph
+from model.qcnet.graph import (
     coalesce_max,
     radius_graph,
     radius_search,

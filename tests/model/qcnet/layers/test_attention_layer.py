@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from model.layers.attention_layer import AttentionLayer
+from model.qcnet.layers.attention_layer import AttentionLayer
 
 
 def dense_reference(layer: AttentionLayer, x_src, x_dst, edges, r):
@@ -35,7 +35,7 @@ def dense_reference(layer: AttentionLayer, x_src, x_dst, edges, r):
 
 
 def test_bipartite_with_replicas_and_isolated_destinations(monkeypatch):
-    import model.layers.attention_layer as module
+    import model.qcnet.layers.attention_layer as module
 
     monkeypatch.setattr(module, "_BLOCK_EDGES", 16)  # several edge blocks
     torch.manual_seed(0)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from model.config import QCNetConfig
-from model.modules.decoder import QCNetDecoder
-from model.modules.encoder import QCNetEncoder
+from model.qcnet.config import QCNetConfig
+from model.qcnet.modules.decoder import QCNetDecoder
+from model.qcnet.modules.encoder import QCNetEncoder
 
 
 class QCNet(nn.Module):
@@ -23,7 +23,7 @@ class QCNet(nn.Module):
         self.decoder = QCNetDecoder(config)
 
     def forward(self, batch: dict) -> dict[str, Tensor]:
-        """Collated batch (``model.batch.collate``) -> outputs.
+        """Collated batch (``model.qcnet.batch.collate``) -> outputs.
 
         Returns x_a [A, T, H], x_pl [P, H], mode_queries [A, K, H], loc_propose,
         scale_propose, loc_refine, scale_refine [A, K, F, 2] (each agent's frame at step

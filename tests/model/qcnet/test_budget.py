@@ -6,10 +6,10 @@ import numpy as np
 import torch
 from av2_testing import tiny_base_config
 
-from model.budget import plan_batches, window_edges
-from model.config import QCNetConfig
-from model.frames import encode_frames, restart_steps
-from model.qcnet import QCNet
+from model.qcnet.budget import plan_batches, window_edges
+from model.qcnet.config import QCNetConfig
+from model.qcnet.frames import encode_frames, restart_steps
+from model.qcnet.network import QCNet
 from model.variant import V50_60
 from pipeline.cache.writer import PartBuilder
 from pipeline.online.scenes import dense_windows

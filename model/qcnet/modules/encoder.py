@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from model.config import QCNetConfig
-from model.modules.agent_encoder import AgentEncoder
-from model.modules.map_encoder import MapEncoder
+from model.qcnet.config import QCNetConfig
+from model.qcnet.modules.agent_encoder import AgentEncoder
+from model.qcnet.modules.map_encoder import MapEncoder
 
 
 class QCNetEncoder(nn.Module):

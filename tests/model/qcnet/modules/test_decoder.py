@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from qcnet_testing import AUSTIN
 
-from model.batch import collate
-from model.modules.decoder import DecoderInputs
+from model.qcnet.batch import collate
+from model.qcnet.modules.decoder import DecoderInputs
 
 
 def test_encoder_and_decoder_can_run_separately(reference_model, features):

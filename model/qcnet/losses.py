@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from model.config import QCNetConfig
+from model.qcnet.config import QCNetConfig
 
 # Scales are >= 0.1 by construction; the clamp only guards the log in value.
 _MIN_SCALE = 1e-6

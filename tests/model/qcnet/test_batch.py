@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.batch import collate, to_device
+from model.qcnet.batch import collate, to_device
 
 
 def test_collate_offsets_and_batch_vectors(make_scene):

@@ -6,7 +6,7 @@ import pytest
 import torch
 from qcnet_testing import SCENARIO_IDS
 
-from model.batch import collate
+from model.qcnet.batch import collate
 
 OUTPUT_KEYS = (
     "x_a", "x_pl", "mode_queries", "loc_propose", "scale_propose", "loc_refine",

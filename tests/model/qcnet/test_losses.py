@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.config import QCNetConfig
-from model.losses import agent_frame_targets, qcnet_loss
+from model.qcnet.config import QCNetConfig
+from model.qcnet.losses import agent_frame_targets, qcnet_loss
 from model.variant import TOTAL_STEPS
 
 T, F, K = 5, 6, 3

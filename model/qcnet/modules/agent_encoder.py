@@ -9,11 +9,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from model.config import NUM_AGENT_TYPES, QCNetConfig
 from model.geometry import angle_between, norm2d, unit_vector
-from model.graph import MAX_NEIGHBORS, radius_graph, radius_search
-from model.layers import AttentionLayer, FourierEmbedding
-from model.modules.map_encoder import relative_pose
+from model.qcnet.config import NUM_AGENT_TYPES, QCNetConfig
+from model.qcnet.graph import MAX_NEIGHBORS, radius_graph, radius_search
+from model.qcnet.layers import AttentionLayer, FourierEmbedding
+from model.qcnet.modules.map_encoder import relative_pose
 
 
 def temporal_edges(mask: Tensor, span: int) -> Tensor:
@@ -63,7 +63,7 @@ class AgentEncoder(nn.Module):
         Steps before ``config.first_encoded_step`` lie outside every output's receptive
         field; they are not encoded and come back as zeros. ``history`` and ``first``
         (default: T and that step) encode the batch's steps ``first .. history-1`` instead,
-        as if its windows had ``history`` steps: ``model.frames`` encodes the union of a
+        as if its windows had ``history`` steps: ``model.qcnet.frames`` encodes the union of a
         scenario's frame windows and the start of a window that way.
         """
         cfg = self.config

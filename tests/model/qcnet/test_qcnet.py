@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 from qcnet_testing import AUSTIN
 
-from model.batch import collate
-from model.config import QCNetConfig
-from model.losses import qcnet_loss
-from model.qcnet import QCNet
+from model.qcnet.batch import collate
+from model.qcnet.config import QCNetConfig
+from model.qcnet.losses import qcnet_loss
+from model.qcnet.network import QCNet
 from model.variant import V40_70, V50_60
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from model.config import QCNetConfig
+from model.qcnet.config import QCNetConfig
 from model.variant import V40_70, V50_60
 
 REFERENCE_HPARAMS = {

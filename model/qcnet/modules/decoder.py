@@ -14,10 +14,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.config import QCNetConfig
-from model.graph import MAX_NEIGHBORS, radius_search
-from model.layers import AttentionLayer, FourierEmbedding, MLPLayer
-from model.modules.map_encoder import relative_pose
+from model.qcnet.config import QCNetConfig
+from model.qcnet.graph import MAX_NEIGHBORS, radius_search
+from model.qcnet.layers import AttentionLayer, FourierEmbedding, MLPLayer
+from model.qcnet.modules.map_encoder import relative_pose
 
 
 @dataclass

@@ -18,8 +18,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from model.config import QCNetConfig
-from model.graph import MAX_NEIGHBORS
+from model.qcnet.config import QCNetConfig
+from model.qcnet.graph import MAX_NEIGHBORS
 
 #: Default edges per base forward. Keeps one CPU worker with the ``full`` base under about
 #: 4 GiB on the densest AV2 scenes (190 agents, 169 polygons): see docs/design.md, "Memory".

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from model.layers.fourier_embedding import FourierEmbedding
+from model.qcnet.layers.fourier_embedding import FourierEmbedding
 
 
 def per_dimension(fe: FourierEmbedding, c: torch.Tensor, cats) -> torch.Tensor:

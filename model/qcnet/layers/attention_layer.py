@@ -7,7 +7,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from model.graph import segment_softmax
+from model.qcnet.graph import segment_softmax
 
 # Edges per block in the attention loops (divided by the number of destination replicas).
 _BLOCK_EDGES = 4096

@@ -1,0 +1,2 @@
+"""QCNet (Zhou et al., CVPR 2023), the first base network: the reference's architecture and
+checkpoint layout."""
