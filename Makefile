@@ -25,6 +25,9 @@ CONFIG ?= small
 AGG ?= add
 AGGS ?= add mean cross_attn
 BASE_CKPT ?= $(CKPTS)/base-$(VARIANT)-$(CONFIG)-s2023/base.ckpt
+# The share of train carved into `select`, the split checkpoints are chosen on, so that no
+# default chooses an epoch on the val it reports (0 carves none: train-agg then warns).
+SELECT_FRACTION ?= 0.1
 # Extra options per stage (the demo sizes its run with these).
 SYNTH_ARGS ?=
 TRAIN_BASE_ARGS ?=
@@ -64,7 +67,7 @@ synth-report: $(STAMP)
 	$(TEMPENS) synth-report --root $(AV2_ROOT)
 
 shards: $(STAMP)
-	$(TEMPENS) shards --root $(AV2_ROOT) --out $(SHARDS)
+	$(TEMPENS) shards --root $(AV2_ROOT) --out $(SHARDS) --select-fraction $(SELECT_FRACTION)
 
 # The small recipe's budget assumes two CPU processes (Lightning DDP over gloo); on GPUs:
 #   make train-base CONFIG=full BASE_DEVICES="--accelerator gpu --devices 8"

@@ -1,6 +1,6 @@
 """What the stages see of a frozen base, whatever its kind (QCNet or mmTransformer).
 
-A stage reads a base checkpoint through ``base_info`` (its kind, its architecture's
+A stage reads a base checkpoint through ``base_card`` (its kind, its architecture's
 hyperparameters as a cache's provenance records them, and the shapes it produces) and runs
 it through the kind's own code: QCNet's encoder and decoder (``model.qcnet.network``), mmTrans's
 scenes and proposals (``model.mmtrans.modes``). Only the kind's checkpoint format, its
@@ -11,7 +11,8 @@ training loop and the evaluation are shared.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -25,7 +26,7 @@ from model.variant import Variant
 
 
 @dataclass(frozen=True)
-class BaseInfo:
+class BaseCard:
     """A base checkpoint as the stages need it, read without building the model."""
 
     kind: str  # model.base.BASE_KINDS
@@ -35,6 +36,24 @@ class BaseInfo:
     num_modes: int  # K
     feature_dim: int  # D of the mode features a cache stores per frame and mode
     config: Any  # QCNetConfig or MMTransConfig
+    regions: torch.Tensor | None = field(default=None, compare=False)  # mmTrans's [M, 2]
+
+    @classmethod
+    def from_hparams(cls, hparams: Mapping[str, Any], source: str | os.PathLike) -> BaseCard:
+        """The card of a checkpoint's ``hyper_parameters`` (``CheckpointError`` if unusable)."""
+        hparams = dict(hparams)
+        kind = checkpoint_kind({"state_dict": {}, "hyper_parameters": hparams}, source)
+        if kind == MMTRANS:
+            config, regions = read_mmtrans_config(hparams, source)
+            return cls(MMTRANS, mmtrans_hparams(config, regions), config.history_steps,
+                       config.future_steps, config.num_modes, config.proposal_dim, config,
+                       regions)
+        try:
+            config = QCNetConfig.from_hparams(hparams)
+        except (TypeError, ValueError) as err:
+            raise CheckpointError(f"{source}: unusable hyper_parameters: {err}") from err
+        return cls(QCNET, config.to_hparams(), config.num_historical_steps,
+                   config.num_future_steps, config.num_modes, config.hidden_dim, config)
 
     def check_variant(self, variant: Variant, source: str | os.PathLike) -> None:
         """Raise ``BaseMismatchError`` unless the base runs ``variant``'s windows."""
@@ -50,35 +69,20 @@ class BaseInfo:
                 f"{want[2]} modes of {want[1]}")
 
 
-def info_from_hparams(hparams: dict[str, Any], source: str | os.PathLike) -> BaseInfo:
-    """``BaseInfo`` from a checkpoint's ``hyper_parameters`` (``CheckpointError`` if unusable)."""
-    kind = checkpoint_kind({"state_dict": {}, "hyper_parameters": hparams}, source)
-    if kind == MMTRANS:
-        config, regions = read_mmtrans_config(hparams, source)
-        return BaseInfo(MMTRANS, mmtrans_hparams(config, regions), config.history_steps,
-                        config.future_steps, config.num_modes, config.proposal_dim, config)
-    try:
-        config = QCNetConfig.from_hparams(hparams)
-    except (TypeError, ValueError) as err:
-        raise CheckpointError(f"{source}: unusable hyper_parameters: {err}") from err
-    return BaseInfo(QCNET, config.to_hparams(), config.num_historical_steps,
-                    config.num_future_steps, config.num_modes, config.hidden_dim, config)
-
-
-def base_info(path: str | os.PathLike, variant: Variant | None = None) -> BaseInfo:
+def base_card(path: str | os.PathLike, variant: Variant | None = None) -> BaseCard:
     """The base checkpoint at ``path``, checked against ``variant`` when given."""
     ckpt = read_checkpoint(path, trusted=False)
     checkpoint_kind(ckpt, path)
-    info = info_from_hparams(dict(ckpt["hyper_parameters"]), path)
+    card = BaseCard.from_hparams(ckpt["hyper_parameters"], path)
     if variant is not None:
-        info.check_variant(variant, path)
-    return info
+        card.check_variant(variant, path)
+    return card
 
 
 def load_frozen(path: str | os.PathLike, variant: Variant | None = None
-                ) -> tuple[torch.nn.Module, BaseInfo]:
+                ) -> tuple[torch.nn.Module, BaseCard]:
     """The base at ``path`` built and loaded strictly, in eval mode on CPU, with its info."""
-    info = base_info(path, variant)
-    if info.kind == MMTRANS:
-        return load_mmtrans(path)[0], info
-    return load_base(path), info
+    card = base_card(path, variant)
+    if card.kind == MMTRANS:
+        return load_mmtrans(path)[0], card
+    return load_base(path), card

@@ -17,7 +17,6 @@ from av2_testing import FIXTURES, tiny_base_config
 from shared_fixtures import require
 
 from model.aggregation.checkpoint import (
-    check_aggregation,
     init_from_base,
     load_aggregation,
     save_aggregation,
@@ -81,16 +80,16 @@ def test_check_names_both_sides() -> None:
 
 
 def test_aggregation_checked_against_base_and_variant(ckpts: dict[str, Path]) -> None:
-    _, hparams = load_aggregation(ckpts["agg50"])
-    check_aggregation(hparams, "agg.ckpt", tiny_base_config(V50_60), V50_60)
+    _, card = load_aggregation(ckpts["agg50"])
+    card.check_fits(tiny_base_config(V50_60), V50_60, "agg.ckpt")
     with pytest.raises(BaseMismatchError, match="trained for variant 50_60.*runs variant 40_70"):
-        check_aggregation(hparams, "agg.ckpt", tiny_base_config(V40_70), V40_70)
+        card.check_fits(tiny_base_config(V40_70), V40_70, "agg.ckpt")
     wider = dataclasses.replace(tiny_base_config(V50_60), hidden_dim=32)
     with pytest.raises(BaseMismatchError, match="hidden_dim=16 \\(base has 32\\)"):
-        check_aggregation(hparams, "agg.ckpt", wider, V50_60)
-    wrong = {**hparams, "variant": "40_70"}
+        card.check_fits(wider, V50_60, "agg.ckpt")
+    wrong = dataclasses.replace(card, variant="40_70")
     with pytest.raises(BaseMismatchError, match="decoder's base predicts 60 steps from 50"):
-        check_aggregation(wrong, "agg.ckpt", tiny_base_config(V40_70), V40_70)
+        wrong.check_fits(tiny_base_config(V40_70), V40_70, "agg.ckpt")
 
 
 def test_cache_queries(ckpts, tmp_path, no_forward) -> None:

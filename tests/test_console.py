@@ -397,8 +397,8 @@ def check_cache_ensemble(t: Tree) -> None:
 
 
 def check_train_agg(t: Tree) -> None:
-    _, hparams = load_aggregation(t.agg_ckpt, expect_base_sha=sha256_file(t.base_ckpt))
-    assert (hparams["agg"], hparams["variant"], hparams["select_split"]) == (
+    _, card = load_aggregation(t.agg_ckpt, expect_base_sha=sha256_file(t.base_ckpt))
+    assert (card.agg, card.variant, card.select_split) == (
         "add", "40_70", "val")
 
 

@@ -72,3 +72,11 @@ def test_make_cache_queries_caches_select_when_the_shards_have_it(tmp_path, carv
     assert splits == (["train", "select", "val"] if carved else ["train", "val"])
     for call in calls:
         command_parser("cache-queries").parse_args(call[1:])
+
+
+def test_make_shards_carves_select_so_the_later_stages_choose_on_it():
+    """`make shards` carves `select` from train, so `make cache-queries` caches it and
+    `make train-agg` (and train-base) choose their epoch on it, not on val."""
+    (call,) = tempens_lines("shards")
+    assert float(call[call.index("--select-fraction") + 1]) > 0
+    command_parser("shards").parse_args(call[1:])

@@ -56,3 +56,15 @@ def test_tracked_checkpoints_are_weights_only():
         if keys - WEIGHTS_ONLY:
             heavy.append((str(path.relative_to(ROOT)), sorted(keys - WEIGHTS_ONLY)))
     assert heavy == []
+
+
+def test_every_shipped_decoder_reads_through_its_card():
+    """Decoders shipped before the card had a version load through its one converter."""
+    from model.aggregation.card import CARD_VERSION
+    from model.aggregation.checkpoint import load_aggregation
+
+    decoders = [p for p in tracked() if p.name == "agg.ckpt" and p.is_file()]
+    assert decoders, "no shipped decoder"
+    for path in decoders:
+        _, card = load_aggregation(path)
+        assert card.card_version == CARD_VERSION and card.base.kind in ("qcnet", "mmtrans")

@@ -27,21 +27,11 @@ from pathlib import Path
 import lightning as L
 from torch import Tensor
 
-from model.aggregation.checkpoint import (
-    ENSEMBLE_DEFAULTS,
-    ENSEMBLE_INPUTS,
-    INPUTS,
-    check_aggregation,
-    check_ensemble,
-    check_provenance,
-    init_from_base,
-    read_base_decoder,
-    save_aggregation,
-)
+from model.aggregation.card import ENSEMBLE_INPUTS, INPUTS, DecoderCard
+from model.aggregation.checkpoint import init_from_base, read_base_decoder, save_aggregation
 from model.aggregation.decoder import AGGREGATIONS, INJECTIONS
 from model.aggregation.proposal import AGGREGATIONS as MMTRANS_AGGS
 from model.base import QCNET
-from model.bases import info_from_hparams
 from model.checkpoint import read_checkpoint, sha256_file
 from model.errors import InputError
 from model.variant import Variant, get_variant
@@ -55,6 +45,7 @@ from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root,
 from pipeline.options import add_base_ckpt, add_cache, add_variant, data_path, spec_from_args
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.train.module import (
+    Optimiser,
     add_select_argument,
     add_trainer_arguments,
     choose_select_split,
@@ -135,9 +126,11 @@ def open_split(root: Path, variant: Variant, split: str, base_sha: str, batch_si
                                 member_shas=member_shas, **options), fingerprints
 
 
-def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, out: Path,
-        resume: bool = False, **trainer_args) -> dict[str, float]:
-    """Train from the base decoder weights (or resume ``out``), write ``out/agg.ckpt``.
+def fit(card: DecoderCard, optim: Optimiser, base_state: Mapping[str, Tensor],
+        data: CacheDataModule, out: Path, resume: bool = False, **trainer_args
+        ) -> dict[str, float]:
+    """Train the decoder ``card`` describes from the base decoder weights (or resume ``out``),
+    write ``out/agg.ckpt``.
 
     ``trainer_args`` go to ``L.Trainer`` (accelerator, devices, max_steps, ...). Returns the
     validation metrics of the last epoch and, as ``val_minFDE_best``, the best one's.
@@ -146,19 +139,14 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
     resume = resume and last.exists()
     if resume:
         # Lightning would restore the weights silently; they must come from the same inputs.
-        previous = read_checkpoint(last, trusted=True)["hyper_parameters"]
-        ensemble = {**ENSEMBLE_DEFAULTS, **hparams}
-        check_provenance(previous, str(last), hparams["base_sha256"],
-                         hparams["cache_fingerprint"], ensemble["input"])
-        check_ensemble(previous, str(last), ensemble["ensemble"])
-        check_aggregation(previous, last, info_from_hparams(hparams["base_hparams"], last),
-                          get_variant(hparams["variant"]))
+        state = read_checkpoint(last, trusted=True)["hyper_parameters"]
+        card.check_resumes(DecoderCard.from_hparams(state, last), last)
     checkpoints, saving, loggers = run_outputs(out)
-    trainer_args = {"max_epochs": hparams["T_max"], "log_every_n_steps": 10, **trainer_args}
+    trainer_args = {"max_epochs": optim.epochs, "log_every_n_steps": 10, **trainer_args}
     with quiet_training():
         trainer = L.Trainer(callbacks=saving, logger=loggers, deterministic=True,
                             reload_dataloaders_every_n_epochs=1, **trainer_args)
-        module = AggregationModule(hparams)
+        module = AggregationModule({**card.to_hparams(), **optim.to_hparams()})
         init_from_base(module.net, base_state)
         trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else None)
     best = checkpoints.best_model_path or str(last)
@@ -168,7 +156,7 @@ def fit(hparams: dict, base_state: Mapping[str, Tensor], data: CacheDataModule, 
     if checkpoints.best_model_score is not None:
         metrics["val_minFDE_best"] = float(checkpoints.best_model_score)
     if trainer.is_global_zero:
-        save_aggregation(best_module.net, out / "agg.ckpt", hparams)
+        save_aggregation(best_module.net, out / "agg.ckpt", card)
         (out / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True))
     return metrics
 
@@ -254,26 +242,24 @@ def train_agg(args: TrainAggSpec) -> Path:
                                   args.seed, args.max_train_samples, **ensemble)
     val, val_fps = open_split(*common, args.select_split, base_sha, args.batch_size,
                               args.num_workers, args.seed, **ensemble)
-    hparams = {
-        "agg": args.agg, "variant": variant.name, "base_sha256": base_sha,
-        "cache_fingerprint": train_fps[0], "val_cache_fingerprint": val_fps[0],
-        "input": args.input, "select_split": args.select_split, "agg_init": args.agg_init,
-        "inject": args.inject, "frame_dropout": args.frame_dropout,
-        "select_agents": args.select_agents,
+    card = DecoderCard(
+        agg=args.agg, variant=variant.name, base_hparams=base.hparams, base_sha256=base_sha,
+        cache_fingerprint=train_fps[0], val_cache_fingerprint=val_fps[0], input=args.input,
+        agg_init=args.agg_init, inject=args.inject, frame_dropout=args.frame_dropout,
+        select_split=args.select_split, select_agents=args.select_agents,
         # What the selection split is, not just its name: its shards' fingerprint.
-        "select_shard_fingerprint": QueryCache(
+        select_shard_fingerprint=QueryCache(
             cache_path(args.cache, variant, args.select_split)).attrs["shard_fingerprint"],
-        "ensemble": [{"name": member_name(c), "base_sha256": sha, "cache_fingerprint": t,
-                      "val_cache_fingerprint": v} for c, sha, t, v in zip(
-                          args.ensemble_base_ckpts, member_shas, train_fps[1:], val_fps[1:],
-                          strict=True)],
-        "base_hparams": base.hparams, "lr": args.lr, "weight_decay": args.weight_decay,
-        "T_max": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
-    }
+        seed=args.seed,
+        ensemble=tuple({"name": member_name(c), "base_sha256": sha, "cache_fingerprint": t,
+                        "val_cache_fingerprint": v} for c, sha, t, v in zip(
+                            args.ensemble_base_ckpts, member_shas, train_fps[1:], val_fps[1:],
+                            strict=True)))
     if warning:
         print(warning, file=sys.stderr)
-    metrics = fit(hparams, base_state, CacheDataModule(train, val, args.num_workers, args.seed),
-                  out, resume=args.resume, accelerator=args.accelerator, devices=args.devices,
+    metrics = fit(card, Optimiser(args.lr, args.weight_decay, args.epochs), base_state,
+                  CacheDataModule(train, val, args.num_workers, args.seed), out,
+                  resume=args.resume, accelerator=args.accelerator, devices=args.devices,
                   num_nodes=args.num_nodes)
     print(f"train-agg: {variant.name}/{kind}{args.agg} {args.epochs} epochs in "
           f"{time.perf_counter() - started:.0f} s; {args.select_split} minFDE "

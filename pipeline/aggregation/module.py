@@ -6,32 +6,35 @@ decoder inputs, the M frames' cached mode queries, ground truth), the decoder re
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from model.aggregation.batch import CacheBatch
+from model.aggregation.card import DecoderCard
 from model.aggregation.checkpoint import build_aggregation
 from model.metrics import displacement_metrics
 from pipeline.cache.dataset import RankedCacheDataset
-from pipeline.train.module import FOCAL, parameter_groups
+from pipeline.train.module import FOCAL, Optimiser, parameter_groups
 
 
 class AggregationModule(L.LightningModule):
-    """Trains an aggregation decoder (held as ``self.net``) with its base's loss: QCNet's
-    ``AggregationDecoder``, or mmTrans's ``ProposalAggregation``, as ``base_hparams`` say.
+    """Trains the aggregation decoder a ``DecoderCard`` describes (held as ``self.net``) with
+    its base's loss: QCNet's ``AggregationDecoder``, or mmTrans's ``ProposalAggregation``.
 
-    ``hparams``: agg, the ``PROVENANCE_KEYS``, ``base_hparams`` (the base's configuration,
-    whose optimiser fields are ignored) and this run's optimiser settings lr, weight_decay,
-    T_max (epochs of the cosine schedule).
+    ``hparams``: the card's (``DecoderCard.to_hparams``) and the ``Optimiser``'s, in one flat
+    dict, so that Lightning's checkpoints and logs record both.
     """
 
-    def __init__(self, hparams: dict):
+    def __init__(self, hparams: Mapping[str, Any]):
         super().__init__()
-        self.save_hyperparameters(hparams)
-        self.net = build_aggregation(hparams)
+        self.save_hyperparameters(dict(hparams))
+        self.card = DecoderCard.from_hparams(hparams, "hyper_parameters")
+        self.optim = Optimiser.from_hparams(hparams)
+        self.net = build_aggregation(self.card)
 
     def forward(self, batch: CacheBatch) -> dict[str, torch.Tensor]:
         return self.net(batch)
@@ -64,7 +67,7 @@ class AggregationModule(L.LightningModule):
         cached latest-frame trajectories and logits). The focal agents are scored, or with
         ``select_agents`` "cached" every agent the selection cache holds."""
         scored = batch.category == FOCAL
-        if self.hparams.get("select_agents", "focal") == "cached":
+        if self.card.select_agents == "cached":
             scored = torch.ones_like(scored)
         keep = scored & batch.gt_mask.any(dim=-1)
         gt, mask = batch.gt[keep], batch.gt_mask[keep]
@@ -74,10 +77,10 @@ class AggregationModule(L.LightningModule):
         return metrics
 
     def configure_optimizers(self):
-        hp = self.hparams
-        optimizer = torch.optim.AdamW(parameter_groups(self.net, hp["weight_decay"]),
-                                      lr=hp["lr"])
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=hp["T_max"])
+        optimizer = torch.optim.AdamW(parameter_groups(self.net, self.optim.weight_decay),
+                                      lr=self.optim.lr)
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer,
+                                                               T_max=self.optim.epochs)
         return [optimizer], [scheduler]
 
 

@@ -29,7 +29,7 @@ from zarr.core.sync import sync
 
 from model.aggregation.batch import CacheBatch
 from model.base import kind_of
-from model.bases import base_info
+from model.bases import base_card
 from model.checkpoint import sha256_file
 from model.qcnet.modules.decoder import DecoderInputs, QCNetDecoder
 from model.variant import Variant
@@ -55,7 +55,7 @@ from pipeline.shards.reader import ShardStore
 def expected_provenance(base_ckpt: Path | str, shards: Path | str, split: str,
                         variant: Variant) -> dict:
     """The provenance a cache of ``variant``/``split`` built from these inputs must have."""
-    hparams = base_info(base_ckpt).hparams
+    hparams = base_card(base_ckpt).hparams
     fingerprint = ShardStore(shards, split).fingerprint
     return provenance(variant, split, sha256_file(base_ckpt), hparams, fingerprint)
 

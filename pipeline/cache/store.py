@@ -33,7 +33,7 @@ valid_nbr                 [N]                 nbr    valid at T-1
 x_pl, pos_pl, orient_pl   [P, D], [P, 2], [P] pl     polygon embeddings and poses
 ========================  ==================  =====  ==========================================
 
-A cache of an mmTransformer base (``base_hparams["base"] == "mmtrans"``) holds the same
+A cache of an mmTransformer base (its ``base_hparams`` name the base ``mmtrans``) holds the same
 per-sample mode fields, its proposal features [M, K, 2H] as ``mode_queries``, and of the
 latest frame only ``pos_hist``, ``head_hist``, ``mask_hist`` over the last two steps
 (``stored_fields``): its aggregation decoder reads no scene. Its scenes have no rows.
@@ -175,7 +175,7 @@ def first_difference(stored: dict, expected: dict, keys: tuple[str, ...] | None 
 def provenance(variant: Variant, split: str, base_sha256: str, base_hparams: dict[str, Any],
                shard_fingerprint: str) -> dict[str, Any]:
     """What a cache is built from, as its root attrs record it (``PROVENANCE_KEYS``);
-    ``base_hparams`` is ``model.bases.BaseInfo.hparams``."""
+    ``base_hparams`` is ``model.bases.BaseCard.hparams``."""
     return {
         "schema_version": SCHEMA_VERSION,
         "code_version": code_version(),

@@ -34,7 +34,7 @@ import zarr
 from torch import Tensor
 
 from model.base import MMTRANS, QCNET
-from model.bases import BaseInfo, info_from_hparams, load_frozen
+from model.bases import BaseCard, load_frozen
 from model.mmtrans.modes import mode_features
 from model.qcnet.batch import collate, to_device
 from model.qcnet.budget import plan_batches, window_edges
@@ -68,7 +68,7 @@ TARGET_CATEGORIES: dict[str, tuple[int, ...]] = {"focal": (3,), "scored": (2, 3)
 BUILDS = ("shared", "plain")
 
 # Loaded once per worker process: (checkpoint sha256, device) -> model, (root, split) -> store.
-_MODELS: dict[tuple[str, str], tuple[torch.nn.Module, BaseInfo]] = {}
+_MODELS: dict[tuple[str, str], tuple[torch.nn.Module, BaseCard]] = {}
 _SHARDS: dict[tuple[str, str], ShardStore] = {}
 
 
@@ -139,7 +139,7 @@ class _Scenario:
     pending: int = 0  # windows not yet run
 
 
-def load_model(path: str, sha256: str, device: str) -> tuple[torch.nn.Module, BaseInfo]:
+def load_model(path: str, sha256: str, device: str) -> tuple[torch.nn.Module, BaseCard]:
     """The base (QCNet or mmTransformer) in eval mode on ``device`` and its info, loaded once
     per process."""
     key = (sha256, device)
@@ -165,7 +165,7 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def field_shapes(variant: Variant, base: BaseInfo, with_gt: bool) -> dict[str, tuple]:
+def field_shapes(variant: Variant, base: BaseCard, with_gt: bool) -> dict[str, tuple]:
     """Trailing shape of every field of a part (after its leading sample/row/scene axis)."""
     m, k, d = variant.num_frames, base.num_modes, base.feature_dim
     h = variant.eval_steps
@@ -296,13 +296,13 @@ class PartBuilder:
                  device: str, windows_per_batch: int | None,
                  on_batch: Callable[[list[dict]], None] | None = None,
                  batch_edges: int | None = None, build: str = "shared",
-                 base: BaseInfo | None = None):
+                 base: BaseCard | None = None):
         if build not in BUILDS:
             raise ValueError(f"build must be one of {BUILDS}, got {build!r}")
         self.build = build
         self.model, self.variant, self.config = model, variant, model.config
         # The base's shapes; a QCNet's follow from its own configuration.
-        self.base = base or info_from_hparams(model.config.to_hparams(), "the base")
+        self.base = base or BaseCard.from_hparams(model.config.to_hparams(), "the base")
         self.num_modes, self.feature_dim = self.base.num_modes, self.base.feature_dim
         self.on_batch = on_batch  # called with each batch's windows before its forward
         self.categories = TARGET_CATEGORIES[agents]
@@ -566,7 +566,7 @@ class MMTransPartBuilder(PartBuilder):
         self.timing.extract += time.perf_counter() - start
 
 
-def part_builder(model: torch.nn.Module, base: BaseInfo, *args, **kwargs) -> PartBuilder:
+def part_builder(model: torch.nn.Module, base: BaseCard, *args, **kwargs) -> PartBuilder:
     """The builder of ``base``'s kind; ``args``/``kwargs`` are ``PartBuilder``'s after ``model``."""
     builder = MMTransPartBuilder if base.kind == MMTRANS else PartBuilder
     return builder(model, *args, base=base, **kwargs)

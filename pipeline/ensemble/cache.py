@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 
 from model.aggregation.batch import CacheBatch
-from model.aggregation.checkpoint import INPUTS
+from model.aggregation.card import INPUTS
 from pipeline.cache.reader import QueryCache
 from pipeline.cache.store import CacheMismatchError
 

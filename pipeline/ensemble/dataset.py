@@ -11,7 +11,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from model.aggregation.batch import CacheBatch
-from model.aggregation.checkpoint import INPUTS
+from model.aggregation.card import INPUTS
 from pipeline.cache.dataset import RankedCacheDataset
 from pipeline.ensemble.cache import QUERY_FIELDS, EnsembleCache, open_ensemble
 

@@ -23,15 +23,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.aggregation.checkpoint import (
-    ENSEMBLE_INPUTS,
-    check_aggregation,
-    check_ensemble,
-    load_aggregation,
-)
+from model.aggregation.card import ENSEMBLE_INPUTS, DecoderCard
+from model.aggregation.checkpoint import load_aggregation
 from model.aggregation.decoder import AggregationDecoder
 from model.aggregation.proposal import ProposalAggregation
-from model.bases import BaseInfo, base_info
+from model.bases import BaseCard, base_card
 from model.checkpoint import sha256_file
 from model.errors import InputError
 from model.variant import Variant, get_variant
@@ -165,25 +161,25 @@ def collect(cache: QueryCache | EnsembleCache, indices: np.ndarray,
             for k, v in parts.items()}
 
 
-def selection_shards(hparams: dict, cache_root: Path | None, variant: Variant) -> str | None:
+def selection_shards(card: DecoderCard, cache_root: Path | None, variant: Variant) -> str | None:
     """The shard fingerprint of the split a decoder was chosen on. train-agg records it; for a
     decoder from before, it is read from ``cache_root``'s cache of that split when that is
     the very cache the decoder was selected on (the same cache fingerprint), else unknown."""
-    if "select_shard_fingerprint" in hparams:
-        return hparams["select_shard_fingerprint"]
+    if card.select_shard_fingerprint is not None:
+        return card.select_shard_fingerprint
     if cache_root is None:
         return None
     try:
-        cache = QueryCache(cache_path(cache_root, variant, hparams.get("select_split", "val")))
+        cache = QueryCache(cache_path(cache_root, variant, card.select_split))
     except InputError:  # no such cache here, or one of other code
         return None
-    if cache_fingerprint(cache) != hparams.get("val_cache_fingerprint"):
+    if cache_fingerprint(cache) != card.val_cache_fingerprint:
         return None
     return cache.attrs["shard_fingerprint"]
 
 
 def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
-                  member_shas: list[str] | None = None, base: BaseInfo | None = None,
+                  member_shas: list[str] | None = None, base: BaseCard | None = None,
                   cache_root: Path | None = None) -> dict[str, Learned]:
     """Row name (``report.learned_row``) -> decoder. Refuses decoders trained on another base
     or variant (and, given the ``base`` configuration, on another architecture), and
@@ -191,22 +187,20 @@ def load_decoders(paths: list[Path], base_sha: str, variant: Variant,
     name an older decoder's selection split (``selection_shards``)."""
     decoders = {}
     for path in paths:
-        decoder, hparams = load_aggregation(path, expect_base_sha=base_sha)
-        if hparams["variant"] != variant.name:
-            raise EvaluationError(f"{path}: trained for variant {hparams['variant']}, "
-                                  f"not {variant.name}")
+        decoder, card = load_aggregation(path, expect_base_sha=base_sha)
+        card.check_variant(variant, path)
         if base is not None:
-            check_aggregation(hparams, path, base, variant)
-        if hparams["input"] in ENSEMBLE_INPUTS:
+            card.check_fits(base, variant, path)
+        if card.input in ENSEMBLE_INPUTS:
             if not member_shas:
-                raise EvaluationError(f"{path}: a {hparams['input']}-ensemble decoder; pass "
+                raise EvaluationError(f"{path}: a {card.input}-ensemble decoder; pass "
                                       "its other bases with --ensemble-base-ckpts")
-            check_ensemble(hparams, str(path), [{"base_sha256": s} for s in member_shas])
-        name = learned_row(hparams["input"], hparams["agg"], hparams.get("agg_init", "zero"))
+            card.check_ensemble([{"base_sha256": s} for s in member_shas], path)
+        name = learned_row(card.input, card.agg, card.agg_init)
         if name in decoders:
             raise EvaluationError(f"{path}: a second decoder for the row {name}")
-        decoders[name] = Learned(decoder, hparams["input"], hparams.get("select_split", "val"),
-                                 selection_shards(hparams, cache_root, variant))
+        decoders[name] = Learned(decoder, card.input, card.select_split,
+                                 selection_shards(card, cache_root, variant))
     return decoders
 
 
@@ -255,9 +249,9 @@ def open_val(args: EvalSpec, variant: Variant) -> tuple[EnsembleCache, list[dict
     return cache, members if args.ensemble_base_ckpts else []
 
 
-def check_base(path: Path, variant: Variant) -> BaseInfo:
+def check_base(path: Path, variant: Variant) -> BaseCard:
     """The base (QCNet or mmTrans), refused unless it fits ``variant`` (before any forward)."""
-    return base_info(path, variant)
+    return base_card(path, variant)
 
 
 def world_seed(av2_root: Path | None) -> int | None:

@@ -28,7 +28,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 from PIL import Image
 
-from model.aggregation.checkpoint import check_aggregation, init_from_base, load_aggregation
+from model.aggregation.checkpoint import init_from_base, load_aggregation
 from model.aggregation.decoder import AggregationDecoder
 from model.checkpoint import CheckpointError, sha256_file
 from model.errors import InputError
@@ -88,15 +88,15 @@ def load_models(base_ckpt: Path | None, agg_ckpt: Path | None, variant_name: str
         if base_ckpt is None:
             raise ReplayError("--agg-ckpt needs --base-ckpt: the decoder aggregates the mode "
                               "queries of the base it was trained with")
-        agg, hparams = load_aggregation(agg_ckpt, expect_base_sha=sha256_file(base_ckpt))
-        if variant_name is not None and variant.name != hparams["variant"]:
+        agg, card = load_aggregation(agg_ckpt, expect_base_sha=sha256_file(base_ckpt))
+        if variant_name is not None and variant.name != card.variant:
             raise ReplayError(f"--variant {variant_name} but {agg_ckpt} was trained for "
-                              f"{hparams['variant']}")
-        variant = get_variant(hparams["variant"])
+                              f"{card.variant}")
+        variant = get_variant(card.variant)
     if base_ckpt is not None:
         base = load_base(base_ckpt, variant=variant)
         if agg_ckpt is not None:
-            check_aggregation(hparams, agg_ckpt, base.config, variant)
+            card.check_fits(base.config, variant, agg_ckpt)
     else:
         torch.manual_seed(seed)
         base = QCNet(QCNetConfig.for_variant(variant, "small")).eval()

@@ -25,6 +25,7 @@ from av2.datasets.motion_forecasting.data_schema import TrackCategory
 from distributed import as_completed
 from tqdm import tqdm
 
+from model.aggregation.card import DecoderCard
 from model.aggregation.checkpoint import load_aggregation
 from model.checkpoint import sha256_file
 from model.errors import InputError
@@ -114,14 +115,13 @@ class Decoder:
         return self.arm.split("+")[0]
 
 
-def arm_of(hparams: dict) -> tuple[str, str]:
-    """(arm, role) of a decoder's record."""
-    if hparams["input"] not in ("temporal", "latest"):
-        raise InputError(f"a {hparams['input']}-ensemble decoder is not an arm of the study")
-    inject = hparams.get("inject", "refine")
-    if hparams["input"] == "latest":
-        return inject, CONTROL
-    return inject + ("+dropout" if hparams.get("frame_dropout", 0.0) else ""), TEMPENS
+def arm_of(card: DecoderCard) -> tuple[str, str]:
+    """(arm, role) of a decoder."""
+    if card.input not in ("temporal", "latest"):
+        raise InputError(f"a {card.input}-ensemble decoder is not an arm of the study")
+    if card.input == "latest":
+        return card.inject, CONTROL
+    return card.inject + ("+dropout" if card.frame_dropout else ""), TEMPENS
 
 
 def load_arms(spec: StudySpec, base_sha: str) -> list[Decoder]:
@@ -129,17 +129,15 @@ def load_arms(spec: StudySpec, base_sha: str) -> list[Decoder]:
     seed), each TempEns seed with its control."""
     decoders, seen = [], {}
     for path in spec.decoders:
-        _, hparams = load_aggregation(path, expect_base_sha=base_sha)
-        if hparams["variant"] != spec.variant:
-            raise InputError(f"{path}: trained for variant {hparams['variant']}, not "
-                             f"{spec.variant}")
-        arm, role = arm_of(hparams)
-        key = (arm, role, hparams.get("seed"))
+        _, card = load_aggregation(path, expect_base_sha=base_sha)
+        card.check_variant(get_variant(spec.variant), path)
+        arm, role = arm_of(card)
+        key = (arm, role, card.seed)
         if key in seen:
             raise InputError(f"{path}: a second {role} of arm {arm} with seed {key[2]} "
                              f"(the first: {seen[key]})")
         seen[key] = path
-        decoders.append(Decoder(path, arm, role, hparams.get("seed")))
+        decoders.append(Decoder(path, arm, role, card.seed))
     controls = {(d.arm, d.seed) for d in decoders if d.role == CONTROL}
     for d in decoders:
         if d.role == TEMPENS and (d.injection, d.seed) not in controls:

@@ -32,6 +32,7 @@ from pipeline.train.mmtrans_module import MMTransModule, endpoint_regions
 from pipeline.train.module import (
     TRAIN_AGENTS,
     BaseModule,
+    Optimiser,
     add_select_argument,
     add_trainer_arguments,
     choose_select_split,
@@ -183,16 +184,16 @@ def epoch_curve(out: Path) -> list[dict[str, float]]:
     return [{"epoch": e, **epochs[e]} for e in sorted(epochs)]
 
 
-def check_resumable(path: Path, hparams: dict) -> None:
-    """Raise ``CheckpointError`` unless ``path`` is a Lightning training checkpoint of a model
-    with ``hparams``' architecture (its optimiser fields may differ)."""
+def check_resumable(path: Path, hparams: dict, base: str) -> None:
+    """Raise ``CheckpointError`` unless ``path`` is a Lightning training checkpoint of a
+    ``base`` model with ``hparams``' architecture (its optimiser fields may differ)."""
     ckpt = read_checkpoint(path, trusted=True)  # Lightning's state holds more than tensors
     missing = [k for k in ("state_dict", "optimizer_states", "epoch", "hyper_parameters")
                if k not in ckpt]
     if missing:
         raise CheckpointError(f"{path}: not a training checkpoint to resume (no "
                               f"{', '.join(missing)}); a base.ckpt holds weights only")
-    if hparams.get("base") == MMTRANS:
+    if base == MMTRANS:
         theirs, _ = read_mmtrans_config(dict(ckpt["hyper_parameters"]), path)
         ours, _ = read_mmtrans_config(hparams, "this run")
         differ = [f.name for f in dataclasses.fields(ours)
@@ -252,7 +253,7 @@ def train_base(spec: TrainBaseSpec) -> Path:
     final = out / "base.ckpt"
     hparams = hparams_for(spec)
     if spec.resume_from is not None:
-        check_resumable(spec.resume_from, hparams)
+        check_resumable(spec.resume_from, hparams, spec.base)
     if final.exists() and not spec.resume:
         print(f"train-base: {final} exists, nothing to do (delete it or pass --resume)")
         return final
@@ -264,7 +265,8 @@ def train_base(spec: TrainBaseSpec) -> Path:
     checkpoints, saving, loggers = run_outputs(out)
     memory = MemoryMonitor()
     clock = TrainingClock()
-    trainer = L.Trainer(max_epochs=hparams["T_max"], accelerator=spec.accelerator,
+    epochs = Optimiser.from_hparams(hparams).epochs
+    trainer = L.Trainer(max_epochs=epochs, accelerator=spec.accelerator,
                         devices=spec.devices, num_nodes=spec.num_nodes,
                         callbacks=[*saving, memory, clock,
                                *([EpochSeed(spec.seed)] if spec.epoch_seeds else [])],
@@ -315,7 +317,7 @@ def train_base(spec: TrainBaseSpec) -> Path:
                    "recipe": recipe_of(spec),
                    "per_epoch": epoch_curve(out)}
         (out / "metrics.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
-        print(f"train-base: {spec.base} {variant.name}/{spec.config} {hparams['T_max']} "
+        print(f"train-base: {spec.base} {variant.name}/{spec.config} {epochs} "
               f"epochs in "
               f"{elapsed:.0f} s; last-epoch {spec.select_split} minFDE "
               f"{metrics.get('val_minFDE', 0):.3f}"

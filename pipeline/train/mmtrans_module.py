@@ -16,7 +16,7 @@ from model.mmtrans.mmtransformer import MMTransformer
 from model.mmtrans.scene import MMTransScenes, build_scenes
 from model.variant import Variant
 from pipeline.shards.reader import ShardStore
-from pipeline.train.module import NetModule
+from pipeline.train.module import NetModule, Optimiser
 
 FOCAL = TrackCategory.FOCAL_TRACK.value
 
@@ -52,7 +52,7 @@ class MMTransModule(NetModule):
         self.save_hyperparameters(hparams)
         self.config, self.regions = read_mmtrans_config(dict(hparams), "hyper_parameters")
         self.net = MMTransformer(self.config)
-        self.lr, self.weight_decay = float(hparams["lr"]), float(hparams["weight_decay"])
+        self.optim = Optimiser.from_hparams(hparams)
         self.warmup = warmup
 
     def scenes(self, batch: dict) -> MMTransScenes:
@@ -109,4 +109,5 @@ class MMTransModule(NetModule):
             self.log(f"val_{name}", float(value), sync_dist=False)
 
     def configure_optimizers(self):
-        return self.adamw(self.lr, self.weight_decay, int(self.hparams["T_max"]), self.warmup)
+        return self.adamw(self.optim.lr, self.optim.weight_decay, self.optim.epochs,
+                          self.warmup)

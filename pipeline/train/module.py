@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import torch
@@ -30,6 +33,23 @@ FOCAL = TrackCategory.FOCAL_TRACK.value  # the agents validation scores
 TRAIN_AGENTS = {"all": TrackCategory.TRACK_FRAGMENT.value,  # the lowest category: every agent
                 "scored": TrackCategory.SCORED_TRACK.value}
 STEP_SECONDS = 0.1
+
+
+@dataclass(frozen=True)
+class Optimiser:
+    """A training's AdamW and its cosine schedule over ``epochs``, as its Lightning
+    ``hyper_parameters`` record them (``lr``, ``weight_decay``, ``T_max``)."""
+
+    lr: float
+    weight_decay: float
+    epochs: int
+
+    @classmethod
+    def from_hparams(cls, hparams: Mapping[str, Any]) -> Optimiser:
+        return cls(float(hparams["lr"]), float(hparams["weight_decay"]), int(hparams["T_max"]))
+
+    def to_hparams(self) -> dict[str, Any]:
+        return {"lr": self.lr, "weight_decay": self.weight_decay, "T_max": self.epochs}
 
 
 def parameter_groups(model: nn.Module, weight_decay: float) -> list[dict]:

@@ -369,7 +369,8 @@ def test_the_demo_runs_from_v2s_shipped_base_and_selects_nothing_on_val():
 def test_the_shipped_v2_decoders_are_the_shipped_bases(variant):
     """Each committed decoder matches its SHA256SUMS line and loads only with its variant's
     shipped base's sha256 (the one its cache was built from)."""
-    from model.aggregation.checkpoint import ProvenanceError, load_aggregation
+    from model.aggregation.card import ProvenanceError
+    from model.aggregation.checkpoint import load_aggregation
     from model.checkpoint import sha256_file
     from pipeline.repro.profiles import REPO_ROOT, V2
     folder = REPO_ROOT / "data" / "weights" / f"v2-agg-{variant}-s2023"
@@ -380,8 +381,8 @@ def test_the_shipped_v2_decoders_are_the_shipped_bases(variant):
     (base,) = [r.shipped for r in V2.runs if r.variant == variant]
     for name, digest in sums.items():
         assert sha256_file(folder / name) == digest
-        _, hparams = load_aggregation(folder / name, expect_base_sha=base.sha256)
-        assert hparams["select_split"] == "select" and hparams["variant"] == variant
+        _, card = load_aggregation(folder / name, expect_base_sha=base.sha256)
+        assert card.select_split == "select" and card.variant == variant
     with pytest.raises(ProvenanceError, match="base"):
         load_aggregation(folder / "add" / "agg.ckpt", expect_base_sha="0" * 64)
 

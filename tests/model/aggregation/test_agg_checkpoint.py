@@ -5,12 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.aggregation.checkpoint import (
-    ProvenanceError,
-    load_aggregation,
-    read_base_decoder,
-    save_aggregation,
-)
+from model.aggregation.card import ProvenanceError
+from model.aggregation.checkpoint import load_aggregation, read_base_decoder, save_aggregation
 from model.checkpoint import CheckpointError
 from model.qcnet.checkpoint import save_base
 
@@ -21,9 +17,9 @@ PROVENANCE = {"variant": "50_60", "base_sha256": "a" * 64, "cache_fingerprint": 
 def test_round_trip(make_decoder, cache_batch, tmp_path):
     decoder = make_decoder("cross_attn")
     path = save_aggregation(decoder, tmp_path / "agg.ckpt", PROVENANCE)
-    loaded, hparams = load_aggregation(path, expect_base_sha="a" * 64,
-                                       expect_cache_fingerprint="c" * 64)
-    assert hparams["agg"] == "cross_attn" and not loaded.training
+    loaded, card = load_aggregation(path, expect_base_sha="a" * 64,
+                                    expect_cache_fingerprint="c" * 64)
+    assert card.agg == "cross_attn" and not loaded.training
     with torch.no_grad():
         a, b = decoder(cache_batch), loaded(cache_batch)
     for key in a:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from model.aggregation.card import DecoderCard
 from model.aggregation.checkpoint import (
     build_aggregation,
     init_from_base,
@@ -37,17 +38,17 @@ def agg_args(world, out, *extra):
             "--accelerator", "cpu", "--devices", "1", *extra]
 
 
-def hparams(world, agg: str) -> dict:
+def card(world, agg: str) -> DecoderCard:
     _, ckpt, _ = world
-    info, _ = read_base_decoder(ckpt)
-    return {"agg": agg, "variant": VAV1.name, "base_hparams": info.hparams}
+    base, _ = read_base_decoder(ckpt)
+    return DecoderCard(agg, VAV1.name, base.hparams, "a" * 64, "c" * 64, "v" * 64)
 
 
 def test_the_decoder_starts_from_the_base_head(world):
     """Fed the latest frame alone (the control), the untrained decoder is the base."""
     root, ckpt, _ = world
     batch = QueryCache(root / "cache" / VAV1.name / "val.zarr").read([0, 1])
-    net = build_aggregation(hparams(world, "add"))
+    net = build_aggregation(card(world, "add"))
     assert isinstance(net, ProposalAggregation)
     init_from_base(net, read_base_decoder(ckpt)[1])
     latest = batch.frame_mask.clone()
@@ -63,7 +64,7 @@ def test_the_decoder_starts_from_the_base_head(world):
 def test_the_region_loss_goes_down_on_cached_features(world):
     root, ckpt, _ = world
     batch = QueryCache(root / "cache" / VAV1.name / "train.zarr").read([0, 1, 2])
-    net = build_aggregation(hparams(world, "mean"))
+    net = build_aggregation(card(world, "mean"))
     init_from_base(net, read_base_decoder(ckpt)[1])
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
     losses = []
@@ -81,11 +82,11 @@ def test_train_agg_writes_a_decoder_of_the_mmtrans_base(world, tmp_path, agg, ex
     _, ckpt, _ = world
     out = tmp_path / "run"
     assert main(agg_args(world, out, "--agg", agg, *extra)) == 0
-    decoder, hp = load_aggregation(out / "agg.ckpt", expect_base_sha=sha256_file(ckpt))
+    decoder, saved = load_aggregation(out / "agg.ckpt", expect_base_sha=sha256_file(ckpt))
     assert isinstance(decoder, ProposalAggregation) and decoder.agg == agg
-    assert hp["input"] == ("latest" if extra else "temporal")
-    assert hp["base_hparams"]["base"] == "mmtrans"
-    assert torch.equal(decoder.regions, torch.tensor(hp["base_hparams"]["regions"]))
+    assert saved.input == ("latest" if extra else "temporal")
+    assert saved.base.kind == "mmtrans"
+    assert torch.equal(decoder.regions, saved.base.regions)
 
 
 @pytest.mark.parametrize("extra,message", [

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
-from model.aggregation.checkpoint import ProvenanceError, load_aggregation, read_base_decoder
+from model.aggregation.card import DecoderCard, ProvenanceError
+from model.aggregation.checkpoint import load_aggregation, read_base_decoder
 from model.aggregation.losses import aggregation_loss
 from model.checkpoint import sha256_file
 from model.qcnet.checkpoint import save_base
@@ -14,16 +17,17 @@ from pipeline.aggregation.command import fit
 from pipeline.aggregation.module import AggregationModule, CacheDataModule
 from pipeline.cache.dataset import RankedCacheDataset
 from pipeline.cache.reader import take
-from pipeline.train.module import parameter_groups
+from pipeline.train.module import Optimiser, parameter_groups
 
 TRAINER = {"accelerator": "cpu", "devices": 1, "enable_progress_bar": False,
            "enable_model_summary": False, "num_sanity_val_steps": 0}
 
 
-def hparams_for(base, agg: str, sha: str) -> dict:
-    return {"agg": agg, "variant": "50_60", "base_sha256": sha, "cache_fingerprint": "c" * 64,
-            "val_cache_fingerprint": "v" * 64, "base_hparams": base.config.to_hparams(),
-            "lr": 2.5e-4, "weight_decay": 1e-4, "T_max": 8}
+def card_for(base, agg: str, sha: str) -> DecoderCard:
+    return DecoderCard(agg, "50_60", base.config.to_hparams(), sha, "c" * 64, "v" * 64)
+
+
+OPTIM = Optimiser(lr=2.5e-4, weight_decay=1e-4, epochs=8)
 
 
 def first_samples(batch, count: int):
@@ -47,22 +51,23 @@ def test_trains_without_the_encoder(agg, base, cache_batch, tmp_path, monkeypatc
     _, state = read_base_decoder(base_ckpt)
     data = CacheDataModule([cache_batch], [cache_batch])
     out = tmp_path / "run"
-    metrics = fit(hparams_for(base, agg, sha), state, data, out, max_steps=2, **TRAINER)
+    metrics = fit(card_for(base, agg, sha), OPTIM, state, data, out, max_steps=2, **TRAINER)
     assert {"val_minFDE", "val_single_minFDE", "val_loss"} <= set(metrics)
-    decoder, hparams = load_aggregation(out / "agg.ckpt", expect_base_sha=sha)
-    assert hparams["agg"] == agg and hparams["cache_fingerprint"] == "c" * 64
+    decoder, card = load_aggregation(out / "agg.ckpt", expect_base_sha=sha)
+    assert card.agg == agg and card.cache_fingerprint == "c" * 64
     assert (out / "checkpoints" / "last.ckpt").exists()
     assert list((out / "logs").glob("version_*/metrics.csv"))
 
     # Resuming the run against another base is refused before anything is trained.
     with pytest.raises(ProvenanceError, match="base_sha256"):
-        fit(hparams_for(base, agg, "b" * 64), state, data, out, resume=True, max_steps=4,
+        fit(card_for(base, agg, "b" * 64), OPTIM, state, data, out, resume=True, max_steps=4,
             **TRAINER)
 
 
 def test_short_training_overfits_a_few_samples(base, cache_batch):
     torch.manual_seed(0)
-    module = AggregationModule({**hparams_for(base, "add", "a" * 64), "lr": 2e-3})
+    module = AggregationModule({**card_for(base, "add", "a" * 64).to_hparams(),
+                                **dataclasses.replace(OPTIM, lr=2e-3).to_hparams()})
     module.net.load_state_dict(base.decoder.state_dict(), strict=False)
     batch = first_samples(cache_batch, 12)
     [optimizer], _ = module.configure_optimizers()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pyarrow.compute as pc
@@ -115,12 +116,12 @@ def test_eval_val_names_each_selection_split_by_its_shards(world):
                          "decoders": {"learned_add": {"split": "val", "shard_fingerprint": val,
                                                       "world_seed": None}}}
     assert "chosen on the scored split itself" in (base / "reports" / "selection.md").read_text()
-    _, hparams = load_aggregation(agg)
-    older = {k: v for k, v in hparams.items() if k != "select_shard_fingerprint"}
+    _, card = load_aggregation(agg)
+    older = dataclasses.replace(card, select_shard_fingerprint=None)
     assert selection_shards(older, base / "cache", V50_60) == val
     assert selection_shards(older, base / "elsewhere", V50_60) is None
-    assert selection_shards({**older, "val_cache_fingerprint": "0" * 64}, base / "cache",
-                            V50_60) is None
+    assert selection_shards(dataclasses.replace(older, val_cache_fingerprint="0" * 64),
+                            base / "cache", V50_60) is None
 
 
 def test_eval_refuses_a_cache_of_another_base(world):

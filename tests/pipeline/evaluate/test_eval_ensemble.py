@@ -10,7 +10,8 @@ import pytest
 import torch
 from av2_testing import replicate_fixtures, tiny_base_config
 
-from model.aggregation.checkpoint import ProvenanceError, check_ensemble, load_aggregation
+from model.aggregation.card import ProvenanceError
+from model.aggregation.checkpoint import load_aggregation
 from model.checkpoint import sha256_file
 from model.errors import InputError
 from model.qcnet.checkpoint import save_base
@@ -139,24 +140,24 @@ def world(tmp_path_factory, scheduler):
 
 def test_ensemble_decoders_record_every_base_and_cache(world):
     ckpts, ens = world["ckpts"], world["ens"]
-    decoder, hparams = load_aggregation(world["aggs"]["dual"], expect_base_sha=sha256_file(
+    decoder, card = load_aggregation(world["aggs"]["dual"], expect_base_sha=sha256_file(
         ckpts[0]))
-    assert hparams["input"] == "dual"
+    assert card.input == "dual"
     member_caches = [QueryCache(cache_path(member_cache_root(ens, ckpts[1]), V50_60, split))
                      for split in ("train", "val")]
-    assert hparams["ensemble"] == [{
+    assert card.ensemble == ({
         "name": member_name(ckpts[1]), "base_sha256": sha256_file(ckpts[1]),
         "cache_fingerprint": cache_fingerprint(member_caches[0]),
-        "val_cache_fingerprint": cache_fingerprint(member_caches[1])}]
+        "val_cache_fingerprint": cache_fingerprint(member_caches[1])},)
     assert (world["aggs"]["dual"].parent / "checkpoints" / "last.ckpt").is_file()
-    check_ensemble(hparams, "dual", [{"base_sha256": sha256_file(ckpts[1])}])
+    card.check_ensemble([{"base_sha256": sha256_file(ckpts[1])}], "dual")
     with pytest.raises(ProvenanceError, match="another set of bases"):
-        check_ensemble(hparams, "dual", [{"base_sha256": "f" * 64}])
+        card.check_ensemble([{"base_sha256": "f" * 64}], "dual")
     with pytest.raises(ProvenanceError, match="another set of bases"):
-        check_ensemble(hparams, "dual", [])
+        card.check_ensemble([], "dual")
     # A temporal decoder has no other members.
     _, temporal = load_aggregation(world["aggs"]["temporal"])
-    assert temporal["input"] == "temporal" and list(temporal["ensemble"]) == []
+    assert temporal.input == "temporal" and temporal.ensemble == ()
 
 
 def eval_args(world, *extra: str) -> list[str]:

@@ -80,10 +80,11 @@ def test_train_agg_records_the_injection_dropout_and_selection(world, tmp_path, 
     assert "warning" not in err
     # A tiny training prints its summary line and none of the known-benign warnings.
     assert not [pattern for pattern, _ in BENIGN if re.search(pattern, err)]
-    decoder, hparams = load_aggregation(out / "agg.ckpt", expect_base_sha=sha256_file(ckpt))
-    assert (hparams["inject"], hparams["frame_dropout"], hparams["seed"]) == ("propose", 0.5, 5)
-    assert hparams["select_split"] == "select"  # the default, since the cache has select
-    assert hparams["select_agents"] == "cached"
+    decoder, card = load_aggregation(out / "agg.ckpt", expect_base_sha=sha256_file(ckpt))
+    assert (card.inject, card.frame_dropout, card.seed) == ("propose", 0.5, 5)
+    assert card.select_split == "select"  # the default, since the cache has select
+    assert card.select_agents == "cached"
+    assert card.select_shard_fingerprint is not None
     assert decoder.inject == "propose" and decoder.frame_dropout == 0.5
     # The projection trained away from its zero start.
     assert decoder.agg_propose_proj.weight.abs().sum() > 0
@@ -162,4 +163,4 @@ def test_train_agg_without_a_select_cache_chooses_on_val_and_says_so(world, tmp_
                  "--accelerator", "cpu", "--devices", "1"]) == 0
     [line] = [x for x in capsys.readouterr().err.splitlines() if "warning" in x]
     assert line.startswith("tempens train-agg: warning: no 'select' split")
-    assert load_aggregation(out / "agg.ckpt")[1]["select_split"] == "val"
+    assert load_aggregation(out / "agg.ckpt")[1].select_split == "val"
