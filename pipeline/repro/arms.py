@@ -68,7 +68,7 @@ def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shard
             accelerator=profile.accelerator, devices="1")
         return Stage(f"train-agg-{v}-{name}", "train-agg", spec,
                      kept if kept.is_file() else folder / "agg.ckpt", single_process=True,
-                     keep_decoder=not kept.is_file())
+                     keep_decoder=not kept.is_file(), committed=kept.is_file())
 
     plan = [trainer(inject, seed, control) for inject in profile.arms
             for seed in profile.agg_seeds for control in (False, True)]
@@ -76,7 +76,8 @@ def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shard
     plan.append(Stage(f"choose-{v}", "eval-study", StudySpec(
         base, tuple(s.output for s in plan), cache, shards, variant=v, split=SELECT_SPLIT,
         frames=profile.study_frames, name=f"{v}-{SELECT_SPLIT}", out=out,
-        n_resamples=profile.n_resamples), chosen_json))
+        n_resamples=profile.n_resamples), chosen_json,
+        committed=chosen_json.is_file() and all(s.committed for s in plan)))
     chosen = choice(chosen_json)
     if chosen is None:
         return plan  # the dropout arm and the evaluation are planned once the choice is made

@@ -188,8 +188,13 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
             # The scored split's cache waits until its evaluation: decoders come first, as
             # they are what a sitting commits.
             scored = [c for c in caches if c.spec.split == SCORED_SPLIT]
-            plan += [*(c for c in caches if c not in scored),
-                     *arm_stages(profile, run, base, cache, shards, work, out, scored)]
+            arm_plan = arm_stages(profile, run, base, cache, shards, work, out, scored)
+            # Only the decoders and the choice read train's and select's caches: a machine
+            # that holds them all committed builds val's cache alone.
+            choosing = [s for s in arm_plan if s not in scored and s.name != f"eval-{v}"]
+            if not all(s.committed for s in choosing):
+                plan += [c for c in caches if c not in scored]
+            plan += arm_plan
             continue
         decoders = [(f"train-agg-{v}-{suffix}", agg,
                      work / "checkpoints" / f"agg-{v}-{suffix}" / "agg.ckpt", extra)
@@ -344,7 +349,7 @@ def run_plan(profile: Profile, plan: list[Stage], work: Path, jobs: int) -> None
             done = record.get(stage.name)
             if done is not None and stage.output.exists():
                 print(f"repro: {stage.name}: done in an earlier run ({done['wall_s']:.0f} s)")
-            elif stage.output.exists() and not stage.keep_decoder and stage.command == "train-agg":
+            elif stage.committed and stage.output.exists():
                 print(f"repro: {stage.name}: kept from an earlier sitting ({stage.output})")
             else:
                 todo.append(stage)

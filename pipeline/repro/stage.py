@@ -29,6 +29,9 @@ class Stage:
     keep_base: bool = False
     # A study-v3 decoder: once trained, its agg.ckpt is kept under data/weights to commit.
     keep_decoder: bool = False
+    # Its output is committed from an earlier sitting (a kept decoder, or the choice made
+    # from kept decoders) and is used as it is: a bare machine does not redo it.
+    committed: bool = False
 
     @property
     def argv(self) -> tuple[str, ...]:

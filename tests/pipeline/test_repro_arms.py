@@ -108,3 +108,10 @@ def test_the_tiny_arms_study_runs_end_to_end(tmp_path, monkeypatch):
     trainers = [s for s in plan if s.command == "train-agg"]
     assert len(trainers) == 10
     assert all(s.output.is_relative_to(kept) and not s.keep_decoder for s in trainers)
+    # The choice was made from those kept decoders and is committed too, so neither train's
+    # nor select's cache is built again: val's cache and its evaluation are all that run.
+    assert {s.name: s for s in plan}["choose-50_60"].committed
+    assert [s.name for s in plan if s.command == "cache-queries"] == ["cache-50_60-val"]
+    (out / f"50_60-{SELECT_SPLIT}.json").unlink()
+    replanned = names(stages(profile, tmp_path / "bare", out, ["50_60"]))
+    assert {"cache-50_60-train", "cache-50_60-select", "choose-50_60"} <= set(replanned)
