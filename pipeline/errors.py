@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from model.errors import InputError
+from model.errors import InputError, StageError
+
+#: The share of its scenarios a stage may lose (skipped as unreadable or unconvertible)
+#: before its summary line says so; losing all of them fails the stage.
+LOST_SHARE = 0.05
 
 
 class ScenarioError(InputError):
@@ -33,3 +37,16 @@ def read_source(path: Path, what: str) -> bytes:
         raise ScenarioError(path, f"missing {what}") from None
     except OSError as err:
         raise ScenarioError(path, f"unreadable {what} ({err})") from err
+
+
+def check_losses(lost: int, planned: int, example: str) -> str:
+    """The summary line's note on the ``lost`` of ``planned`` scenarios a stage skipped: ""
+    within ``LOST_SHARE``, else a note saying so. Raises ``StageError`` (exit 1) when every
+    one was lost, ``example`` being one of them and why."""
+    if planned and lost == planned:
+        raise StageError(f"every one of its {planned} scenarios failed, e.g. {example}; "
+                         "nothing usable was written")
+    if planned and lost > LOST_SHARE * planned:
+        return (f" (LOST {lost / planned:.0%} of its scenarios, more than the "
+                f"{LOST_SHARE:.0%} a stage may lose)")
+    return ""

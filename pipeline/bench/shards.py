@@ -110,17 +110,20 @@ def _rows(record: ScenarioRecord) -> tuple[dict, dict]:
     return schema.scene_row(record, key), schema.map_row(record, key)
 
 
-def _write(folder: Path, rows: tuple[dict, dict]) -> int:
+def _write(folder: Path, rows: tuple[dict, dict], checksum: bool = True) -> int:
     """The rows as a one-scenario shard under ``folder``; returns its bytes."""
-    schema.write_table(folder / "s.parquet", [rows[0]], schema.SCENE_SCHEMA, schema.SCENE_LISTS)
-    schema.write_table(folder / "m.parquet", [rows[1]], schema.MAP_SCHEMA, schema.MAP_LISTS)
+    schema.write_table(folder / "s.parquet", [rows[0]], schema.SCENE_SCHEMA, schema.SCENE_LISTS,
+                       checksum)
+    schema.write_table(folder / "m.parquet", [rows[1]], schema.MAP_SCHEMA, schema.MAP_LISTS,
+                       checksum)
     return sum((folder / name).stat().st_size for name in ("s.parquet", "m.parquet"))
 
 
-def _read(folder: Path) -> ScenarioRecord:
+def _read(folder: Path, checksum: bool = True) -> ScenarioRecord:
     """The record of a one-scenario shard, with its map features built (as the reader does)."""
-    scenes = schema.read_table(folder / "s.parquet", schema.SCENE_SCHEMA, schema.SCENE_LISTS)
-    maps = schema.read_table(folder / "m.parquet", schema.MAP_SCHEMA, schema.MAP_LISTS)
+    scenes = schema.read_table(folder / "s.parquet", schema.SCENE_SCHEMA, schema.SCENE_LISTS,
+                               checksum)
+    maps = schema.read_table(folder / "m.parquet", schema.MAP_SCHEMA, schema.MAP_LISTS, checksum)
     record = schema.record_from_rows(scenes.row(0), schema.map_arrays_from_row(maps.row(0)),
                                      AV2)
     record.map_features  # noqa: B018 (the cached property: built once per map)
@@ -283,7 +286,8 @@ def run(args: argparse.Namespace) -> int:
     fresh_s = _fresh_process(folders[0])
     warm = _cpu_seconds(lambda: [_windows(load_scenario(f)) for f in folders])  # imports
     wall = time.perf_counter()
-    stages = ("load", "check", "encode", "windows", "decode", "decoded_windows")
+    stages = ("load", "check", "encode", "windows", "decode", "decoded_windows",
+              "write", "write_unchecked", "read", "read_unchecked")
     times: dict[str, dict[str, list[float]]] = {f.name: {s: [] for s in stages} for f in folders}
     sizes: dict[str, int] = {}
     scratch = tempfile.TemporaryDirectory()
@@ -297,6 +301,12 @@ def run(args: argparse.Namespace) -> int:
                 check_variant(record, v) for v in _VARIANTS]))
             rows, elapsed = timed(lambda record=record: _rows(record), THREAD_CPU)
             t["encode"].append(elapsed)
+            # Page CRCs on and off side by side, each the table write or decode alone.
+            t["write_unchecked"].append(_cpu_seconds(lambda rows=rows: _write(work, rows,
+                                                                              False)))
+            t["read_unchecked"].append(_cpu_seconds(lambda: _read(work, False)))
+            t["write"].append(_cpu_seconds(lambda rows=rows: _write(work, rows)))
+            t["read"].append(_cpu_seconds(lambda: _read(work)))
             size = _write(work, rows)
             t["windows"].append(_cpu_seconds(lambda record=record: _windows(record)))
             decoded, elapsed = timed(lambda: _read(work), THREAD_CPU)
@@ -370,6 +380,12 @@ def run(args: argparse.Namespace) -> int:
         "fresh_process_s": round(fresh_s, 2),
         "per_fixture": per_fixture,
         "average": mean,
+        "page_checksum": {
+            "write_over_unchecked": round(mean["write_ms"] / mean["write_unchecked_ms"], 3),
+            "read_over_unchecked": round(mean["read_ms"] / mean["read_unchecked_ms"], 3),
+            "what": "write_table of the scene and map rows, and read_table of them with the "
+                    "record rebuilt, with page CRCs (written, verified) against without, "
+                    "side by side in each pass"},
         "disk": disk,
         "pipeline": pipeline,
         "memory": {"runs": memory, "peak_growth_mb": growth},

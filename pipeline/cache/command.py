@@ -38,6 +38,7 @@ from pipeline.cache.store import (
     cache_path,
     field_dtype,
     first_difference,
+    part_name,
     provenance,
     sample_block,
 )
@@ -49,6 +50,7 @@ from pipeline.cache.writer import (
     field_shapes,
 )
 from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
+from pipeline.errors import check_losses
 from pipeline.options import add_base_ckpt, add_device, add_shards, add_variant, data_path
 from pipeline.shards.layout import SHARD_SPLITS
 from pipeline.shards.reader import ShardStore
@@ -220,6 +222,10 @@ def plan_cache(spec: CacheSpec) -> CachePlan:
 def finish_cache(plan: CachePlan, summaries: list[dict]) -> dict:
     """Write the summary and ``complete: true`` (last); -> the final root attrs."""
     failures = [f for s in summaries for f in s["failures"]]
+    if failures:  # before the store is marked complete: a store of nothing is no cache
+        first = failures[0]
+        check_losses(len(failures), sum(s["num_planned"] for s in summaries),
+                     f"{first['scenario_id']} ({first['stage']}: {first['reason']})")
     part_samples = [s["num_samples"] for s in summaries]
     attrs = {**plan.attrs, "complete": True, "part_samples": part_samples,
              "num_samples": sum(part_samples),
@@ -289,11 +295,15 @@ def print_summary(plan: CachePlan, attrs: dict, ordered: list[dict], seconds: fl
     failures = attrs["failures"]
     for f in failures:
         print(f"  skipped {f['scenario_id']} ({f['stage']}): {f['reason']}")
+    rebuilt = [s for s in ordered if s.get("rebuilt")]
+    for s in rebuilt:
+        print(f"  rebuilt part {part_name(s['index'])}: {s['rebuilt']}")
     reused = sum(s["reused"] for s in ordered)
+    planned = sum(s["num_planned"] for s in ordered)
     print(f"cache-queries: {attrs['variant']}/{attrs['split']}: {attrs['num_samples']} samples "
-          f"from {sum(s['num_planned'] for s in ordered) - len(failures)} scenarios in "
-          f"{len(ordered)} parts ({reused} reused), {len(failures)} skipped, "
-          f"{seconds:.1f} s -> {plan.path}")
+          f"from {planned - len(failures)} scenarios in {len(ordered)} parts ({reused} reused"
+          f"{f', {len(rebuilt)} rebuilt' if rebuilt else ''}), {len(failures)} skipped"
+          f"{check_losses(len(failures), planned, '')}, {seconds:.1f} s -> {plan.path}")
 
 
 def run(args: argparse.Namespace) -> int:

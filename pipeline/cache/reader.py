@@ -44,6 +44,7 @@ from pipeline.cache.store import (
     CacheFormatError,
     CacheMismatchError,
     code_version,
+    damaged,
     first_difference,
     part_name,
     provenance,
@@ -84,14 +85,18 @@ class _Part:
     """One part: its arrays and the small per-part metadata, read once."""
 
     def __init__(self, path: Path, fields: Sequence[str]):
+        self.path = path
         group = zarr.open_group(str(path), mode="r")
         attrs = group.attrs.asdict()
         if not attrs.get("complete"):
             raise CacheFormatError(f"{path}: part is incomplete")
-        self.arrays = {k: group[k] for k in fields}
-        self.scene = group["scene"][:]
-        self.nbr_offset = group["nbr_offset"][:]
-        self.pl_offset = group["pl_offset"][:]
+        try:
+            self.arrays = {k: group[k] for k in fields}
+            self.scene = group["scene"][:]
+            self.nbr_offset = group["nbr_offset"][:]
+            self.pl_offset = group["pl_offset"][:]
+        except (ValueError, RuntimeError, OSError, KeyError) as err:
+            raise damaged(path, err) from None
         self.scenario_id: list[str] = attrs["scenario_id"]
         self.track_id: list[str] = attrs["track_id"]
 
@@ -123,7 +128,10 @@ class _Part:
             return await asyncio.gather(*(self.arrays[k].async_array.getitem(slice(a, b))
                                           for k, (a, b) in ranges.items()))
 
-        return dict(zip(ranges, sync(gather()), strict=True))
+        try:
+            return dict(zip(ranges, sync(gather()), strict=True))
+        except (ValueError, RuntimeError, OSError) as err:  # a CRC mismatch, a cut file
+            raise damaged(self.path, err) from None
 
 
 class QueryCache:

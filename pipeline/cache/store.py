@@ -64,7 +64,7 @@ from typing import Any
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 from model.base import QCNET
 from model.errors import InputError
@@ -114,6 +114,10 @@ CHUNK_BYTES = 1 << 20
 #: blosc-lz4 0.92 at ~500 MB/s and none ~730 MB/s. float16 mantissas barely compress; the
 #: shuffle is what gets the float32 geometry (traj) down.
 COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+#: A CRC-32C of every compressed chunk, checked on every read: without it a flipped bit
+#: inside a chunk decodes into wrong numbers silently (the shard index has its own CRC, which
+#: catches a truncated file but not that). Parts written before it have none.
+CHECKSUM = Crc32cCodec()
 
 #: Marks a Zarr group as a query cache (readers refuse anything else).
 KIND = "tempens-query-cache"
@@ -129,6 +133,18 @@ class CacheMismatchError(InputError):
 
 class CacheFormatError(InputError):
     """A cache that is missing, incomplete or not a query cache."""
+
+
+class DamagedPartError(CacheFormatError):
+    """A part whose files no longer decode (truncated, or a checksum that does not match)."""
+
+
+def damaged(part: Path | str, err: Exception) -> DamagedPartError:
+    """The one-line error of a part that failed to decode, and how to rebuild it."""
+    reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    return DamagedPartError(
+        f"{part}: damaged cache part ({type(err).__name__}: {reason}); run the same "
+        "`tempens cache-queries` again: it checks every part it reuses and rebuilds this one")
 
 
 def code_version() -> str:
@@ -216,4 +232,4 @@ def write_array(group: zarr.Group, name: str, data: np.ndarray, rows: int) -> No
     length = max(1, math.ceil(data.shape[0] / rows)) * rows
     shards = (length, *data.shape[1:]) if data.ndim else None
     group.create_array(name, data=data, chunks=chunks, shards=shards,
-                       compressors=COMPRESSOR, fill_value=0)
+                       compressors=(COMPRESSOR, CHECKSUM), fill_value=0)

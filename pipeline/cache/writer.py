@@ -581,6 +581,30 @@ def part_complete(path: Path) -> bool:
     return (path / "zarr.json").is_file()
 
 
+def part_damage(path: Path) -> str | None:
+    """Why the complete part at ``path`` does not decode, or None. Every array is read in
+    full, which checks each chunk's CRC (``store.CHECKSUM``) and each shard index's."""
+    try:
+        for _, array in zarr.open_group(str(path), mode="r").arrays():
+            array[...]
+    except Exception as err:  # whatever stops the decode is the damage
+        return f"{type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]}"
+    return None
+
+
+def reuse_problem(path: Path) -> str | None:
+    """Why the complete part at ``path`` must be built again, or None to reuse it: its files
+    do not decode, or it recorded scenarios it could not read (their shards may be mended)."""
+    damage = part_damage(path)
+    if damage is not None:
+        return f"damaged ({damage})"
+    unread = [f for f in zarr.open_group(str(path), mode="r").attrs["failures"]
+              if f["stage"] == "read"]
+    if unread:
+        return f"{len(unread)} scenarios it could not read, tried again"
+    return None
+
+
 def write_part(task: PartTask, arrays: dict[str, np.ndarray], attrs: dict) -> None:
     """Write all arrays and attrs under ``.tmp/``, then rename the part into ``parts/``.
 
@@ -615,9 +639,17 @@ def build_part(task: PartTask, on_batch: Callable[[list[dict]], None] | None = N
     ``on_batch`` sees each forward batch's windows first (the benchmark times the plain base
     on them, interleaved with the cache's own forwards).
     """
+    rebuilt = None
     if part_complete(task.path):
-        attrs = zarr.open_group(str(task.path), mode="r").attrs.asdict()
-        return {"index": task.index, "reused": True, **_summary(attrs)}
+        rebuilt = reuse_problem(task.path)
+        if rebuilt is None:
+            attrs = zarr.open_group(str(task.path), mode="r").attrs.asdict()
+            return {"index": task.index, "reused": True, "rebuilt": None, **_summary(attrs)}
+        # Out of parts/ at once (a rename), so no reader or rerun sees it half removed.
+        gone = Path(task.store) / ".tmp" / f"{task.name}-damaged-{uuid.uuid4().hex}"
+        gone.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(task.path, gone)
+        shutil.rmtree(gone, ignore_errors=True)
     if task.threads:
         torch.set_num_threads(task.threads)
     device = resolve_device(task.device)
@@ -648,7 +680,7 @@ def build_part(task: PartTask, on_batch: Callable[[list[dict]], None] | None = N
     start = time.perf_counter()
     write_part(task, arrays, attrs)
     builder.timing.write = time.perf_counter() - start
-    return {"index": task.index, "reused": False, **_summary(attrs),
+    return {"index": task.index, "reused": False, "rebuilt": rebuilt, **_summary(attrs),
             "timing": builder.timing.as_dict()}
 
 

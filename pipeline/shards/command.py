@@ -17,6 +17,7 @@ from tqdm import tqdm
 from model.errors import InputError
 from model.variant import Dataset, dataset_variants
 from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
+from pipeline.errors import check_losses
 from pipeline.files import atomic_write
 from pipeline.options import add_format, data_path, synth_root
 from pipeline.shards.layout import SCHEMA_VERSION, SELECT_SPLIT, SPLITS, carve
@@ -182,6 +183,13 @@ def build_shards(spec: ShardSpec) -> list[dict]:
             future.release()
     carved = ({"from": "train", "into": SELECT_SPLIT, "fraction": spec.select_fraction}
               if SELECT_SPLIT in splits else None)
+    done = [e for split in splits for e in entries[split]]
+    skipped = [f for e in done for f in e["failures"] if f["variant"] is None]
+    planned = sum(len(e["planned"]) for e in done)
+    # Before any manifest: a split of no scenarios must not look converted.
+    example = (f"{skipped[0]['scenario_id']} ({skipped[0]['file']}: {skipped[0]['reason']})"
+               if skipped else "")
+    lost = check_losses(len(skipped), planned, example)
     manifests = [write_manifest(spec.out / s, s, entries[s], source.dataset,
                                 carved if s in ("train", SELECT_SPLIT) else None)
                  for s in splits]
@@ -200,7 +208,7 @@ def build_shards(spec: ShardSpec) -> list[dict]:
         for variant, reason, count in counts.iter_rows():
             print(f"  {count:6d} x {f'variant {variant}' if variant else 'scenario'}: {reason}")
     print(f"shards: {n_ok + n_skipped} scenarios -> {len(tasks)} shards, {n_skipped} skipped, "
-          f"{len(failures) - n_skipped} variant exclusions "
+          f"{len(failures) - n_skipped} variant exclusions{lost} "
           f"({time.perf_counter() - started:.1f} s) -> {spec.out}")
     return failures
 

@@ -95,13 +95,15 @@ def map_table_format(rows: list[dict]) -> tuple[pa.Schema, dict]:
                                                                              MAP_LISTS)
 
 
-def _write_options(schema: pa.Schema) -> dict:
+def _write_options(schema: pa.Schema, checksum: bool = True) -> dict:
     """zstd; byte-stream split for the float columns (their exponent and high mantissa bytes
-    then compress as runs), dictionaries for the rest."""
+    then compress as runs), dictionaries for the rest; a CRC of every page, which
+    ``read_table`` verifies, so a flipped bit is an error rather than a wrong number."""
     floats = [f.name for f in schema if "float" in str(f.type)]
     return {"compression": "zstd", "compression_level": 3, "write_statistics": False,
             "use_dictionary": [f.name for f in schema if f.name not in floats],
-            "column_encoding": dict.fromkeys(floats, "BYTE_STREAM_SPLIT")}
+            "column_encoding": dict.fromkeys(floats, "BYTE_STREAM_SPLIT"),
+            "write_page_checksum": checksum}
 
 
 # --- record <-> rows --------------------------------------------------------------------------
@@ -152,8 +154,10 @@ def _list_column(arrays: list[np.ndarray], dtype, shape: tuple[int, ...]) -> pa.
     return pa.ListArray.from_arrays(pa.array(offsets), values)
 
 
-def write_table(path: Path, rows: list[dict], schema: pa.Schema, lists: dict) -> None:
-    """Write ``rows`` (dicts of scalars and arrays) as one row group of ``schema``."""
+def write_table(path: Path, rows: list[dict], schema: pa.Schema, lists: dict,
+                checksum: bool = True) -> None:
+    """Write ``rows`` (dicts of scalars and arrays) as one row group of ``schema``, with page
+    CRCs unless ``checksum`` is False (``bench-shards`` measures their cost)."""
     columns = []
     for field in schema:
         values = [row[field.name] for row in rows]
@@ -162,7 +166,8 @@ def write_table(path: Path, rows: list[dict], schema: pa.Schema, lists: dict) ->
         else:
             columns.append(pa.array(values, field.type))
     table = pa.Table.from_arrays(columns, schema=schema)
-    pq.write_table(table, path, row_group_size=max(len(rows), 1), **_write_options(schema))
+    pq.write_table(table, path, row_group_size=max(len(rows), 1),
+                   **_write_options(schema, checksum))
 
 
 # --- reading ----------------------------------------------------------------------------------
@@ -182,10 +187,12 @@ class Columns:
         return out
 
 
-def read_table(path: Path, schema: pa.Schema, lists: dict) -> Columns:
-    """Decode a shard table written by ``write_table``; raises ValueError if it is not one.
-    A map table may also be attributed (``ATTRIBUTED_MAP_SCHEMA``)."""
-    table = pq.ParquetFile(path).read(use_threads=False)
+def read_table(path: Path, schema: pa.Schema, lists: dict, checksum: bool = True) -> Columns:
+    """Decode a shard table written by ``write_table``; raises ValueError if it is not one,
+    OSError if a page's CRC does not match (unless ``checksum`` is False; pages written
+    without one are read unchecked). A map table may also be attributed
+    (``ATTRIBUTED_MAP_SCHEMA``)."""
+    table = pq.ParquetFile(path, page_checksum_verification=checksum).read(use_threads=False)
     if schema.equals(MAP_SCHEMA) and table.schema.equals(ATTRIBUTED_MAP_SCHEMA,
                                                          check_metadata=False):
         schema, lists = ATTRIBUTED_MAP_SCHEMA, ATTRIBUTED_MAP_LISTS

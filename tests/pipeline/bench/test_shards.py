@@ -16,7 +16,11 @@ def test_bench_shards_writes_json(tmp_path, fixtures_dir, tempens):
                    timeout=600)
     result = json.loads(out.read_text())
     assert set(result) == {"machine", "method", "fresh_process_s", "per_fixture", "average",
-                           "disk", "pipeline", "memory", "targets", "projection"}
+                           "disk", "pipeline", "memory", "targets", "projection",
+                           "page_checksum"}
+    # The page CRCs' cost, measured against the same tables written and read without them.
+    assert result["page_checksum"]["write_over_unchecked"] > 0
+    assert result["page_checksum"]["read_over_unchecked"] > 0
     assert set(result["machine"]) == {"platform", "python", "cpu_count", "pinned_core",
                                       "load_average"}
     assert len(result["per_fixture"]) == 4

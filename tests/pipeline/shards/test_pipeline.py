@@ -250,3 +250,31 @@ def test_select_fraction_out_of_range_is_refused(tmp_path, fraction):
         main(["shards", "--root", str(tmp_path / "av2"), "--out", str(tmp_path / "o"),
               "--select-fraction", fraction])
     assert not (tmp_path / "o").exists()
+
+
+def test_a_flipped_bit_in_a_shard_page_is_caught_and_named(built, tmp_path):
+    """Pages carry CRCs: a flipped bit is an unreadable shard, not a wrong number."""
+    import shutil
+
+    _, out = built
+    copy = tmp_path / "shards"
+    shutil.copytree(out, copy)
+    shard = copy / "val" / "shard-00000.parquet"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 3] ^= 0x10  # inside the pages (the footer is at the end)
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ShardFormatError, match="shard-00000.parquet: unreadable shard"):
+        ShardStore(copy, "val").record(0)
+
+
+def test_losing_every_scenario_fails_the_stage(tmp_path):
+    """Only a truncated scenario: shards exits 1 with one line and writes no manifest."""
+    from model.errors import StageError
+
+    build_root(tmp_path / "av2", copies=0)
+    with pytest.raises(StageError, match="every one of its 1 scenarios failed, e.g. "
+                                         "00000000-dead") as err:
+        main(["shards", "--root", str(tmp_path / "av2"), "--out", str(tmp_path / "shards"),
+              "--workers", "1"])
+    assert "\n" not in str(err.value)
+    assert not (tmp_path / "shards" / "val" / "manifest.json").exists()
