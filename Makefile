@@ -35,7 +35,7 @@ CACHE_ARGS ?=
 TRAIN_AGG_ARGS ?=
 
 .PHONY: setup test lint synth synth-report shards train-base cache-queries train-agg \
-	train-aggs eval-val submit demo bench bench-shards bench-model bench-cache bench-agg \
+	train-aggs eval-val submit demo bench bench-shards bench-model bench-cache bench-agg bench-soak \
 	bench-online bench-bases replay gpu-check clean
 
 setup: $(STAMP)
@@ -262,6 +262,14 @@ bench-agg: $(STAMP)
 
 bench-online: $(STAMP)
 	$(TEMPENS) bench-online --out $(BENCH)/online.json
+
+# Not in `make bench`: about 2 hours here. 20,000 scenarios through shards and cache-queries
+# on `dask scheduler` and 2 `dask worker` processes, SIGKILLed halfway and run again, then
+# built once more uninterrupted to compare every part (docs/running.md, "A soak at scale").
+SOAK_ARGS ?=
+bench-soak: $(STAMP)
+	$(TEMPENS) bench-soak --work $(DATA)/soak --base-ckpt $(BASE_CKPT) --out $(BENCH)/soak.json \
+		--svg $(BENCH)/soak.svg $(SOAK_ARGS)
 
 clean:
 	rm -rf $(addprefix $(DATA)/,av2-synth av2-synth-report shards cache checkpoints bench demo \

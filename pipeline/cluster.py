@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -22,6 +23,11 @@ class ClusterSpec:
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ClusterSpec:
         return cls(args.scheduler, args.workers, args.threads_per_worker)
+
+
+def path_tag(path: str | os.PathLike) -> str:
+    """Eight hex digits of ``path`` (resolved), for task keys that must differ per output."""
+    return hashlib.blake2s(str(os.path.abspath(path)).encode(), digest_size=4).hexdigest()
 
 
 def add_cluster_arguments(parser: argparse.ArgumentParser) -> None:

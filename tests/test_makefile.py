@@ -80,3 +80,10 @@ def test_make_shards_carves_select_so_the_later_stages_choose_on_it():
     (call,) = tempens_lines("shards")
     assert float(call[call.index("--select-fraction") + 1]) > 0
     command_parser("shards").parse_args(call[1:])
+
+
+def test_make_bench_soak_calls_the_soak_as_its_parser_takes_it():
+    [(name, *args)] = tempens_lines("bench-soak")
+    assert name == "bench-soak"
+    parsed = command_parser(name).parse_args(args)
+    assert parsed.scenarios == 20_000 and parsed.workers == 2 and parsed.kill_at == 0.5

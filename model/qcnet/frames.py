@@ -15,9 +15,12 @@ So ``encode_frames``:
 - encodes the union of the M windows (steps ``c_0-T+1 .. c_{M-1}``, ``T+M-1`` of them) once,
   from the oldest frame's first encoded step: the oldest frame's outputs, and every other
   frame's outputs whose receptive field lies past its own start, are read from it;
-- re-encodes the first steps of each later frame's window where its start changes the
-  outputs the decoder reads (``restart_steps``: none for ``small``, one step for ``full`` at
-  50/60, eleven at 40/70), the later frames' prefixes batched in one forward.
+- for each later frame, computes again only the agent-steps whose value depends on where
+  its window starts and that the decoder reads, directly or through a later layer
+  (``restart_plan``): at the last layer the decoder's steps within the reach of the start
+  (``restart_steps``: none for ``small``, one step for ``full`` at 50/60, eleven at 40/70),
+  at each layer below only the steps those read that the start reaches too, every other
+  input taken from the union's own layer outputs; the later frames batched in one forward.
 
 The outputs then equal the M separate encoder forwards. One caveat: the union holds the
 agents of all M windows, and the radius searches count agents that are invalid at a step
@@ -51,6 +54,27 @@ def restart_steps(config: QCNetConfig) -> range:
     last = own + config.num_agent_layers * config.span - 1
     start = config.num_historical_steps - config.t2m_steps
     return range(start, min(last, config.num_historical_steps - 1) + 1)
+
+
+def restart_plan(config: QCNetConfig) -> list[range]:
+    """The window steps a frame other than the oldest computes itself, for the embeddings
+    and then each agent layer (``num_agent_layers + 1`` ranges, empty where none).
+
+    Layer ``l``'s output at step ``t`` depends on where the window starts when its
+    receptive field ``t - l*span .. t`` reaches before the window's own first step; the
+    last layer is needed at ``restart_steps``, and each layer below at the steps the one
+    above reads (``span`` back in time, and the step itself) among those.
+    """
+    first, span = config.first_encoded_step, config.span
+    own = first + (1 if first == 0 else 0)
+    plan = [restart_steps(config)]
+    for layer in range(config.num_agent_layers - 1, -1, -1):
+        above = plan[0]
+        reached = range(first, own + layer * span)
+        start = max(above.start - span, reached.start)
+        plan.insert(0, range(start, min(above.stop, reached.stop)) if len(above)
+                    else range(0))
+    return plan
 
 
 def union_window(windows: Sequence[Mapping[str, np.ndarray]], num_historical_steps: int
@@ -128,8 +152,9 @@ def encode_frames(model: QCNet, windows: Sequence[dict], device: torch.device | 
     timing.map += time.perf_counter() - start
 
     start = time.perf_counter()
-    x_union = encoder.agent_encoder(one, x_pl, history=T + frames - 1,
-                                    first=config.first_encoded_step)
+    x_layers = encoder.agent_encoder(one, x_pl, history=T + frames - 1,
+                                     first=config.first_encoded_step, every_layer=True)
+    x_union = x_layers[-1]
     timing.union += time.perf_counter() - start
 
     batch = to_device(collate(list(windows)), device)
@@ -137,33 +162,38 @@ def encode_frames(model: QCNet, windows: Sequence[dict], device: torch.device | 
     hist = slice(T - t2m, T)
     x_a = x_union.new_zeros(int(batch["agent__position"].shape[0]), T, x_union.shape[-1])
     first_agent = 0
-    offsets = []
+    offsets, frame_rows = [], []
     for f, window in enumerate(windows):
         rows = torch.tensor([row[str(i)] for i in window["agent__id"]], dtype=torch.long,
                             device=x_union.device)
+        frame_rows.append(rows)
         count = rows.numel()
         x_a[first_agent:first_agent + count, hist] = x_union[rows, f + T - t2m:f + T]
         offsets.append((first_agent, count))
         first_agent += count
 
-    restart = restart_steps(config)
+    plan = restart_plan(config)
+    restart = plan[-1]
     if frames > 1 and len(restart):
         start = time.perf_counter()
         first = config.first_encoded_step
         later = list(range(1, frames))
         costs = [window_edges(windows[f], config, restart.stop, first) for f in later]
-        steps = slice(restart.start, restart.stop)
         done = 0
         for size in plan_batches(costs, batch_edges):
             group = later[done:done + size]
             done += size
             prefix = to_device(collate([windows[f] for f in group]), device)
-            x_pre = encoder.agent_encoder(prefix, x_pl.repeat(len(group), 1),
-                                          history=restart.stop, first=first)
+            # What each frame's window shares with the union: its agents' rows, its steps.
+            known = [torch.cat([x[frame_rows[f], f:f + restart.stop] for f in group])
+                     for x in x_layers]
+            x_pre = encoder.agent_encoder.restart(prefix, x_pl.repeat(len(group), 1), known,
+                                                  plan, history=restart.stop, first=first)
             row = 0
             for f in group:
                 at, count = offsets[f]
-                x_a[at:at + count, steps] = x_pre[row:row + count, steps]
+                x_a[at:at + count, restart.start:restart.stop] = x_pre[
+                    row:row + count, restart.start:restart.stop]
                 row += count
         timing.restart += time.perf_counter() - start
     return batch, {"x_pl": x_pl.repeat(frames, 1), "x_a": x_a}

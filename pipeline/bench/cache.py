@@ -45,6 +45,8 @@ from model.qcnet.config import QCNetConfig
 from model.qcnet.network import QCNet
 from model.variant import AV2, Variant, dataset_variants, get_variant
 from pipeline.bench.harness import (
+    AV2_SPLIT_SCENARIOS,
+    THREAD_CPU,
     add_out,
     fixture_shards,
     in_fresh_process,
@@ -70,7 +72,7 @@ from pipeline.online.scenes import dense_windows
 from pipeline.shards.windows import cut_window
 
 #: Scenarios of the AV2 motion-forecasting train split.
-AV2_TRAIN_SCENARIOS = 199_908
+AV2_TRAIN_SCENARIOS = AV2_SPLIT_SCENARIOS["train"]
 CODECS = {
     "none": None,
     "zstd-1": ZstdCodec(level=1),
@@ -136,6 +138,7 @@ class PlainForwards:
 
     def __init__(self, model: QCNet):
         self.model, self.seconds, self.windows, self.batches = model, 0.0, 0, 0
+        self.cpu_seconds = 0.0  # this thread's CPU time: what other processes do not inflate
         self.deferred: list[dict] | None = None
 
     def __call__(self, windows: list[dict]) -> None:
@@ -153,7 +156,9 @@ class PlainForwards:
 
     @torch.inference_mode()
     def _run(self, windows: list[dict]) -> None:
+        cpu = THREAD_CPU()
         self.seconds += timed(lambda: self.model(to_device(collate(windows), "cpu")))[1]
+        self.cpu_seconds += THREAD_CPU() - cpu
         self.windows += len(windows)
 
 
@@ -185,17 +190,19 @@ def build(args: argparse.Namespace, variant: Variant, shards: Path, work: Path,
         plain.finish()
         return summaries
 
+    cpu = THREAD_CPU()
     summaries, seconds = timed(build_parts)
     cache_s = seconds - plain.seconds
+    cache_cpu_s = THREAD_CPU() - cpu - plain.cpu_seconds
     attrs = finish_cache(plan, summaries)
     out = {"path": str(plan.path), "num_samples": attrs["num_samples"],
-           "num_scenes": attrs["num_scenes"], "cache_s": cache_s,
+           "num_scenes": attrs["num_scenes"], "cache_s": cache_s, "cache_cpu_s": cache_cpu_s,
            "stages_s": {k: sum(s["timing"][k] for s in summaries) for k in summaries[0]["timing"]}}
     if with_plain:
         # The cache's decoder only works for its targets (``writer.decode_targets``), so its
         # forwards are cheaper than the plain ones; the rest is the caching machinery.
         machinery = cache_s - out["stages_s"]["forward_s"]
-        out.update(windows=plain.windows, plain_s=plain.seconds,
+        out.update(windows=plain.windows, plain_s=plain.seconds, plain_cpu_s=plain.cpu_seconds,
                    build_over_plain=cache_s / plain.seconds, machinery_s=machinery,
                    machinery_over_plain=machinery / plain.seconds)
     return out
@@ -238,7 +245,8 @@ def scene_ratios(args: argparse.Namespace, variant: Variant, scenes: dict[str, l
         print(f"bench-cache scene {name} ({out[name]['agents']} agents): shared build "
               f"{out[name]['shared_s']:.2f} s over M plain forwards {out[name]['plain_s']:.2f} s"
               f" = {out[name]['shared_over_plain']:.3f} (map {b['map_s']:.2f}, encoder "
-              f"{b['encoder_s']:.2f}, decoder {b['decoder_s']:.2f} s)", flush=True)
+              f"{b['encoder_s']:.2f} of which restart {b['restart_s']:.2f}, decoder "
+              f"{b['decoder_s']:.2f} s)", flush=True)
     return out
 
 

@@ -52,6 +52,9 @@ PARITY_CKPT = PARITY / "qcnet_av2_random.ckpt"
 
 MIB = 2**20
 
+#: Scenarios per split of the real AV2 motion-forecasting dataset, what projections scale to.
+AV2_SPLIT_SCENARIOS = {"train": 199_908, "val": 24_988, "test": 24_984}
+
 Clock = Callable[[], float]
 #: Wall seconds: what a user waits, other processes' use of the cores included.
 WALL: Clock = time.perf_counter

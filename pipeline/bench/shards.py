@@ -52,6 +52,7 @@ from av2.map.map_api import ArgoverseStaticMap
 
 from model.variant import AV2, V40_70, V50_60
 from pipeline.bench.harness import (
+    AV2_SPLIT_SCENARIOS,
     AV2_VAL,
     REPO,
     THREAD_CPU,
@@ -70,7 +71,7 @@ from pipeline.shards.scenario import ScenarioRecord, load_scenario, scenario_pat
 from pipeline.shards.windows import check_variant, cut_window
 
 DEFAULT_FIXTURES = AV2_VAL
-AV2_SCENARIOS = 250_000  # train + val + test of the AV2 motion-forecasting dataset
+AV2_SCENARIOS = sum(AV2_SPLIT_SCENARIOS.values())  # train + val + test
 TARGET_MS = 10.0
 TARGET_BYTES = 150_000
 _VARIANTS = (V50_60, V40_70)

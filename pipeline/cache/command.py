@@ -3,9 +3,9 @@
 The plan (which scenarios go into which part) is a function of the shards, ``--limit`` and
 ``--scenarios-per-part`` only. Root attrs record provenance and plan first, with
 ``complete: false``; each Dask task writes one part; the driver writes the summary and
-``complete: true`` last. A rerun with the same provenance and plan submits only the parts
-that are missing, so a killed run resumes and ends with the same bytes as an uninterrupted
-one.
+``complete: true`` last. A rerun with the same provenance and plan reuses every complete part
+that still decodes and builds the rest, so a killed run resumes and ends with the same bytes
+as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -256,8 +256,8 @@ def build_caches(client: Client, plans: Sequence[CachePlan]) -> list[tuple[dict,
             else f"cache {len(plans)} stores")
     with tqdm(total=sum(len(p.tasks) for p in plans), unit="part", desc=desc) as bar:
         for i, plan in enumerate(plans):
-            for task, future in zip(plan.tasks, client.map(build_part, plan.tasks, pure=False),
-                                    strict=True):
+            futures = client.map(build_part, plan.tasks, key=[t.key for t in plan.tasks])
+            for task, future in zip(plan.tasks, futures, strict=True):
                 owner[future] = (i, task)
         pending = as_completed(list(owner))
         for future in pending:
@@ -272,7 +272,7 @@ def build_caches(client: Client, plans: Sequence[CachePlan]) -> list[tuple[dict,
                     raise StageError(f"{_part_label(plans[i], task)}: its worker was lost "
                                      f"{lost[key]} times ({type(err).__name__}: {err})"
                                      ) from err
-                retry = client.submit(build_part, task, pure=False)
+                retry = client.submit(build_part, task, key=f"{task.key}-retry{lost[key]}")
                 owner[retry] = (i, task)
                 pending.add(retry)
                 continue

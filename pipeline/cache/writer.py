@@ -58,6 +58,7 @@ from pipeline.cache.store import (
     stored_fields,
     write_array,
 )
+from pipeline.cluster import path_tag
 from pipeline.shards.reader import ShardStore
 from pipeline.shards.scenario import ScenarioRecord
 from pipeline.shards.windows import cut_window
@@ -98,6 +99,12 @@ class PartTask:
         return part_name(self.index)
 
     @property
+    def key(self) -> str:
+        """Its Dask task key: what the dashboard and ``bench-soak``'s timeline show. The
+        store's path is in it, so two stores built on one scheduler at once never share one."""
+        return f"cache-{self.variant}-{self.split}-part-{self.name}-{path_tag(self.store)}"
+
+    @property
     def path(self) -> Path:
         return Path(self.store) / "parts" / self.name
 
@@ -110,13 +117,14 @@ class Timing:
     forward: float = 0.0  # collate + base forward (the sum of the next three and collation)
     map: float = 0.0  # the map encoder
     encoder: float = 0.0  # the agent encoder
+    restart: float = 0.0  # of which (shared build) the later frames' steps computed again
     decoder: float = 0.0  # the decoder's graph and its forward
     extract: float = 0.0  # pick rows, transform, prune
     write: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
         return {"prepare_s": self.prepare, "forward_s": self.forward, "map_s": self.map,
-                "encoder_s": self.encoder, "decoder_s": self.decoder,
+                "encoder_s": self.encoder, "restart_s": self.restart, "decoder_s": self.decoder,
                 "extract_s": self.extract, "write_s": self.write}
 
 
@@ -278,6 +286,7 @@ def shared_forward(model: QCNet, windows: Sequence[dict], device: str,
     batch, scene = encode_frames(model, windows, device, parts, batch_edges)
     timing.map += parts.map
     timing.encoder += parts.union + parts.restart
+    timing.restart += parts.restart
     return decode_targets(model, batch, scene, windows, targets, timing)
 
 

@@ -175,7 +175,7 @@ def build_shards(spec: ShardSpec) -> list[dict]:
     total = sum(len(t.scenario_dirs) for t in tasks)
     with dask_client(spec.cluster) as client, \
             tqdm(total=total, unit="scenario", desc="shards") as bar:
-        futures = client.map(process_shard, tasks, retries=2, pure=False)
+        futures = client.map(process_shard, tasks, key=[t.key for t in tasks], retries=2)
         for future in as_completed(futures):
             entry = future.result()
             entries[entry["split"]].append(entry)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from model.variant import get_variant
+from pipeline.cluster import path_tag
 from pipeline.errors import ScenarioError
 from pipeline.files import atomic_write
 from pipeline.shards import schema
@@ -36,6 +37,12 @@ class ShardTask:
     @property
     def name(self) -> str:
         return shard_name(self.index)
+
+    @property
+    def key(self) -> str:
+        """Its Dask task key: what the dashboard and ``bench-soak``'s timeline show (the
+        output folder is in it, as in the cache's)."""
+        return f"shard-{self.split}-{self.name}-{path_tag(self.out_dir)}"
 
     @property
     def planned_ids(self) -> list[str]:

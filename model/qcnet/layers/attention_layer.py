@@ -121,7 +121,21 @@ class AttentionLayer(nn.Module):
             shape = (-1, self.num_heads, self.head_dim)
             src = SrcKV(self.to_k(dst).view(shape), self.to_v(dst).view(shape))
             base = x_src
-        x = base + self.attn_postnorm(self._attn_block(src, dst, edge_index, r))
+        return self._residual(base, self._attn_block(src, dst, edge_index, r))
+
+    def update(self, x: Tensor, nodes: Tensor, edge_index: Tensor,
+               r: Tensor | RelKV | None = None) -> Tensor:
+        """A non-bipartite layer's output at ``nodes`` only: ``x`` [N, H] every node (the
+        sources), ``edge_index`` row 1 indexing into ``nodes`` -> [len(nodes), H], equal to
+        ``forward(x, None, ...)[nodes]`` over the same edges."""
+        assert not self.bipartite
+        base = x[nodes]
+        attn = self._attn_block(self.project_src(x), self.attn_prenorm_x_src(base),
+                                edge_index, r)
+        return self._residual(base, attn)
+
+    def _residual(self, base: Tensor, attn: Tensor) -> Tensor:
+        x = base + self.attn_postnorm(attn)
         return x + self.ff_postnorm(self.ff_mlp(self.ff_prenorm(x)))
 
     def _attn_block(

@@ -57,9 +57,9 @@ def test_plain_part_builder_forwards_the_plan_of_all_its_windows() -> None:
     assert len(arrays["mode_queries"]) == len(builder.track_ids) > 0
 
 
-def test_shared_build_restarts_window_prefixes_within_the_budget(monkeypatch) -> None:
-    """The shared build's re-encoded window starts (a ``full`` configuration has them) go
-    through the encoder in batches of at most the budget, each prefix once."""
+def test_shared_build_restarts_window_starts_within_the_budget(monkeypatch) -> None:
+    """The shared build's restarted window starts (a ``full`` configuration has them) go
+    through the encoder in batches of at most the budget, each later frame once."""
     config = QCNetConfig.for_variant(V50_60, "full")
     restart = restart_steps(config)
     assert list(restart) == [20]
@@ -68,14 +68,14 @@ def test_shared_build_restarts_window_prefixes_within_the_budget(monkeypatch) ->
     budget = 2 * max(costs)
     seen: list[int] = []
     model = QCNet(config).eval()
-    forward = model.encoder.agent_encoder.forward
+    restart_frames = model.encoder.agent_encoder.restart
 
-    def counted(batch, x_pl, history=None, first=None):
-        if history == restart.stop:
-            seen.append(int(batch["num_scenes"]))
-        return forward(batch, x_pl, history, first)
+    def counted(batch, x_pl, x_layers, plan, history, first):
+        assert history == restart.stop
+        seen.append(int(batch["num_scenes"]))
+        return restart_frames(batch, x_pl, x_layers, plan, history, first)
 
-    monkeypatch.setattr(model.encoder.agent_encoder, "forward", counted)
+    monkeypatch.setattr(model.encoder.agent_encoder, "restart", counted)
     with torch.inference_mode():
         encode_frames(model, windows, batch_edges=budget)
     assert seen == plan_batches(costs, budget) and sum(seen) == len(windows) - 1

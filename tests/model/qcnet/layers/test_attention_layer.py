@@ -65,3 +65,18 @@ def test_non_bipartite_shares_prenorm():
         torch.testing.assert_close(
             layer(x, None, edges), dense_reference(layer, x, x, edges, None), atol=1e-5, rtol=1e-5
         )
+
+
+def test_update_is_the_forward_at_some_destinations():
+    torch.manual_seed(2)
+    layer = AttentionLayer(16, 2, 8, 0.0, bipartite=False, has_pos_emb=True).eval()
+    x, r = torch.randn(9, 16), torch.randn(20, 16)
+    edges = torch.stack([torch.randint(0, 9, (20,)), torch.randint(0, 9, (20,))])
+    nodes = torch.tensor([1, 4, 8])
+    into = torch.isin(edges[1], nodes)
+    local = torch.full((9,), -1).index_put_((nodes,), torch.arange(3))
+    with torch.no_grad():
+        whole = layer(x, None, edges, r)
+        some = layer.update(x, nodes, torch.stack([edges[0, into], local[edges[1, into]]]),
+                            r[into])
+    torch.testing.assert_close(some, whole[nodes], atol=1e-6, rtol=1e-6)

@@ -55,3 +55,55 @@ def test_skipping_steps_outside_the_receptive_field_changes_no_output(features, 
     with torch.inference_mode():
         short = model(batch)
     assert not torch.allclose(short["loc_refine"], whole["loc_refine"], atol=1e-3)
+
+
+def test_the_restart_plan_of_the_reference_configurations():
+    from model.qcnet.config import QCNetConfig
+    from model.qcnet.frames import restart_plan
+    from model.variant import V40_70, V50_60
+
+    # 50/60: one agent-step per layer (the embedding of step 0, then steps 10 and 20);
+    # 40/70: the 11 decoder steps 10-20 need layer 1 at steps 0-10.
+    assert restart_plan(QCNetConfig.for_variant(V50_60, "full")) == [
+        range(0, 1), range(10, 11), range(20, 21)]
+    assert restart_plan(QCNetConfig.for_variant(V40_70, "full")) == [
+        range(0, 1), range(0, 11), range(10, 21)]
+    assert not any(restart_plan(QCNetConfig.for_variant(V50_60, "small")))
+
+
+def test_restart_recomputes_the_planned_steps_and_takes_the_rest_as_given(features):
+    """Fed every layer's output of the window itself, with the planned steps spoiled,
+    ``restart`` gives the forward's output at the last layer's planned steps; everywhere
+    else it returns what it was given, and what it reads of an unplanned step is the given
+    value, not one it computes."""
+    import dataclasses
+
+    from qcnet_testing import AUSTIN
+
+    from model.qcnet.batch import collate
+    from model.qcnet.config import QCNetConfig
+    from model.qcnet.network import QCNet
+    from model.variant import V50_60
+
+    config = dataclasses.replace(QCNetConfig.for_variant(V50_60, "small"), num_agent_layers=2,
+                                 time_span=5)
+    torch.manual_seed(0)
+    encoder = QCNet(config).eval().encoder
+    batch = collate([features(AUSTIN)])
+    # Layer 2 at 4-7 reads layer 1 at 0-7, of which 2-5 are planned; those read the
+    # embeddings at 0-5, of which 0-2 are planned.
+    plan = [range(0, 3), range(2, 6), range(4, 8)]
+    with torch.inference_mode():
+        x_pl = encoder.map_encoder(batch)
+        layers = encoder.agent_encoder(batch, x_pl, first=0, every_layer=True)
+        given = [x.clone() for x in layers]
+        for x, steps in zip(given, plan, strict=True):
+            x[:, steps.start:steps.stop] = 9.0
+        given[-1][:, 20] = 5.0
+        out = encoder.agent_encoder.restart(batch, x_pl, given, plan, history=50, first=0)
+        given[1][:, 7] += 1.0  # an unplanned step the last layer reads
+        moved = encoder.agent_encoder.restart(batch, x_pl, given, plan, history=50, first=0)
+    torch.testing.assert_close(out[:, 4:8], layers[-1][:, 4:8], atol=1e-5, rtol=1e-5)
+    assert torch.equal(out[:, 20], torch.full_like(out[:, 20], 5.0))
+    assert torch.equal(out[:, 8:20], layers[-1][:, 8:20])
+    assert not torch.allclose(moved[:, 7], out[:, 7], atol=1e-3)
