@@ -37,8 +37,9 @@ def test_the_projection_scales_each_measured_figure(tmp_path, capsys):
                  "--cache-bench-focal", str(focal)]) == 0
     table = capsys.readouterr().out
     assert f"{200_000 * TOTAL / 1e9:.1f} GB" in table
-    # scored: 25 samples of 40 kB and the scene's 50 kB per scenario
+    # scored: 25 samples of 40 kB and the scene's 50 kB per scenario; focal: one sample
     assert f"{(25 * 40_000 + 50_000) * TOTAL / 1e9:.0f} GB" in table
+    assert f"{(40_000 + 50_000) * TOTAL / 1e9:.0f} GB" in table
     assert f"{2.0 * TOTAL / 3600:.0f} CPU-hours" in table  # 8 s over 4 scenes
     assert "cache on a GPU | not measured | not measured" in table
     # The authors' 80 full passes against 10 x 0.2 for the cache: 40x.
