@@ -9,7 +9,6 @@ import pytest
 from model.errors import InputError
 from pipeline.bench import capacity
 from pipeline.bench.harness import AV2_SPLIT_SCENARIOS
-from pipeline.cli import main
 
 TOTAL = sum(AV2_SPLIT_SCENARIOS.values())
 
@@ -28,14 +27,13 @@ def write(tmp_path, name: str, data: dict):
     return path
 
 
-def test_the_projection_scales_each_measured_figure(tmp_path, capsys):
+def test_the_projection_scales_each_measured_figure(tmp_path, tempens):
     shards = write(tmp_path, "shards.json", {"disk": {"bytes_per_scenario": 200_000},
                                              "pipeline": {"ms_per_scenario": 36.0}})
     scored = write(tmp_path, "scored.json", cache_bench("scored", 25.0, 8.0))
     focal = write(tmp_path, "focal.json", cache_bench("focal", 1.0, 4.0))
-    assert main(["capacity", "--shards-bench", str(shards), "--cache-bench", str(scored),
-                 "--cache-bench-focal", str(focal)]) == 0
-    table = capsys.readouterr().out
+    table = tempens("capacity", "--shards-bench", shards, "--cache-bench", scored,
+                    "--cache-bench-focal", focal).stdout
     assert f"{200_000 * TOTAL / 1e9:.1f} GB" in table
     # scored: 25 samples of 40 kB and the scene's 50 kB per scenario; focal: one sample
     assert f"{(25 * 40_000 + 50_000) * TOTAL / 1e9:.0f} GB" in table

@@ -15,11 +15,15 @@ from pipeline.bench.timeline import read_timeline
 from pipeline.cache.writer import PartTask
 
 
-def test_a_soak_killed_halfway_finishes_as_an_uninterrupted_run(tmp_path, base_ckpt):
+def test_a_soak_killed_halfway_finishes_as_an_uninterrupted_run(tmp_path, base_ckpt, tempens):
     out = tmp_path / "soak.json"
     spec = soak.SoakSpec(tmp_path / "work", base_ckpt, scenarios=24, scenarios_per_part=2,
                          kill_at=0.25, reference="full", out=out, svg=tmp_path / "soak.svg")
-    result = soak.run_soak(spec)
+    done = tempens("bench-soak", "--work", spec.work, "--base-ckpt", base_ckpt, "--scenarios",
+                   "24", "--scenarios-per-part", "2", "--kill-at", "0.25", "--reference",
+                   "full", "--out", out, "--svg", spec.svg, timeout=600)
+    assert done.stdout.strip().splitlines()[-1].startswith("bench-soak: 12 parts, killed at")
+    result = json.loads(out.read_text())
     kill = result["kill"]
     assert result["cache_interrupted"]["killed"]
     assert 3 <= kill["complete_at_kill"] < kill["parts"] == 12
@@ -32,7 +36,6 @@ def test_a_soak_killed_halfway_finishes_as_an_uninterrupted_run(tmp_path, base_c
     assert built == list(range(12))  # each part once in the timeline: reused ones left out
     assert all(r["seconds"] > 0 and r["peak_rss_mib"] for r in result["parts"])
     assert len(result["worker_peak_rss_mib"]) >= 2
-    assert json.loads(out.read_text())["kill"] == kill
     assert (tmp_path / "soak.svg").read_text().startswith("<svg")
     # The sample reference (the default at scale) builds its parts in this process, the same.
     store = tmp_path / "work" / "cache" / "50_60" / "val.zarr"
