@@ -75,7 +75,8 @@ def study_markdown(summary: Mapping[str, Any]) -> str:
              "bootstrap's (scenarios resampled, "
              f"{summary['n_resamples']} resamples) + the seeds' variance / seeds; MDE80 = "
              "2.80 se.",
-             f"- Chosen for frame dropout (lowest TempEns minFDE6 here): `{summary['choice']}`",
+             f"- Lowest TempEns minFDE6 on this split: `{summary['choice']}` (on `select`, the "
+             "split study v3 chooses its frame-dropout arm on, this is the choice)",
              ""]
     lines += _block("Every scored agent", summary["scored"]) + [""]
     lines += _block("Focal agents only (v2's rows)", summary["focal"]) + [""]
