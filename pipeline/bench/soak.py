@@ -179,6 +179,16 @@ def part_digest(part: Path) -> str:
     return digest.hexdigest()
 
 
+def store_digests(store: Path) -> dict[str, str]:
+    """Each complete part's ``part_digest``."""
+    return {name: part_digest(store / "parts" / name) for name in complete_parts(store)}
+
+
+def combined(digests: dict[str, str]) -> str:
+    """One sha256 over a store's part digests."""
+    return hashlib.sha256(json.dumps(digests, sort_keys=True).encode()).hexdigest()
+
+
 def run_client(argv: list[str], log: Path, kill_when=None, cluster_: Cluster | None = None
                ) -> dict:
     """Run one ``tempens`` client to its end, or SIGKILL it with the cluster as soon as
@@ -347,8 +357,8 @@ def run_soak(spec: SoakSpec) -> dict:
         peaks[pid] = max(peaks.get(pid, 0.0), rss)
     result["worker_peak_rss_mib"] = {str(pid): rss for pid, rss in sorted(peaks.items())}
 
-    digests = {name: part_digest(store / "parts" / name) for name in after}
-    result["digest"] = hashlib.sha256(json.dumps(digests, sort_keys=True).encode()).hexdigest()
+    digests = store_digests(store)
+    result["digest"] = combined(digests)
     if spec.reference == "full":
         reference = cache_path(work / "cache-reference", variant, spec.split)
         with cluster(work / "cluster-reference", spec.workers) as third:
@@ -356,10 +366,8 @@ def run_soak(spec: SoakSpec) -> dict:
             result["cache_reference"] = run_client(
                 tempens(*cache_argv, "--out", str(work / "cache-reference"), "--scheduler",
                         third.address), work / "cache-reference.log")
-        ref = {name: part_digest(reference / "parts" / name)
-               for name in complete_parts(reference)}
-        result["reference_digest"] = hashlib.sha256(
-            json.dumps(ref, sort_keys=True).encode()).hexdigest()
+        ref = store_digests(reference)
+        result["reference_digest"] = combined(ref)
     elif spec.reference == "sample":
         ref = sample_reference(spec, shards, sorted(at_kill), sorted(set(after) - set(at_kill)),
                                in_flight)
@@ -367,8 +375,10 @@ def run_soak(spec: SoakSpec) -> dict:
         ref = None
     if ref is not None:
         result["reference_parts"] = sorted(ref)
+        # A full reference holds every part, so a part either store lacks differs too.
+        compared = set(ref) | (set(digests) if spec.reference == "full" else set())
         result["parts_differing_from_reference"] = sorted(
-            n for n in ref if ref[n] != digests.get(n))
+            n for n in compared if ref.get(n) != digests.get(n))
     write_result(spec.out, result)
     if spec.svg is not None:
         write_svg(rows, spec.svg, f"bench-soak: {len(rows)} cache parts of {spec.scenarios} "
