@@ -8,13 +8,20 @@ by their training seed. Every agent is scored with av2's metrics once per decode
 TempEns decoder again with only its latest m frames valid (``--frames``). The intervals
 resample scenarios (``pipeline.study.stats``); the JSON keeps the per-agent minFDE6 of
 each row beside the summary, so an analysis can be redone without the decoders.
+
+Each part's rows are kept under ``<cache>/<variant>/<split>.eval-study/<key>/`` as it
+finishes, ``key`` a digest of everything the rows depend on, so a run stopped at any point
+(v3's val takes hours) resumes with the parts it had; they are removed once the report is
+written.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +37,7 @@ from model.aggregation.checkpoint import load_aggregation
 from model.checkpoint import sha256_file
 from model.errors import InputError
 from model.variant import get_variant
-from pipeline.cache.reader import QueryCache, expected_provenance
+from pipeline.cache.reader import QueryCache, cache_fingerprint, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.evaluate.baselines import softmax
@@ -51,6 +58,7 @@ METRICS = ("minFDE6", "MR6", "minADE6", "brier_minFDE6")
 SINGLE = "single_frame"
 CONTROL, TEMPENS = "control", "tempens"
 FOCAL = TrackCategory.FOCAL_TRACK.value
+PART_SIZE = 2048  # samples a Dask task scores; the unit a stopped run resumes from
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -194,22 +202,56 @@ def score_range(cache_path: Path, expect: dict, decoders: list[tuple[str, str, P
     return {row: {k: np.concatenate(v) for k, v in cols.items()} for row, cols in parts.items()}
 
 
+def parts_folder(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
+                 batch_size: int, device: str, part_size: int) -> Path:
+    """Where a run keeps its finished parts: one folder per digest of the cache's content,
+    each decoder's label and weights, the frame counts and how the samples are batched."""
+    key = json.dumps({"cache": cache_fingerprint(cache), "frames": list(frames),
+                      "decoders": [(d.label, d.role, sha256_file(d.path)) for d in decoders],
+                      "batch_size": batch_size, "device": device, "part_size": part_size})
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    return cache.path.with_suffix(".eval-study") / digest
+
+
+def save_part(path: Path, rows: dict[str, dict[str, np.ndarray]]) -> None:
+    arrays = {f"{row}|{metric}": values for row, cols in rows.items()
+              for metric, values in cols.items()}
+    atomic_write(path, lambda tmp: write_npz(tmp, arrays))
+
+
+def load_part(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    rows: dict[str, dict[str, np.ndarray]] = {}
+    with np.load(path) as arrays:
+        for name in arrays.files:
+            row, metric = name.rsplit("|", 1)
+            rows.setdefault(row, {})[metric] = arrays[name]
+    return rows
+
+
 def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
-          batch_size: int, device: str, cluster: ClusterSpec, part_size: int = 2048
-          ) -> dict[str, dict[str, np.ndarray]]:
+          batch_size: int, device: str, cluster: ClusterSpec, part_size: int = PART_SIZE,
+          parts: Path | None = None) -> dict[str, dict[str, np.ndarray]]:
     """``score_range`` over the whole cache in parts of ``part_size`` samples, on Dask;
-    the parts' rows concatenated in the cache's order."""
+    the parts' rows concatenated in the cache's order. With ``parts``, each finished part
+    is saved there and a part already there is read instead of scored."""
     plan = [(d.label, d.role, d.path) for d in decoders]
     ranges = [(lo, min(lo + part_size, len(cache))) for lo in range(0, len(cache), part_size)]
+    saved = {i: parts / f"part-{i:05d}.npz" for i in range(len(ranges))} if parts else {}
+    done = {i: load_part(path) for i, path in saved.items() if path.exists()}
+    if parts is not None:
+        parts.mkdir(parents=True, exist_ok=True)
     with dask_client(cluster, device) as client:
         part_of = {client.submit(score_range, cache.path, cache.provenance, plan, frames, lo,
                                  hi, batch_size, device, cluster.threads_per_worker,
-                                 pure=False): i for i, (lo, hi) in enumerate(ranges)}
-        done = {}
-        with tqdm(total=len(cache), desc="eval-study", unit="agent") as bar:
+                                 pure=False): i for i, (lo, hi) in enumerate(ranges)
+                   if i not in done}
+        reused = sum(ranges[i][1] - ranges[i][0] for i in done)
+        with tqdm(total=len(cache), initial=reused, desc="eval-study", unit="agent") as bar:
             for future in as_completed(list(part_of)):
                 i = part_of[future]
                 done[i] = future.result()
+                if parts is not None:
+                    save_part(saved[i], done[i])
                 bar.update(ranges[i][1] - ranges[i][0])
                 future.release()
     ordered = [done[i] for i in range(len(ranges))]
@@ -297,7 +339,9 @@ def evaluate_study(spec: StudySpec) -> Path:
         raise InputError(f"{cache.path}: the {spec.split} split has no ground truth")
     decoders = load_arms(spec, base_sha)
     frames = tuple(sorted({*spec.frames, variant.num_frames}))  # the last: every frame
-    rows = score(cache, decoders, frames, spec.batch_size, spec.device, spec.cluster)
+    parts = parts_folder(cache, decoders, frames, spec.batch_size, spec.device, PART_SIZE)
+    rows = score(cache, decoders, frames, spec.batch_size, spec.device, spec.cluster,
+                 PART_SIZE, parts)
     everyone = np.ones(rows["agents"]["category"].shape, bool)
     focal = rows["agents"]["category"] == FOCAL
     summary = {
@@ -323,6 +367,9 @@ def evaluate_study(spec: StudySpec) -> Path:
         atomic_write(spec.agents_out, lambda tmp: write_npz(tmp, per_agent))
     text = study_markdown(summary)
     atomic_write(md, lambda tmp: tmp.write_text(text))
+    shutil.rmtree(parts)
+    if not any(parts.parent.iterdir()):
+        parts.parent.rmdir()
     print(text)
     scored = summary["scored"]
     print(f"eval-study: {variant.name}/{spec.split}: {scored['agents']} agents of "

@@ -22,8 +22,21 @@ from model.errors import InputError
 from model.qcnet.checkpoint import save_base
 from model.qcnet.network import QCNet
 from model.variant import V50_60
+from pipeline.cache.reader import QueryCache, expected_provenance
+from pipeline.cache.store import cache_path
 from pipeline.cli import main
-from pipeline.study.command import StudySpec, evaluate_study, limit_frames
+from pipeline.cluster import ClusterSpec
+from pipeline.study.command import (
+    PART_SIZE,
+    StudySpec,
+    evaluate_study,
+    limit_frames,
+    load_arms,
+    load_part,
+    parts_folder,
+    save_part,
+    score,
+)
 from pipeline.train.quiet import BENIGN
 
 
@@ -164,3 +177,36 @@ def test_train_agg_without_a_select_cache_chooses_on_val_and_says_so(world, tmp_
     [line] = [x for x in capsys.readouterr().err.splitlines() if "warning" in x]
     assert line.startswith("tempens train-agg: warning: no 'select' split")
     assert load_aggregation(out / "agg.ckpt")[1].select_split == "val"
+
+
+
+def test_eval_study_resumes_from_the_parts_a_stopped_run_kept(world):
+    """Parts already scored are read back, not scored again, and only under the key of
+    what they were scored with; the finished report removes its own."""
+    root, ckpt = world
+    spec = StudySpec(ckpt, tuple(arms(root, ckpt)[:4]), root / "cache", root / "shards",
+                     frames=(1,), out=root / "resumed", n_resamples=50)
+    cache = QueryCache(cache_path(root / "cache", V50_60, "val"),
+                       expected_provenance(ckpt, root / "shards", "val", V50_60))
+    decoders = load_arms(spec, sha256_file(ckpt))
+    frames, one = (1, 10), ClusterSpec(workers=1)
+    folder = parts_folder(cache, decoders, frames, 256, "cpu", 8)
+    assert folder != parts_folder(cache, decoders, (2, 10), 256, "cpu", 8)
+    assert folder != parts_folder(cache, decoders[:2], frames, 256, "cpu", 8)
+    first = score(cache, decoders, frames, 256, "cpu", one, part_size=8, parts=folder)
+    kept = sorted(folder.glob("part-*.npz"))
+    assert len(kept) == -(-len(cache) // 8) >= 2
+    kept[0].unlink()  # a run stopped before its first part finished
+    again = score(cache, decoders, frames, 256, "cpu", one, part_size=8, parts=folder)
+    for row, cols in first.items():
+        for metric, values in cols.items():
+            assert np.array_equal(again[row][metric], values), (row, metric)
+    marked = load_part(kept[1])  # a value no decoder gives: read back, so not rescored
+    marked["single_frame"]["minFDE6"][:] = -1.0
+    save_part(kept[1], marked)
+    reread = score(cache, decoders, frames, 256, "cpu", one, part_size=8, parts=folder)
+    assert (reread["single_frame"]["minFDE6"] == -1.0).sum() == len(
+        marked["single_frame"]["minFDE6"])
+    own = parts_folder(cache, decoders, frames, 256, "cpu", PART_SIZE)
+    evaluate_study(spec)
+    assert not own.exists() and folder.exists()
