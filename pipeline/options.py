@@ -120,6 +120,9 @@ def spec_argv(parser: argparse.ArgumentParser, spec: Any) -> list[str]:
         if dest not in actions:
             raise KeyError(f"{type(spec).__name__}.{dest} is no option of {parser.prog}")
         action = actions[dest]
+        if isinstance(action, argparse.BooleanOptionalAction):  # --x / --no-x: say which
+            argv.append(action.option_strings[0 if value else 1])
+            continue
         if value is None or value is False:
             continue
         flag = max(action.option_strings, key=len)
@@ -128,7 +131,7 @@ def spec_argv(parser: argparse.ArgumentParser, spec: Any) -> list[str]:
         elif isinstance(action, argparse._AppendAction):
             for item in value:
                 argv += [flag, str(item)]
-        elif action.nargs in ("+", "*"):
+        elif action.nargs in ("+", "*") or isinstance(action.nargs, int):
             argv += [flag, *map(str, value)] if value or action.nargs == "*" else []
         else:
             argv += [flag, str(value)]

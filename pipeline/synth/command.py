@@ -6,6 +6,8 @@ AV1's (``pipeline.synth.av1``), and ``<out>/synth.json`` with the generation par
 Rerunning with the same parameters resumes (finished scenarios are skipped); other parameters
 on an existing output are refused, except that ``--grow`` extends a world of the same seed to
 larger counts: the new scenarios are those of the new indices, the existing ones stay.
+``--world`` and its per-field options (``pipeline.synth.params``) set the behaviour, tracker
+and density of an AV2 world; ``synth.json`` records them unless they are the default world's.
 
 Default size: 4000 training scenarios, enough for the small base model of the training stage,
 plus 500 validation and 500 test scenarios; at about 25 scenarios/s on two cores that takes a
@@ -30,6 +32,12 @@ from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
 from pipeline.options import add_format, synth_root
 from pipeline.synth.av1 import sequence as av1_sequence
 from pipeline.synth.av1 import writer as av1_writer
+from pipeline.synth.params import (
+    DEFAULT_WORLD,
+    WorldParams,
+    add_world_arguments,
+    world_from_args,
+)
 from pipeline.synth.scenario import SPLITS
 from pipeline.synth.writer import BatchResult, run_batch
 
@@ -46,7 +54,7 @@ class WorldFormat:
     splits: tuple[str, ...]  # the splits the --train, --val, --test counts are for
     folders: tuple[str, ...]  # created under the root, relative to it
     unit: str  # what one file set is called in the summary
-    batch: Callable[[str, int, str, int, int], BatchResult]  # (root, seed, split, start, stop)
+    batch: Callable[..., BatchResult]  # (root, seed, split, start, stop[, world])
 
 
 FORMATS: dict[str, WorldFormat] = {
@@ -74,14 +82,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grow", action="store_true",
                         help="extend an existing world of the same seed to counts no smaller "
                              "than its own (the scenarios at the new indices are added)")
+    add_world_arguments(parser)
     add_cluster_arguments(parser)
 
 
-def parameters(seed: int, counts: dict[str, int], format: str = "av2") -> dict:
+def parameters(seed: int, counts: dict[str, int], format: str = "av2",
+               world: WorldParams = DEFAULT_WORLD) -> dict:
     """What ``synth.json`` records (``counts`` by the format's split names); an existing
-    output must match it exactly."""
-    return {"format": FORMATS[format].record, "generator": "tempens synth",
-            "version": SYNTH_VERSION, "seed": seed, "counts": counts}
+    output must match it exactly. The default world's record has no ``world``, so the
+    worlds made before it had parameters resume unchanged."""
+    record = {"format": FORMATS[format].record, "generator": "tempens synth",
+              "version": SYNTH_VERSION, "seed": seed, "counts": counts}
+    if not world.is_default:
+        record["world"] = world.record()
+    return record
 
 
 def grows(found: dict, wanted: dict) -> bool:
@@ -92,8 +106,19 @@ def grows(found: dict, wanted: dict) -> bool:
         wanted["counts"][s] >= n for s, n in counts.items())
 
 
+def world_difference(found: dict | None, wanted: dict | None) -> str:
+    """The first world parameters that differ between two ``synth.json`` records."""
+    flat = [{f"{group}.{k}": v for group, values in (record or {}).items()
+             for k, v in values.items()} for record in (found, wanted)]
+    default = {f"{group}.{k}": v for group, values in DEFAULT_WORLD.record().items()
+               for k, v in values.items()}
+    keys = [k for k in default if flat[0].get(k, default[k]) != flat[1].get(k, default[k])]
+    return ", ".join(f"{k} {flat[0].get(k, default[k])} there, {flat[1].get(k, default[k])} "
+                     f"asked" for k in keys[:3])
+
+
 def prepare_output(out: Path, seed: int, counts: dict[str, int], format: str = "av2",
-                   grow: bool = False) -> None:
+                   grow: bool = False, world: WorldParams = DEFAULT_WORLD) -> None:
     """Check the arguments and the output root, then record the parameters.
 
     Raises ValueError before anything is written when the counts or seed are invalid, the
@@ -106,7 +131,9 @@ def prepare_output(out: Path, seed: int, counts: dict[str, int], format: str = "
             raise ValueError(f"--{split} must be >= 0, got {count}")
     if seed < 0:
         raise ValueError(f"--seed must be >= 0, got {seed}")
-    wanted = parameters(seed, counts, format)
+    if format != "av2" and not world.is_default:
+        raise ValueError("--world and its options apply to --format av2 only")
+    wanted = parameters(seed, counts, format, world)
     record = out / "synth.json"
     grown = False
     if out.exists():
@@ -116,6 +143,11 @@ def prepare_output(out: Path, seed: int, counts: dict[str, int], format: str = "
             found = json.loads(record.read_text())
             if grow and found != wanted and grows(found, wanted):
                 found, grown = wanted, True  # the record is rewritten below
+            if found != wanted and found.get("world") != wanted.get("world"):
+                raise ValueError(
+                    f"{out} holds a world of other parameters (synth.json's \"world\": "
+                    f"{world_difference(found.get('world'), wanted.get('world'))}); remove it "
+                    f"or choose another --out")
             if found != wanted:
                 raise ValueError(
                     f"{out} holds a world generated with seed {found.get('seed')}, counts "
@@ -160,12 +192,13 @@ class SynthSpec:
     format: str = "av2"  # a key of FORMATS; with "av1", test counts test_obs sequences
     cluster: ClusterSpec = ClusterSpec()
     grow: bool = False  # extend a smaller world of the same seed
+    world: WorldParams = DEFAULT_WORLD  # behaviour, tracker and density (AV2 only)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> SynthSpec:
         out = args.out if args.out is not None else synth_root(args.format)
         return cls(out, args.seed, *(getattr(args, s) for s in SPLITS), args.batch_size,
-                   args.format, ClusterSpec.from_args(args), args.grow)
+                   args.format, ClusterSpec.from_args(args), args.grow, world_from_args(args))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -186,7 +219,7 @@ def generate(spec: SynthSpec) -> None:
               for split, option in zip(world.splits, SPLITS, strict=True)}
     if spec.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {spec.batch_size}")
-    prepare_output(spec.out, spec.seed, counts, spec.format, spec.grow)
+    prepare_output(spec.out, spec.seed, counts, spec.format, spec.grow, spec.world)
     total = sum(counts.values())
     started = time.perf_counter()
     written = skipped = 0
@@ -195,8 +228,9 @@ def generate(spec: SynthSpec) -> None:
         # AV1's city maps are one task beside the sequences: they share no files.
         maps = (client.submit(av1_writer.write_city_maps, str(spec.out), spec.seed, pure=False)
                 if spec.format == "av1" else None)
+        params = () if spec.world.is_default else (spec.world,)  # AV1's task takes none
         futures = [client.submit(world.batch, str(spec.out), spec.seed, split, start,
-                                 min(start + spec.batch_size, count), pure=False)
+                                 min(start + spec.batch_size, count), *params, pure=False)
                    for split, count in counts.items()
                    for start in range(0, count, spec.batch_size)]
         with tqdm(total=total, unit=world.unit[:-1], desc="synth", file=sys.stderr) as bar:

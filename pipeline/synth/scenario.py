@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.synth.mapfile import map_archive
+from pipeline.synth.params import DEFAULT_WORLD, WorldParams, behaviour_rng
 from pipeline.synth.roads import RoadNetwork, build_network
 from pipeline.synth.tracks import track_table
 from pipeline.synth.traffic import PlanError, World, simulate
@@ -47,7 +48,8 @@ def scenario_rng(seed: int, split: str, index: int) -> np.random.Generator:
 
 
 def sample_world(rng: np.random.Generator,
-                 build: Callable[[np.random.Generator], RoadNetwork] = build_network
+                 build: Callable[[np.random.Generator], RoadNetwork] = build_network,
+                 params: WorldParams = DEFAULT_WORLD, extra: np.random.Generator | None = None
                  ) -> tuple[RoadNetwork, World]:
     """A road network from ``build`` and traffic whose focal decision lies in the future
     (resampling the traffic, then the network, until one does)."""
@@ -55,19 +57,21 @@ def sample_world(rng: np.random.Generator,
         net = build(rng)
         for _ in range(_TRAFFIC_TRIES):
             try:
-                return net, simulate(net, rng)
+                return net, simulate(net, rng, params, extra)
             except PlanError:
                 continue
     raise RuntimeError("no usable scenario after many draws")
 
 
-def generate(seed: int, split: str, index: int) -> Scenario:
+def generate(seed: int, split: str, index: int, params: WorldParams = DEFAULT_WORLD
+             ) -> Scenario:
     """Scenario ``index`` of ``split``; the test split keeps only the observed history."""
     rng = scenario_rng(seed, split, index)
+    extra = None if params.is_default else behaviour_rng(seed, SPLITS.index(split), index)
     sid = scenario_id(seed, split, index)
-    net, world = sample_world(rng)
+    net, world = sample_world(rng, build_network, params, extra)
     city = CITIES[int(rng.integers(len(CITIES)))]
-    table = track_table(world, sid, city, rng, observed_only=split == "test")
+    table = track_table(world, sid, city, rng, split == "test", params, extra)
     anchors = np.concatenate([world.positions[world.av, ::5], world.positions[world.focal, ::5]])
     text = map_archive(net, anchors, world.sensor_range + MAP_MARGIN)
     return Scenario(sid, table, text, net, world)

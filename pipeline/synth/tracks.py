@@ -4,7 +4,9 @@ Agents are tracked while they are within the AV's sensor range (and sometimes lo
 their track early, as if occluded), so partial tracks become fragments. Categories follow AV2:
 the focal track, scored tracks (fully observed movers near the AV), unscored tracks (other full
 tracks and the AV itself) and fragments. Positions, headings and velocities get small
-temporally correlated errors, like a real tracker's smoothed output.
+temporally correlated errors, like a real tracker's smoothed output. ``WorldParams`` sets
+their scale and correlation time, adds a per-track heading error with a slow drift, can take
+velocities from the recorded positions, and sets how often tracks are cut and who is scored.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import pyarrow as pa
 from scipy.signal import lfilter
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
+from pipeline.synth.params import DEFAULT_NOISE_RHO, DEFAULT_WORLD, DT, WorldParams, ou_process
 from pipeline.synth.traffic import World
 
 FRAGMENT, UNSCORED, SCORED, FOCAL = 0, 1, 2, 3
@@ -70,7 +73,8 @@ def _pandas_metadata(rows: int) -> bytes:
     }).encode()
 
 
-def ar1_noise(rng: np.random.Generator, shape: tuple[int, ...], rho: float = 0.92) -> np.ndarray:
+def ar1_noise(rng: np.random.Generator, shape: tuple[int, ...], rho: float = DEFAULT_NOISE_RHO
+              ) -> np.ndarray:
     """Stationary AR(1) noise ``shape`` (last axis time) of unit marginal std."""
     e = rng.normal(0.0, 1.0, shape)
     gain = np.sqrt(1 - rho ** 2)
@@ -86,13 +90,15 @@ def noise_scales(world: World) -> np.ndarray:
     return scales
 
 
-def tracked_runs(world: World, rng: np.random.Generator) -> np.ndarray:
-    """First and last tracked step ``(A, 2)`` of each agent (last < first: never tracked)."""
+def tracked_runs(world: World, rng: np.random.Generator, occluded_share: float = 0.25
+                 ) -> np.ndarray:
+    """First and last tracked step ``(A, 2)`` of each agent (last < first: never tracked);
+    ``occluded_share`` of them start late or end early."""
     av = world.positions[world.av]
     visible = (np.linalg.norm(world.positions - av[None], axis=-1) < world.sensor_range)
     visible &= world.present
     # Some tracks start late or end early, as behind occluders.
-    occluded = rng.random(len(visible)) < 0.25
+    occluded = rng.random(len(visible)) < occluded_share
     cut = rng.integers(10, TOTAL_STEPS - 10, len(visible))
     late = rng.random(len(visible)) < 0.5
     steps = np.arange(TOTAL_STEPS)
@@ -112,25 +118,40 @@ def tracked_runs(world: World, rng: np.random.Generator) -> np.ndarray:
     return runs
 
 
-def _categories(world: World, runs: np.ndarray) -> np.ndarray:
+def _categories(world: World, runs: np.ndarray, params: WorldParams) -> np.ndarray:
     full = (runs[:, 0] == 0) & (runs[:, 1] == TOTAL_STEPS - 1)
     dynamic = np.array([k in DYNAMIC for k in world.kinds])
     last = BENCHMARK_OBSERVED - 1
+    density = params.density
     near = np.linalg.norm(world.positions[:, last] - world.positions[world.av, last],
-                          axis=-1) < SCORED_RANGE
+                          axis=-1) < density.scored_range
     category = np.where(full & dynamic, UNSCORED, FRAGMENT)
-    category = np.where(full & dynamic & world.moving & near, SCORED, category)
+    moves = world.moving | density.score_stationary
+    category = np.where(full & dynamic & moves & near, SCORED, category)
     category[world.av] = UNSCORED
     category[world.focal] = FOCAL
     return category
 
 
+def heading_errors(world: World, params: WorldParams, extra: np.random.Generator
+                   ) -> np.ndarray:
+    """Each agent's heading error ``(A, T)`` (rad): a constant bias and a slow drift, as a
+    box's yaw is off its direction of motion by a few degrees for a whole track."""
+    obs = params.observation
+    shape = (len(world.kinds), TOTAL_STEPS)
+    bias = np.radians(obs.heading_bias) * extra.normal(0.0, 1.0, (shape[0], 1))
+    drift = ou_process(extra, shape, np.radians(obs.heading_drift), obs.heading_drift_time)
+    return bias + drift
+
+
 def track_table(world: World, scenario_id: str, city: str, rng: np.random.Generator,
-                observed_only: bool) -> pa.Table:
+                observed_only: bool, params: WorldParams = DEFAULT_WORLD,
+                extra: np.random.Generator | None = None) -> pa.Table:
     """The scenario's rows in AV2's layout: one block per track, sorted by track id (the AV's
-    ``"AV"`` sorts last), steps in order; ``observed_only`` keeps the history (test split)."""
-    runs = tracked_runs(world, rng)
-    category = _categories(world, runs)
+    ``"AV"`` sorts last), steps in order; ``observed_only`` keeps the history (test split).
+    ``extra`` (with non-default ``params``) draws what the default world does not."""
+    runs = tracked_runs(world, rng, params.density.occluded)
+    category = _categories(world, runs, params)
     if observed_only:
         runs[:, 1] = np.minimum(runs[:, 1], BENCHMARK_OBSERVED - 1)
     keep = (runs[:, 1] - runs[:, 0] + 1 >= MIN_TRACK_STEPS) | (category >= UNSCORED)
@@ -142,8 +163,12 @@ def track_table(world: World, scenario_id: str, city: str, rng: np.random.Genera
     names[world.av] = "AV"
     order = sorted(names, key=names.get)
 
-    scales = noise_scales(world)
-    noise = ar1_noise(rng, (len(world.kinds), 5, TOTAL_STEPS))  # x, y, heading, vx, vy
+    obs = params.observation
+    scales = noise_scales(world) * obs.noise_scale
+    noise = ar1_noise(rng, (len(world.kinds), 5, TOTAL_STEPS), obs.noise_rho)  # x, y, h, vx, vy
+    errors = None
+    if obs.heading_bias > 0 or obs.heading_drift > 0:
+        errors = heading_errors(world, params, extra)
     fields = ("track", "type", "cat", "t", "x", "y", "h", "vx", "vy")
     columns: dict[str, list[np.ndarray]] = {k: [] for k in fields}
     for a in order:
@@ -152,7 +177,12 @@ def track_table(world: World, scenario_id: str, city: str, rng: np.random.Genera
         sp, sh, sv = scales[a]
         pos = world.positions[a, t] + sp * noise[a, :2, t]
         vel = world.velocities[a, t] + sv * noise[a, 3:, t]
-        head = np.angle(np.exp(1j * (world.headings[a, t] + sh * noise[a, 2, t])))
+        if obs.velocity_from_positions:
+            vel = np.gradient(pos, DT, axis=0) if len(t) > 1 else np.zeros_like(pos)
+        true_heading = world.headings[a, t]
+        if errors is not None and kind in DYNAMIC:
+            true_heading = true_heading + errors[a, t]
+        head = np.angle(np.exp(1j * (true_heading + sh * noise[a, 2, t])))
         columns["track"].append(np.full(len(t), names[a], dtype=object))
         columns["type"].append(np.full(len(t), kind, dtype=object))
         columns["cat"].append(np.full(len(t), category[a]))

@@ -12,6 +12,11 @@ The focal vehicle is planned first: a uniformly drawn turn (or, on a plain road,
 to either side), a start timed to reach it mid-simulation, and a signal phase that lets it
 through (or makes it wait briefly). The simulation runs longer than a scenario, and the recorded
 110 steps are the window that puts the start of the decision 0.3-3 s into the predicted future.
+
+``WorldParams`` switches on what the default world lacks (``pipeline.synth.params``): a drifting
+desired speed, lane changes turned back part-way, a junction exit chosen late, stops for an
+unseen cause, lateral wander about the lane centre, and denser scenes. Their draws come from a
+second stream, so a world without them is the default one exactly.
 """
 
 from __future__ import annotations
@@ -22,10 +27,10 @@ import numpy as np
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.synth.geometry import chaikin, headings, resample, smoothstep, unit
+from pipeline.synth.params import DEFAULT_WORLD, DT, WorldParams, ou_process
 from pipeline.synth.roads import DENSE_SPACING as DS
 from pipeline.synth.roads import INBOUND, OUTBOUND, TURNS, Arm, Connector, RoadNetwork
 
-DT = 0.1
 #: Simulated steps before the earliest recorded window, so that spawn states settle.
 WARMUP = 20
 #: Extra simulated steps: the recorded window slides by up to this much so that the focal's
@@ -47,7 +52,9 @@ TURN_CODES = {"left": 1, "straight": 2, "right": 3}
 class Plan:
     """A mover's route: starting arm, side, lane slot and arm coordinate ``s``; an optional
     lane change to slot ``change_to`` between arm coordinates ``change_at`` (travel order);
-    an optional junction ``connector`` (inbound starts only)."""
+    an optional junction ``connector`` (inbound starts only); ``abort``, a lane change that
+    turns back after this share of the way; ``first_connector``, the exit a mover heads for
+    until it decides on ``connector``."""
 
     arm: int
     side: int
@@ -56,6 +63,8 @@ class Plan:
     change_to: int | None = None
     change_at: tuple[float, float] = (0.0, 0.0)
     connector: Connector | None = None
+    abort: float | None = None
+    first_connector: Connector | None = None
 
 
 @dataclass
@@ -125,16 +134,19 @@ def _driver(rng: np.random.Generator, kind: str, limit: float) -> Driver:
 
 
 def _leg(arm: Arm, s_from: float, s_to: float, offset_a: float, offset_b: float,
-         change_at: tuple[float, float] | None) -> np.ndarray:
+         change_at: tuple[float, float] | None, abort: float | None = None) -> np.ndarray:
     """Points ``(K, 2)`` along ``arm`` from ``s_from`` to ``s_to``, blending from lateral
-    ``offset_a`` to ``offset_b`` over ``change_at`` (arm coordinates in travel order)."""
+    ``offset_a`` to ``offset_b`` over ``change_at`` (arm coordinates in travel order), or,
+    with ``abort``, out to that share of the way at the middle and back."""
     step = DS if s_to >= s_from else -DS
     s = np.append(np.arange(s_from, s_to, step), s_to)
     if change_at is None:
         offset = np.full(len(s), offset_a)
     else:
         c0, c1 = change_at
-        offset = offset_a + (offset_b - offset_a) * smoothstep((s - c0) / (c1 - c0))
+        u = (s - c0) / (c1 - c0)
+        share = smoothstep(u) if abort is None else abort * smoothstep(1 - np.abs(2 * u - 1))
+        offset = offset_a + (offset_b - offset_a) * share
     return arm.at(s, offset)
 
 
@@ -145,7 +157,7 @@ def build_path(net: RoadNetwork, plan: Plan) -> Path:
     offset_b = offset_a if plan.change_to is None else arm.slot(plan.side, plan.change_to).offset
     change = None if plan.change_to is None else plan.change_at
     end = 0.0 if plan.side == INBOUND else arm.length
-    legs = [_leg(arm, plan.s, end, offset_a, offset_b, change)]
+    legs = [_leg(arm, plan.s, end, offset_a, offset_b, change, plan.abort)]
     s_connector = s_exit = np.inf
     if plan.connector is not None:
         conn = plan.connector
@@ -393,6 +405,46 @@ class _Movers:
     turn: np.ndarray  # (N,) TURN_CODES, 0 without a junction
     arm_in: np.ndarray  # (N,) approach arm, -1 without a junction
     v_start: np.ndarray  # (N,)
+    changes: _Changes | None = None  # intent that changes during the run (None: none)
+
+
+@dataclass
+class _Changes:
+    """What changes in each of N movers' minds while the simulation runs."""
+
+    drift: np.ndarray  # (N, STEPS) desired-speed factor (ones: none)
+    first_limits: np.ndarray  # (N, P) speed limits towards the first exit (a copy: none)
+    decide_step: np.ndarray  # (N,) the latest step it heads for the first exit
+    stop_step: np.ndarray  # (N,) when it brakes for an unseen cause (STEPS: never)
+    stop_steps: np.ndarray  # (N,) for how many steps
+
+
+def _changes(m: _Movers, plans: list[Plan], params: WorldParams, extra: np.random.Generator,
+             net: RoadNetwork) -> _Changes:
+    """Draw the intent changes ``params`` asks for (from the second stream)."""
+    n, size = m.points.shape[:2]
+    intent = params.intent
+    drift = np.ones((n, STEPS))
+    if intent.speed_drift > 0:
+        drift = np.clip(1 + ou_process(extra, (n, STEPS), intent.speed_drift,
+                                       intent.speed_drift_time), 0.6, 1.25)
+    first_limits = m.limits.copy()
+    decide_step = np.zeros(n, dtype=int)
+    for i, plan in enumerate(plans):
+        if plan.first_connector is None:
+            continue
+        first = build_path(net, Plan(plan.arm, plan.side, plan.slot, plan.s, plan.change_to,
+                                     plan.change_at, plan.first_connector, plan.abort))
+        d = m.drivers[i]
+        limits = speed_limits(first.points, d.v0, d.a_lat, d.b_comf)[:size]
+        first_limits[i, :len(limits)], first_limits[i, len(limits):] = limits, d.v0
+        decide_step[i] = int(extra.integers(0, STEPS))
+    stop_step = np.full(n, STEPS)
+    stop_steps = np.zeros(n, dtype=int)
+    stops = extra.random(n) < intent.stop_and_go if intent.stop_and_go > 0 else np.zeros(n, bool)
+    stop_step[stops] = extra.integers(WARMUP, STEPS - 20, stops.sum())
+    stop_steps[stops] = extra.integers(10, 51, stops.sum())
+    return _Changes(drift, first_limits, decide_step, stop_step, stop_steps)
 
 
 def _stack(net: RoadNetwork, plans: list[Plan], paths: list[Path], drivers: list[Driver],
@@ -514,6 +566,10 @@ def _simulate(m: _Movers, signals: _Signals | None, opposite: np.ndarray,
     has_oncoming = left_turner & oncoming.any(axis=1)
     waited = np.zeros(n)  # seconds a left turner has waited: impatience shrinks the gap it needs
     s, v = np.zeros(n), m.v_start.astype(float).copy()
+    changes = m.changes
+    # Movers still heading for their first exit, and where each unseen cause stops one.
+    undecided = np.zeros(n, bool) if changes is None else changes.decide_step > 0
+    stop_at = np.full(n, np.inf)
     s_hist, v_hist = np.zeros((n, STEPS)), np.zeros((n, STEPS))
     gap, lead_speed = np.full(n, np.inf), v.copy()
     end = STEPS
@@ -554,7 +610,19 @@ def _simulate(m: _Movers, signals: _Signals | None, opposite: np.ndarray,
             closer = virtual < g
             g = np.where(closer, virtual, g)
             u = np.where(closer, 0.0, u)
-        desired = np.maximum(_limit_at(m, s), 0.3)
+        limit = _limit_at(m.limits, s)
+        if changes is not None:
+            # Brake to a halt a comfortable distance ahead, wait, drive on.
+            stop_at = np.where(changes.stop_step == step, s + half + v * v / 5.0 + 2.0, stop_at)
+            halted = (step >= changes.stop_step) & (
+                step < changes.stop_step + changes.stop_steps)
+            to_stop = np.where(halted, stop_at - s - half, np.inf)
+            closer = to_stop < g
+            g, u = np.where(closer, to_stop, g), np.where(closer, 0.0, u)
+            undecided &= (step < changes.decide_step) & (s < m.s_connector - 10.0)
+            limit = np.where(undecided, _limit_at(changes.first_limits, s), limit)
+            limit = limit * changes.drift[:, step]
+        desired = np.maximum(limit, 0.3)
         s_star = jam + np.maximum(v * headway + v * (v - u) / sqrt_ab, 0.0)
         interaction = np.where(np.isfinite(g), (s_star / np.maximum(g, 0.2)) ** 2, 0.0)
         accel = np.clip(a_max * (1 - (v / desired) ** 4 - interaction), -7.0, a_max)
@@ -564,9 +632,10 @@ def _simulate(m: _Movers, signals: _Signals | None, opposite: np.ndarray,
     return s_hist, v_hist
 
 
-def _limit_at(m: _Movers, s: np.ndarray) -> np.ndarray:
-    idx = np.clip((s / DS).astype(int), 0, m.limits.shape[1] - 1)
-    return m.limits[np.arange(len(s)), idx]
+def _limit_at(limits: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Each mover's entry of ``limits`` ``(N, P)`` at its arc length ``s`` ``(N,)``."""
+    idx = np.clip((s / DS).astype(int), 0, limits.shape[1] - 1)
+    return limits[np.arange(len(s)), idx]
 
 
 def _mover_kind(rng: np.random.Generator, lane_type: str) -> str:
@@ -664,14 +733,15 @@ def _check_window(path: Path, s: np.ndarray, net: RoadNetwork, delay: int) -> in
 
 
 def _spawn_movers(net: RoadNetwork, rng: np.random.Generator, plans: list[Plan],
-                  drivers: list[Driver], anchor: np.ndarray, reach: float) -> None:
+                  drivers: list[Driver], anchor: np.ndarray, reach: float,
+                  params: WorldParams) -> None:
     """Add vehicles (within ``reach`` of ``anchor``) and cyclists to ``plans``/``drivers``.
 
     The focal's lanes stay clear ahead of it (only just ahead of it, one time in six), so
     that its planned timing mostly holds."""
     focal = plans[0]
     clear_ahead = 35.0 if rng.random() < 0.15 else np.inf
-    mean_gap = float(rng.uniform(6.0, 30.0))
+    mean_gap = float(rng.uniform(*params.density.mean_gap))
     for a, side, slot, s in _spawn_points(net, rng, mean_gap, ("VEHICLE", "BUS"), anchor,
                                           reach):
         arm = net.arms[a]
@@ -685,7 +755,7 @@ def _spawn_movers(net: RoadNetwork, rng: np.random.Generator, plans: list[Plan],
         plans.append(_random_plan(net, rng, a, side, slot, s))
         drivers.append(_driver(rng, _mover_kind(rng, arm.slot(side, slot).lane_type),
                                arm.speed_limit))
-        if len(plans) >= 40:
+        if len(plans) >= params.density.movers:
             break
     bike_lanes = [(a, slot) for a, arm in enumerate(net.arms) for slot in arm.slots
                   if slot.lane_type == "BIKE"]
@@ -705,12 +775,61 @@ def _spawn_movers(net: RoadNetwork, rng: np.random.Generator, plans: list[Plan],
         drivers.append(_driver(rng, "cyclist", arm.speed_limit))
 
 
-def simulate(net: RoadNetwork, rng: np.random.Generator) -> World:
+def _second_thoughts(net: RoadNetwork, plans: list[Plan], params: WorldParams,
+                     extra: np.random.Generator) -> None:
+    """Give the other movers' lane changes their aborts and every junction mover its first
+    exit, as ``params`` asks (drawn from the second stream)."""
+    intent = params.intent
+    for plan in plans[1:] if intent.abort_lane_change > 0 else ():
+        if plan.change_to is None or extra.random() >= intent.abort_lane_change:
+            continue
+        if plan.connector is not None:
+            # Turned back, it leaves the junction from its own lane, the same way if it can.
+            exits = net.exits(plan.arm, plan.slot, (plan.connector.lane_type,))
+            same = [c for c in exits if c.turn == plan.connector.turn] or exits
+            if not same:
+                continue
+            plan.connector = same[0]
+        plan.abort = float(extra.uniform(0.3, 0.7))
+    for plan in plans if intent.late_decision > 0 else ():
+        if plan.connector is None or extra.random() >= intent.late_decision:
+            continue
+        lane = plan.change_to if plan.change_to is not None and plan.abort is None else plan.slot
+        others = [c for c in net.exits(plan.arm, lane, (plan.connector.lane_type,))
+                  if c.turn != plan.connector.turn]
+        if others:
+            plan.first_connector = others[int(extra.integers(len(others)))]
+
+
+def _wander(movers: _Movers, s: np.ndarray, kinds: list[str], params: WorldParams,
+            extra: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral offsets ``(N, T)`` of each vehicle from its path at its arc lengths ``s``
+    ``(N, T)``, and their rate per metre travelled: a process in distance, so a car that
+    stands does not drift."""
+    n, size = movers.points.shape[:2]
+    obs = params.observation
+    grid = ou_process(extra, (n, size), obs.wander, obs.wander_length, step=DS)
+    grid[[k not in ("vehicle", "bus", "motorcyclist") for k in kinds]] = 0.0
+    f = np.clip(s / DS, 0, size - 1.001)
+    idx = f.astype(int)
+    w = (f - idx)
+    rows = np.arange(n)[:, None]
+    offset = grid[rows, idx] * (1 - w) + grid[rows, idx + 1] * w
+    slope = (grid[rows, idx + 1] - grid[rows, idx]) / DS
+    return offset, slope
+
+
+def simulate(net: RoadNetwork, rng: np.random.Generator,
+             params: WorldParams = DEFAULT_WORLD, extra: np.random.Generator | None = None
+             ) -> World:
     """Sample traffic on ``net`` and simulate it; raises PlanError for an unusable draw.
 
     Agent 0 of the result is the focal vehicle; the AV is picked afterwards among the vehicles
-    that stay near it.
+    that stay near it. ``extra`` (required unless ``params`` is the default) draws whatever
+    the default world does not have.
     """
+    if extra is None and not params.is_default:
+        raise ValueError("a world with non-default parameters needs its second stream")
     sensor_range = float(rng.uniform(50.0, 90.0))
     focal_plan, manoeuvre = _focal_plan(net, rng)
     limit = net.arms[focal_plan.arm].speed_limit
@@ -724,13 +843,18 @@ def simulate(net: RoadNetwork, rng: np.random.Generator) -> World:
         anchor = net.arms[0].at(np.array([focal_plan.change_at[0]]), 0.0)[0]
     else:
         anchor = net.center
-    _spawn_movers(net, rng, plans, drivers, anchor, sensor_range + 30.0)
+    _spawn_movers(net, rng, plans, drivers, anchor, sensor_range + 30.0, params)
+    if extra is not None:
+        _second_thoughts(net, plans, params, extra)
     paths = [build_path(net, p) for p in plans]
     v_start = np.array([d.v0 * (1.0 if i == 0 else rng.uniform(0.5, 1.0))
                         for i, d in enumerate(drivers)])
     movers = _stack(net, plans, paths, drivers, v_start)
+    intent = params.intent
+    if any(p.first_connector for p in plans) or intent.speed_drift > 0 or intent.stop_and_go > 0:
+        movers.changes = _changes(movers, plans, params, extra, net)
     # Start below each mover's speed limit at its spawn point (curves, the focal's timing).
-    v_start[:] = np.minimum(v_start, _limit_at(movers, np.zeros(len(plans))))
+    v_start[:] = np.minimum(v_start, _limit_at(movers.limits, np.zeros(len(plans))))
     signals = None
     if net.kind != "road":
         signals = _signals_for(rng, net.arms[focal_plan.arm].group, arrival)
@@ -738,7 +862,8 @@ def simulate(net: RoadNetwork, rng: np.random.Generator) -> World:
         v_start[:] = np.where(red, np.minimum(v_start, np.sqrt(
             np.maximum(movers.s_stop - 5.0, 0.0) * 2 * 2.0)), v_start)
 
-    n_peds = int(rng.integers(3, 21))
+    fewest, most = params.density.pedestrians
+    n_peds = int(rng.integers(fewest, most + 1))
     ped_pos, ped_head = _pedestrians(net, rng, n_peds)
     ped_vel = np.gradient(ped_pos, DT, axis=1)
     opposite = np.array([-2 if o is None else o for o in net.opposite])
@@ -753,13 +878,23 @@ def simulate(net: RoadNetwork, rng: np.random.Generator) -> World:
     pos, tan = _sample(movers, s_rec)
     present = s_rec < movers.ends[:, None] - 0.5
     kinds = [d.kind for d in drivers]
+    heading = np.arctan2(tan[..., 1], tan[..., 0])
+    velocity = v_rec[..., None] * tan
+    if params.observation.wander > 0:
+        offset, slope = _wander(movers, s_rec, kinds, params, extra)
+        normal = np.stack([-tan[..., 1], tan[..., 0]], axis=-1)
+        pos = pos + offset[..., None] * normal
+        heading = heading + np.arctan(slope)
+        velocity = velocity + (v_rec * slope)[..., None] * normal
     av = _pick_av(pos, present, kinds, rng)
 
-    still = [("vehicle", p, h) for p, h in _parked(net, rng, int(rng.integers(0, 13)))]
-    still += _statics(net, rng, int(rng.integers(0, 13)))
+    density = params.density
+    still = [("vehicle", p, h) for p, h in _parked(net, rng, int(rng.integers(0, density.parked
+                                                                               + 1)))]
+    still += _statics(net, rng, int(rng.integers(0, density.statics + 1)))
     positions = [pos, ped_pos[:, recorded]]
-    headings_ = [np.arctan2(tan[..., 1], tan[..., 0]), ped_head[:, recorded]]
-    velocities = [v_rec[..., None] * tan, ped_vel[:, recorded]]
+    headings_ = [heading, ped_head[:, recorded]]
+    velocities = [velocity, ped_vel[:, recorded]]
     kinds += ["pedestrian"] * n_peds + [k for k, _, _ in still]
     moving = np.concatenate([v_rec.max(axis=1) > 0.5,
                              np.linalg.norm(ped_vel[:, recorded], axis=-1).max(axis=1) > 0.2,

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from pipeline.synth.params import DEFAULT_WORLD, WorldParams
 from pipeline.synth.scenario import Scenario, generate, scenario_id
 
 
@@ -49,7 +50,8 @@ class BatchResult:
     skipped: int
 
 
-def run_batch(root: str, seed: int, split: str, start: int, stop: int) -> BatchResult:
+def run_batch(root: str, seed: int, split: str, start: int, stop: int,
+              world: WorldParams = DEFAULT_WORLD) -> BatchResult:
     """Generate and write scenarios ``start .. stop-1`` of ``split`` (a Dask task)."""
     base = Path(root)
     written = skipped = 0
@@ -58,6 +60,6 @@ def run_batch(root: str, seed: int, split: str, start: int, stop: int) -> BatchR
         if all(p.exists() for p in scenario_files(base, split, sid)):
             skipped += 1
             continue
-        write_scenario(base, split, generate(seed, split, index))
+        write_scenario(base, split, generate(seed, split, index, world))
         written += 1
     return BatchResult(split, written, skipped)

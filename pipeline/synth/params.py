@@ -1,0 +1,215 @@
+"""What a synthetic world is made of besides its seed: how agents change their minds, how the
+tracker sees them, and how crowded a scene is.
+
+``WorldParams()`` is the world every study so far was measured on (v1, v2, v3): its draws
+come from the scenario's own stream exactly as before, and every behaviour added since draws
+from a second stream (``behaviour_rng``) only when it is switched on, so the default world stays
+value for value what it was (``tests/pipeline/synth/test_default_world.py``). Presets are named
+parameter sets (``tempens synth --world``); each field is also an option of ``tempens synth``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+from scipy.signal import lfilter
+
+DT = 0.1  # s per step, AV2's 10 Hz
+#: The tracker noise's AR(1) coefficient per step in the default world.
+DEFAULT_NOISE_RHO = 0.92
+
+
+@dataclass(frozen=True)
+class Intent:
+    """Behaviour that changes while a scenario runs (all off by default)."""
+
+    speed_drift: float = field(default=0.0, metadata={
+        "help": "std of each mover's desired-speed factor, an Ornstein-Uhlenbeck process "
+                "about 1 (0: a constant desired speed)"})
+    speed_drift_time: float = field(default=8.0, metadata={
+        "help": "correlation time of the desired-speed drift (s)"})
+    abort_lane_change: float = field(default=0.0, metadata={
+        "help": "share of the other movers' lane changes that turn back part-way"})
+    late_decision: float = field(default=0.0, metadata={
+        "help": "share of junction movers that first head for another exit of their lane "
+                "and switch to their own at a random time (at the latest 10 m before the "
+                "junction)"})
+    stop_and_go: float = field(default=0.0, metadata={
+        "help": "share of movers that brake to a stop for an unseen cause and drive on "
+                "after 1-5 s, once during the simulation"})
+
+
+@dataclass(frozen=True)
+class Observation:
+    """How agents move about their lane and how the tracker records them."""
+
+    wander: float = field(default=0.0, metadata={
+        "help": "std of a vehicle's lateral offset from its lane centre (m), an "
+                "Ornstein-Uhlenbeck process"})
+    wander_length: float = field(default=50.0, metadata={
+        "help": "correlation length of the lateral wander (m travelled: a car that stands "
+                "does not drift)"})
+    heading_bias: float = field(default=0.0, metadata={
+        "help": "std of a track's constant heading error (degrees)"})
+    heading_drift: float = field(default=0.0, metadata={
+        "help": "std of a slow drift of a track's heading error (degrees)"})
+    heading_drift_time: float = field(default=5.0, metadata={
+        "help": "correlation time of the heading drift (s)"})
+    noise_scale: float = field(default=1.0, metadata={
+        "help": "multiplies the tracker's position, heading and velocity noise"})
+    noise_time: float = field(default=-DT / math.log(DEFAULT_NOISE_RHO), metadata={
+        "help": "correlation time of the tracker noise (s)"})
+    velocity_from_positions: bool = field(default=False, metadata={
+        "help": "velocities are finite differences of the recorded positions (as in the "
+                "real fixtures converted from 3D tracks) instead of noisy true velocities"})
+
+    @property
+    def noise_rho(self) -> float:
+        """The tracker noise's AR(1) coefficient per step."""
+        default = Observation.__dataclass_fields__["noise_time"].default
+        # The default world's coefficient exactly: exp(-DT / time) differs in the last bit.
+        return DEFAULT_NOISE_RHO if self.noise_time == default else math.exp(
+            -DT / self.noise_time)
+
+
+@dataclass(frozen=True)
+class Density:
+    """How many agents a scene holds and which of them are tracked and scored."""
+
+    movers: int = field(default=40, metadata={"help": "most vehicles spawned in a scene"})
+    mean_gap: tuple[float, float] = field(default=(6.0, 30.0), metadata={
+        "help": "range of a scene's mean gap between spawned vehicles in a lane (m)"})
+    pedestrians: tuple[int, int] = field(default=(3, 20), metadata={
+        "help": "fewest and most pedestrians in a scene"})
+    parked: int = field(default=12, metadata={"help": "most parked cars in a scene"})
+    statics: int = field(default=12, metadata={"help": "most static objects in a scene"})
+    occluded: float = field(default=0.25, metadata={
+        "help": "share of agents whose track starts late or ends early, as behind an "
+                "occluder (births and deaths inside the window)"})
+    scored_range: float = field(default=40.0, metadata={
+        "help": "fully observed agents this close to the AV are scored (m)"})
+    score_stationary: bool = field(default=False, metadata={
+        "help": "score fully observed agents that do not move (parked cars, waiting "
+                "pedestrians), as AV2 does"})
+
+
+GROUPS = {"intent": Intent, "observation": Observation, "density": Density}
+
+
+@dataclass(frozen=True)
+class WorldParams:
+    """A world's behaviour, observation and density (the default: v1-v3's world)."""
+
+    intent: Intent = Intent()
+    observation: Observation = Observation()
+    density: Density = Density()
+
+    @property
+    def is_default(self) -> bool:
+        return self == WorldParams()
+
+    def record(self) -> dict:
+        """What ``synth.json`` keeps: every field, by group, as JSON reads it back (pairs
+        as lists), so that a record compares equal to the file's."""
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_record(cls, record: dict) -> WorldParams:
+        return cls(**{name: group(**{k: tuple(v) if isinstance(v, list) else v
+                                     for k, v in record[name].items()})
+                      for name, group in GROUPS.items()})
+
+    def with_options(self, options: dict[str, object]) -> WorldParams:
+        """These parameters with the fields named in ``options`` (field name -> value, None
+        meaning unchanged) replaced."""
+        groups = {}
+        for name, group in GROUPS.items():
+            current = getattr(self, name)
+            changed = {f.name: options[f.name] for f in fields(group)
+                       if options.get(f.name) is not None}
+            groups[name] = replace(current, **changed)
+        return WorldParams(**groups)
+
+
+def check(params: WorldParams) -> None:
+    """Raise ValueError naming the option of the first field out of its range."""
+    def bad(name: str, why: str) -> ValueError:
+        return ValueError(f"--{name.replace('_', '-')} {why}")
+
+    for name in ("abort_lane_change", "late_decision", "stop_and_go"):
+        if not 0.0 <= getattr(params.intent, name) <= 1.0:
+            raise bad(name, "must be a share in [0, 1]")
+    if not 0.0 <= params.density.occluded <= 1.0:
+        raise bad("occluded", "must be a share in [0, 1]")
+    for group in (params.intent, params.observation):
+        for f in fields(group):
+            value = getattr(group, f.name)
+            if f.name.endswith(("_time", "_length")) and not value > 0:
+                raise bad(f.name, f"must be > 0 s, got {value}")
+            elif isinstance(value, float) and value < 0:
+                raise bad(f.name, f"must be >= 0, got {value}")
+    density = params.density
+    lo, hi = density.pedestrians
+    if not 0 <= lo <= hi:
+        raise bad("pedestrians", f"must be two counts 0 <= fewest <= most, got {lo} {hi}")
+    if not 0 < density.mean_gap[0] <= density.mean_gap[1]:
+        raise bad("mean_gap", f"must be 0 < low <= high, got {density.mean_gap}")
+    for name in ("movers", "parked", "statics"):
+        if getattr(density, name) < 0:
+            raise bad(name, "must be >= 0")
+    if density.movers < 2:
+        raise bad("movers", "must be >= 2 (the focal and the vehicle behind it)")
+    if density.scored_range <= 0:
+        raise bad("scored_range", "must be > 0 m")
+
+
+DEFAULT_WORLD = WorldParams()
+#: Named worlds (``tempens synth --world``).
+PRESETS: dict[str, WorldParams] = {"default": DEFAULT_WORLD}
+
+
+def add_world_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--world PRESET`` and one option per field, which overrides the preset's value."""
+    parser.add_argument("--world", choices=sorted(PRESETS), default="default",
+                        help="named world parameters (default: the world of studies v1-v3)")
+    for group in GROUPS.values():
+        for f in fields(group):
+            option = "--" + f.name.replace("_", "-")
+            default = f.default
+            extra = {"help": f"{f.metadata['help']} (default world: {default})", "default": None}
+            if isinstance(default, bool):
+                parser.add_argument(option, action=argparse.BooleanOptionalAction, **extra)
+            elif isinstance(default, tuple):
+                parser.add_argument(option, type=type(default[0]), nargs=2, **extra)
+            else:
+                parser.add_argument(option, type=type(default), **extra)
+
+
+def world_from_args(args: argparse.Namespace) -> WorldParams:
+    """The preset of ``--world`` with the options given on the command line (checked)."""
+    options = {f.name: getattr(args, f.name) for group in GROUPS.values()
+               for f in fields(group)}
+    options = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
+    params = PRESETS[args.world].with_options(options)
+    check(params)
+    return params
+
+
+def behaviour_rng(seed: int, split_index: int, index: int) -> np.random.Generator:
+    """The second stream of a scenario: every draw a non-default parameter makes."""
+    return np.random.default_rng(np.random.SeedSequence([seed, split_index, index, 1]))
+
+
+def ou_process(rng: np.random.Generator, shape: tuple[int, ...], std: float, time: float,
+               step: float = DT) -> np.ndarray:
+    """Stationary Ornstein-Uhlenbeck samples ``shape`` (last axis: one per ``step``) of
+    marginal std ``std`` and correlation ``time`` (in the unit of ``step``: s, or m)."""
+    rho = math.exp(-step / time)
+    gain = math.sqrt(1 - rho ** 2)
+    e = rng.normal(0.0, 1.0, shape)
+    # Started in its stationary law: y[0] = e[0], through the filter's state.
+    return std * lfilter([gain], [1.0, -rho], e, axis=-1, zi=(1 - gain) * e[..., :1])[0]
