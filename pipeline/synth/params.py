@@ -86,6 +86,10 @@ class Density:
     pedestrians: tuple[int, int] = field(default=(3, 20), metadata={
         "help": "fewest and most pedestrians in a scene"})
     parked: int = field(default=12, metadata={"help": "most parked cars in a scene"})
+    parking_reach: float = field(default=120.0, metadata={
+        "help": "parked cars line a kerb this far from the junction (m)"})
+    sensor_range: tuple[float, float] = field(default=(50.0, 90.0), metadata={
+        "help": "range of a scene's tracking range about the AV (m)"})
     statics: int = field(default=12, metadata={"help": "most static objects in a scene"})
     occluded: float = field(default=0.25, metadata={
         "help": "share of agents whose track starts late or ends early, as behind an "
@@ -156,8 +160,12 @@ def check(params: WorldParams) -> None:
     lo, hi = density.pedestrians
     if not 0 <= lo <= hi:
         raise bad("pedestrians", f"must be two counts 0 <= fewest <= most, got {lo} {hi}")
-    if not 0 < density.mean_gap[0] <= density.mean_gap[1]:
-        raise bad("mean_gap", f"must be 0 < low <= high, got {density.mean_gap}")
+    for name in ("mean_gap", "sensor_range"):
+        low, high = getattr(density, name)
+        if not 0 < low <= high:
+            raise bad(name, f"must be 0 < low <= high, got {low} {high}")
+    if density.parking_reach <= 0:
+        raise bad("parking_reach", "must be > 0 m")
     for name in ("movers", "parked", "statics"):
         if getattr(density, name) < 0:
             raise bad(name, "must be >= 0")
@@ -180,7 +188,9 @@ def add_world_arguments(parser: argparse.ArgumentParser) -> None:
         for f in fields(group):
             option = "--" + f.name.replace("_", "-")
             default = f.default
-            extra = {"help": f"{f.metadata['help']} (default world: {default})", "default": None}
+            shown = " ".join(f"{v:g}" for v in default) if isinstance(default, tuple) else (
+                f"{default:g}" if isinstance(default, float) else default)
+            extra = {"help": f"{f.metadata['help']} (default world: {shown})", "default": None}
             if isinstance(default, bool):
                 parser.add_argument(option, action=argparse.BooleanOptionalAction, **extra)
             elif isinstance(default, tuple):

@@ -644,15 +644,15 @@ def _mover_kind(rng: np.random.Generator, lane_type: str) -> str:
     return str(rng.choice(["vehicle", "motorcyclist", "bus"], p=[0.94, 0.03, 0.03]))
 
 
-def _parked(net: RoadNetwork, rng: np.random.Generator, limit: int
+def _parked(net: RoadNetwork, rng: np.random.Generator, limit: int, reach: float = 120.0
             ) -> list[tuple[np.ndarray, float]]:
-    """Positions and headings of cars parked along the kerbs."""
+    """Positions and headings of cars parked along the kerbs, ``reach`` metres of each."""
     spots = []
     for arm in net.arms:
         for side, offset in arm.parking.items():
             lo = arm.stop_s + 8.0 if net.kind != "road" else 100.0
             s = lo + rng.exponential(25.0)
-            while s < lo + 120.0:
+            while s < lo + reach:
                 point, heading = arm.frame(np.array([s]))
                 spots.append((point[0] + offset * unit(heading[0] + np.pi / 2),
                               float(heading[0] + (np.pi if side == INBOUND else 0.0))))
@@ -830,7 +830,7 @@ def simulate(net: RoadNetwork, rng: np.random.Generator,
     """
     if extra is None and not params.is_default:
         raise ValueError("a world with non-default parameters needs its second stream")
-    sensor_range = float(rng.uniform(50.0, 90.0))
+    sensor_range = float(rng.uniform(*params.density.sensor_range))
     focal_plan, manoeuvre = _focal_plan(net, rng)
     limit = net.arms[focal_plan.arm].speed_limit
     focal_driver = _driver(rng, "vehicle", limit)
@@ -889,8 +889,8 @@ def simulate(net: RoadNetwork, rng: np.random.Generator,
     av = _pick_av(pos, present, kinds, rng)
 
     density = params.density
-    still = [("vehicle", p, h) for p, h in _parked(net, rng, int(rng.integers(0, density.parked
-                                                                               + 1)))]
+    parked = _parked(net, rng, int(rng.integers(0, density.parked + 1)), density.parking_reach)
+    still = [("vehicle", p, h) for p, h in parked]
     still += _statics(net, rng, int(rng.integers(0, density.statics + 1)))
     positions = [pos, ped_pos[:, recorded]]
     headings_ = [heading, ped_head[:, recorded]]

@@ -186,6 +186,14 @@ def test_density_caps_and_scoring():
     default = [(np.array(t["object_category"]) == FRAGMENT).mean() for t in tables(DEFAULT_WORLD)]
     assert np.mean(fragments) > np.mean(default)
 
+    def tracks(params: WorldParams) -> float:
+        return np.mean([len(set(t["track_id"])) for t in tables(params)])
+
+    wide = tracks(WorldParams(density=Density(sensor_range=(120.0, 120.0))))
+    kerbs = tracks(WorldParams(density=Density(sensor_range=(120.0, 120.0), parked=80,
+                                               parking_reach=300.0)))
+    assert kerbs > wide + 2 and wide > tracks(DEFAULT_WORLD) + 2
+
 
 @pytest.mark.parametrize(("params", "match"), [
     (WorldParams(intent=Intent(stop_and_go=1.5)), "--stop-and-go must be a share"),
