@@ -4,6 +4,8 @@ PNG gallery of a few scenarios (lanes, crossings, tracks, the focal highlighted)
 Everything is computed from the files alone, the same way for both datasets: the focal's
 manoeuvre comes from its future trajectory (heading change for turns; the lateral offset from
 a constant-curvature arc for lane changes), so the comparison needs no generator internals.
+A second table (``pipeline.synth.likeness``) compares track noise, lane keeping and scene
+statistics against bands around the real figures; ``--json`` writes it for other code.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import pyarrow.parquet as pq
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.options import data_path
 from pipeline.synth.geometry import arc, wrap
+from pipeline.synth.likeness import compare, likeness_table, measure
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -97,10 +100,21 @@ def scenario_stats(parquet: Path) -> ScenarioStats:
 
 
 def _scenario_files(root: Path, limit: int) -> list[Path]:
+    """Up to ``limit`` scenario files per split of an AV2-format root
+    (``<split>/<id>/scenario_<id>.parquet``); a split folder itself counts as one split."""
+    splits = [root] if any(root.glob("*/scenario_*.parquet")) else sorted(
+        p for p in root.iterdir() if p.is_dir())
     files = []
-    for split in sorted(p for p in root.iterdir() if p.is_dir()):
+    for split in splits:
         files += sorted(split.glob("*/scenario_*.parquet"))[:limit]
     return files
+
+
+def _spread(files: list[Path], count: int) -> list[Path]:
+    """``count`` of ``files`` evenly spaced over the list (so over every split), in order."""
+    if len(files) <= count:
+        return files
+    return [files[i] for i in np.linspace(0, len(files) - 1, count).round().astype(int)]
 
 
 def _summary(stats: list[ScenarioStats]) -> dict[str, str]:
@@ -240,6 +254,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scenarios read per split (default: 500)")
     parser.add_argument("--gallery", type=int, default=5,
                         help="synthetic scenarios in the gallery, beside one real (default: 5)")
+    parser.add_argument("--likeness-scenarios", type=int, default=300,
+                        help="synthetic scenarios the likeness table reads, spread over the "
+                             "splits read (default: 300)")
+    parser.add_argument("--json", type=Path, default=None, metavar="PATH",
+                        help="also write the likeness rows (real, synthetic, band, inside) "
+                             "as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -254,6 +274,26 @@ def run(args: argparse.Namespace) -> int:
         return 2
     synth = [scenario_stats(p) for p in synth_files]
     print(comparison_table(synth, [scenario_stats(p) for p in real_files]))
+    real_likeness = measure(real_files)
+    synth_likeness = measure(_spread(synth_files, args.likeness_scenarios))
+    for name, found in (("--fixtures", real_likeness), ("--root", synth_likeness)):
+        if not found:
+            print(f"tempens synth-report: error: {name} has no scenario with a future "
+                  f"(steps 50-109)", file=sys.stderr)
+            return 2
+    rows = compare(real_likeness, synth_likeness)
+    print()
+    print(likeness_table(rows))
+    outside = [r.statistic.key for r in rows if not r.inside]
+    print(f"{len(rows) - len(outside)} of {len(rows)} synthetic figures inside their bands "
+          f"(real: {len(real_likeness)} scenarios, synthetic: {len(synth_likeness)})")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({
+            "real": {"root": str(args.fixtures), "scenarios": len(real_likeness)},
+            "synthetic": {"root": str(args.root), "scenarios": len(synth_likeness)},
+            "rows": [r.as_json() for r in rows], "outside": outside}, indent=2) + "\n")
+        print(f"likeness: {args.json}")
     picked = [(path, f"synthetic {path.parent.parent.name}/{path.parent.name[:8]}: "
                      f"{stats.manoeuvre}, {stats.tracks} tracks")
               for path, stats in _gallery_picks(synth_files, synth, args.gallery)]
