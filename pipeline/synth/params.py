@@ -48,17 +48,17 @@ class Observation:
     """How agents move about their lane and how the tracker records them."""
 
     wander: float = field(default=0.0, metadata={
-        "help": "std of a vehicle's lateral offset from its lane centre (m), an "
-                "Ornstein-Uhlenbeck process"})
+        "help": "std of a vehicle's lateral offset from its lane centre (m), a smooth "
+                "process in distance travelled"})
     wander_length: float = field(default=50.0, metadata={
-        "help": "correlation length of the lateral wander (m travelled: a car that stands "
-                "does not drift)"})
+        "help": "correlation length of each of the lateral wander's three smoothing stages "
+                "(m travelled: a car that stands does not drift)"})
     heading_bias: float = field(default=0.0, metadata={
         "help": "std of a track's constant heading error (degrees)"})
     heading_drift: float = field(default=0.0, metadata={
         "help": "std of a slow drift of a track's heading error (degrees)"})
     heading_drift_time: float = field(default=5.0, metadata={
-        "help": "correlation time of the heading drift (s)"})
+        "help": "correlation time of each of the heading drift's three smoothing stages (s)"})
     noise_scale: float = field(default=1.0, metadata={
         "help": "multiplies the tracker's position, heading and velocity noise"})
     noise_time: float = field(default=-DT / math.log(DEFAULT_NOISE_RHO), metadata={
@@ -85,6 +85,8 @@ class Density:
         "help": "range of a scene's mean gap between spawned vehicles in a lane (m)"})
     pedestrians: tuple[int, int] = field(default=(3, 20), metadata={
         "help": "fewest and most pedestrians in a scene"})
+    standing: float = field(default=0.2, metadata={
+        "help": "share of pedestrians who stand where their walk starts"})
     parked: int = field(default=12, metadata={"help": "most parked cars in a scene"})
     parking_reach: float = field(default=120.0, metadata={
         "help": "parked cars line a kerb this far from the junction (m)"})
@@ -147,8 +149,9 @@ def check(params: WorldParams) -> None:
     for name in ("abort_lane_change", "late_decision", "stop_and_go"):
         if not 0.0 <= getattr(params.intent, name) <= 1.0:
             raise bad(name, "must be a share in [0, 1]")
-    if not 0.0 <= params.density.occluded <= 1.0:
-        raise bad("occluded", "must be a share in [0, 1]")
+    for name in ("occluded", "standing"):
+        if not 0.0 <= getattr(params.density, name) <= 1.0:
+            raise bad(name, "must be a share in [0, 1]")
     for group in (params.intent, params.observation):
         for f in fields(group):
             value = getattr(group, f.name)
@@ -176,8 +179,18 @@ def check(params: WorldParams) -> None:
 
 
 DEFAULT_WORLD = WorldParams()
+#: Calibrated on ``../shared/av2-fixtures`` with ``tempens synth-report`` (docs/synth-world.md):
+#: the tracker and scene figures inside their bands. The intent rates are chosen, not
+#: measured: four real scenes cannot say how often a driver changes its mind.
+AV2_LIKE = WorldParams(
+    Intent(speed_drift=0.1, abort_lane_change=0.3, late_decision=0.3, stop_and_go=0.3),
+    Observation(wander=0.8, wander_length=12.0, heading_bias=1.6, heading_drift=3.5,
+                heading_drift_time=1.0, noise_scale=0.06, velocity_from_positions=True),
+    Density(movers=100, mean_gap=(3.0, 12.0), pedestrians=(10, 40), standing=0.85, parked=120,
+            parking_reach=400.0, statics=30, sensor_range=(80.0, 120.0), occluded=0.4,
+            scored_range=70.0, score_stationary=True))
 #: Named worlds (``tempens synth --world``).
-PRESETS: dict[str, WorldParams] = {"default": DEFAULT_WORLD}
+PRESETS: dict[str, WorldParams] = {"default": DEFAULT_WORLD, "av2-like": AV2_LIKE}
 
 
 def add_world_arguments(parser: argparse.ArgumentParser) -> None:
@@ -223,3 +236,22 @@ def ou_process(rng: np.random.Generator, shape: tuple[int, ...], std: float, tim
     e = rng.normal(0.0, 1.0, shape)
     # Started in its stationary law: y[0] = e[0], through the filter's state.
     return std * lfilter([gain], [1.0, -rho], e, axis=-1, zi=(1 - gain) * e[..., :1])[0]
+
+
+def smooth_process(rng: np.random.Generator, shape: tuple[int, ...], std: float,
+                   time: float, step: float = DT, stages: int = 3) -> np.ndarray:
+    """A smooth stationary process ``shape`` (last axis: one per ``step``) of marginal std
+    ``std``: white noise through ``stages`` first-order filters of correlation ``time``
+    each. A lane offset and a heading error have smooth rates (a car's heading is the
+    offset's slope); a plain OU process has no rate, and an 11-step fit reads its roughness
+    as tracker noise."""
+    rho = math.exp(-step / time)
+    gain = math.sqrt(1 - rho ** 2)
+    burn = int(math.ceil(10 * time / step))  # the filters forget their start
+    x = rng.normal(0.0, 1.0, (*shape[:-1], shape[-1] + burn))
+    impulse = np.zeros(burn + shape[-1])
+    impulse[0] = 1.0
+    for _ in range(stages):
+        x = lfilter([gain], [1.0, -rho], x, axis=-1)
+        impulse = lfilter([gain], [1.0, -rho], impulse)
+    return std * x[..., burn:] / math.sqrt(float(np.sum(impulse ** 2)))

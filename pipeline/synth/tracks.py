@@ -19,7 +19,13 @@ import pyarrow as pa
 from scipy.signal import lfilter
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
-from pipeline.synth.params import DEFAULT_NOISE_RHO, DEFAULT_WORLD, DT, WorldParams, ou_process
+from pipeline.synth.params import (
+    DEFAULT_NOISE_RHO,
+    DEFAULT_WORLD,
+    DT,
+    WorldParams,
+    smooth_process,
+)
 from pipeline.synth.traffic import World
 
 FRAGMENT, UNSCORED, SCORED, FOCAL = 0, 1, 2, 3
@@ -140,7 +146,8 @@ def heading_errors(world: World, params: WorldParams, extra: np.random.Generator
     obs = params.observation
     shape = (len(world.kinds), TOTAL_STEPS)
     bias = np.radians(obs.heading_bias) * extra.normal(0.0, 1.0, (shape[0], 1))
-    drift = ou_process(extra, shape, np.radians(obs.heading_drift), obs.heading_drift_time)
+    drift = smooth_process(extra, shape, np.radians(obs.heading_drift),
+                           obs.heading_drift_time)
     return bias + drift
 
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.synth.geometry import chaikin, headings, resample, smoothstep, unit
-from pipeline.synth.params import DEFAULT_WORLD, DT, WorldParams, ou_process
+from pipeline.synth.params import DEFAULT_WORLD, DT, WorldParams, ou_process, smooth_process
 from pipeline.synth.roads import DENSE_SPACING as DS
 from pipeline.synth.roads import INBOUND, OUTBOUND, TURNS, Arm, Connector, RoadNetwork
 
@@ -365,9 +365,10 @@ def _pedestrian_path(net: RoadNetwork, rng: np.random.Generator) -> np.ndarray:
     return resample(chaikin(raw), DS)
 
 
-def _pedestrians(net: RoadNetwork, rng: np.random.Generator, count: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Positions ``(M, STEPS, 2)`` and headings ``(M, STEPS)`` of ``count`` pedestrians."""
+def _pedestrians(net: RoadNetwork, rng: np.random.Generator, count: int,
+                 standing_share: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``(M, STEPS, 2)`` and headings ``(M, STEPS)`` of ``count`` pedestrians,
+    ``standing_share`` of whom stand."""
     positions = np.zeros((count, STEPS, 2))
     heading = np.zeros((count, STEPS))
     t = np.arange(STEPS) * DT
@@ -375,7 +376,7 @@ def _pedestrians(net: RoadNetwork, rng: np.random.Generator, count: int
         path = _pedestrian_path(net, rng)
         if len(path) < 3:
             path = np.concatenate([path, path[-1:] + [[0.3, 0.0], [0.6, 0.0]]])
-        standing = rng.random() < 0.2
+        standing = rng.random() < standing_share
         speed = 0.0 if standing else rng.uniform(0.9, 1.6)
         # Those who stand wait at the start of their walk, on the sidewalk.
         start = 0.0 if standing else rng.uniform(0.0, 0.5) * (len(path) - 1) * DS
@@ -808,7 +809,7 @@ def _wander(movers: _Movers, s: np.ndarray, kinds: list[str], params: WorldParam
     stands does not drift."""
     n, size = movers.points.shape[:2]
     obs = params.observation
-    grid = ou_process(extra, (n, size), obs.wander, obs.wander_length, step=DS)
+    grid = smooth_process(extra, (n, size), obs.wander, obs.wander_length, step=DS)
     grid[[k not in ("vehicle", "bus", "motorcyclist") for k in kinds]] = 0.0
     f = np.clip(s / DS, 0, size - 1.001)
     idx = f.astype(int)
@@ -864,7 +865,7 @@ def simulate(net: RoadNetwork, rng: np.random.Generator,
 
     fewest, most = params.density.pedestrians
     n_peds = int(rng.integers(fewest, most + 1))
-    ped_pos, ped_head = _pedestrians(net, rng, n_peds)
+    ped_pos, ped_head = _pedestrians(net, rng, n_peds, params.density.standing)
     ped_vel = np.gradient(ped_pos, DT, axis=1)
     opposite = np.array([-2 if o is None else o for o in net.opposite])
     delay = int(rng.integers(DECISION_DELAY[0], DECISION_DELAY[1] + 1))

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_fixtures import require
 
 from model.variant import BENCHMARK_OBSERVED
 from pipeline.cli import command_parser, main
@@ -15,6 +16,7 @@ from pipeline.synth.command import SynthSpec
 from pipeline.synth.params import (
     DEFAULT_NOISE_RHO,
     DEFAULT_WORLD,
+    PRESETS,
     Density,
     Intent,
     Observation,
@@ -22,6 +24,7 @@ from pipeline.synth.params import (
     behaviour_rng,
     check,
     ou_process,
+    smooth_process,
 )
 from pipeline.synth.roads import INBOUND, build_network
 from pipeline.synth.scenario import SPLITS, generate, sample_world, scenario_rng
@@ -249,3 +252,28 @@ def test_a_world_spec_round_trips_through_its_command_line():
     assert SynthSpec.from_args(parser.parse_args(spec_argv(parser, spec))) == spec
     plain = SynthSpec(Path("w"), seed=5)
     assert SynthSpec.from_args(parser.parse_args(spec_argv(parser, plain))) == plain
+
+
+def test_smooth_process_has_its_std_and_a_smooth_rate():
+    x = smooth_process(np.random.default_rng(0), (300, 800), 0.5, 1.0)
+    rough = ou_process(np.random.default_rng(0), (300, 800), 0.5, 1.0)
+    assert x.std() == pytest.approx(0.5, rel=0.05)
+    # Second differences of a smooth path are tiny beside its first; an OU's are not.
+    assert np.diff(x, 2).std() < 0.2 * np.diff(x).std()
+    assert np.diff(rough, 2).std() > np.diff(rough).std()
+
+
+def test_the_av2_like_preset_is_inside_every_band_of_the_fixtures(tmp_path):
+    """issue 43's done-when: synth-report of an av2-like world has every figure in band."""
+    fixtures = require("av2-fixtures")
+    out = tmp_path / "w"
+    assert main(["synth", "--world", "av2-like", "--out", str(out), "--train", "0",
+                 "--val", "40", "--test", "0", "--seed", "977", "--workers", "1"]) == 0
+    report = tmp_path / "likeness.json"
+    assert main(["synth-report", "--root", str(out), "--fixtures", str(fixtures),
+                 "--out", str(tmp_path / "gallery.png"), "--gallery", "1",
+                 "--json", str(report)]) == 0
+    rows = json.loads(report.read_text())
+    assert rows["synthetic"]["scenarios"] == 40 and rows["outside"] == []
+    default = WorldParams.from_record(json.loads((out / "synth.json").read_text())["world"])
+    assert default == PRESETS["av2-like"]
