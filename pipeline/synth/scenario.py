@@ -35,6 +35,7 @@ class Scenario:
     map_json: str
     network: RoadNetwork
     world: World
+    behaviour: dict[str, dict[str, list[int]]] | None = None  # track id -> its intent events
 
 
 def scenario_id(seed: int, split: str, index: int) -> str:
@@ -71,7 +72,10 @@ def generate(seed: int, split: str, index: int, params: WorldParams = DEFAULT_WO
     sid = scenario_id(seed, split, index)
     net, world = sample_world(rng, build_network, params, extra)
     city = CITIES[int(rng.integers(len(CITIES)))]
-    table = track_table(world, sid, city, rng, split == "test", params, extra)
+    table, names = track_table(world, sid, city, rng, split == "test", params, extra)
     anchors = np.concatenate([world.positions[world.av, ::5], world.positions[world.focal, ::5]])
     text = map_archive(net, anchors, world.sensor_range + MAP_MARGIN)
-    return Scenario(sid, table, text, net, world)
+    # Which tracked agents changed their minds, and when: the files alone cannot say.
+    behaviour = None if params.is_default else {
+        names[a]: events for a, events in world.events.items() if a in names}
+    return Scenario(sid, table, text, net, world, behaviour)

@@ -153,10 +153,11 @@ def heading_errors(world: World, params: WorldParams, extra: np.random.Generator
 
 def track_table(world: World, scenario_id: str, city: str, rng: np.random.Generator,
                 observed_only: bool, params: WorldParams = DEFAULT_WORLD,
-                extra: np.random.Generator | None = None) -> pa.Table:
+                extra: np.random.Generator | None = None) -> tuple[pa.Table, dict[int, str]]:
     """The scenario's rows in AV2's layout: one block per track, sorted by track id (the AV's
     ``"AV"`` sorts last), steps in order; ``observed_only`` keeps the history (test split).
-    ``extra`` (with non-default ``params``) draws what the default world does not."""
+    ``extra`` (with non-default ``params``) draws what the default world does not. Also
+    returns each tracked agent's track id."""
     runs = tracked_runs(world, rng, params.density.occluded)
     category = _categories(world, runs, params)
     if observed_only:
@@ -224,7 +225,7 @@ def track_table(world: World, scenario_id: str, city: str, rng: np.random.Genera
         pa.array([slice_id] * rows, pa.string()),
     ]
     schema = SCHEMA.with_metadata({"pandas": _pandas_metadata(rows)})
-    return pa.Table.from_arrays(data, schema=schema)
+    return pa.Table.from_arrays(data, schema=schema), names
 
 
 def _uuid_from(rng: np.random.Generator) -> str:

@@ -21,7 +21,7 @@ second stream, so a world without them is the default one exactly.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -114,6 +114,9 @@ class World:
     manoeuvre: str
     sensor_range: float
     decision_step: int
+    #: agent -> what changed in its mind and when, in recorded steps (``intent_events``);
+    #: empty in the default world
+    events: dict[int, dict[str, list[int]]] = field(default_factory=dict)
 
 
 class PlanError(RuntimeError):
@@ -820,6 +823,32 @@ def _wander(movers: _Movers, s: np.ndarray, kinds: list[str], params: WorldParam
     return offset, slope
 
 
+def intent_events(plans: list[Plan], paths: list[Path], movers: _Movers, s_hist: np.ndarray,
+                  start: int) -> dict[int, dict[str, list[int]]]:
+    """When each mover's intent changed, in recorded steps (negative or past the window when
+    it happened outside it): ``abort`` the steps it spent on its turned-back lane change,
+    ``late_decision`` the step it settled on its own exit, ``stop`` the steps of its halt."""
+    events: dict[int, dict[str, list[int]]] = {}
+    changes = movers.changes
+    for i, (plan, path) in enumerate(zip(plans, paths, strict=True)):
+        mine = {}
+        if plan.abort is not None:
+            inside = np.flatnonzero((s_hist[i] >= path.s_change[0]) &
+                                    (s_hist[i] <= path.s_change[1]))
+            if len(inside):
+                mine["abort"] = [int(inside[0]) - start, int(inside[-1]) - start]
+        if plan.first_connector is not None and changes is not None:
+            near = np.flatnonzero(s_hist[i] >= path.s_connector - 10.0)
+            settled = min(int(changes.decide_step[i]), int(near[0]) if len(near) else STEPS)
+            mine["late_decision"] = [settled - start]
+        if changes is not None and changes.stop_step[i] < STEPS:
+            first = int(changes.stop_step[i])
+            mine["stop"] = [first - start, first + int(changes.stop_steps[i]) - start]
+        if mine:
+            events[i] = mine
+    return events
+
+
 def simulate(net: RoadNetwork, rng: np.random.Generator,
              params: WorldParams = DEFAULT_WORLD, extra: np.random.Generator | None = None
              ) -> World:
@@ -907,4 +936,5 @@ def simulate(net: RoadNetwork, rng: np.random.Generator,
     present = np.concatenate([present, np.ones((n_peds + len(still), TOTAL_STEPS), dtype=bool)])
     return World(np.concatenate(positions), np.concatenate(headings_),
                  np.concatenate(velocities), present, kinds, moving, 0, av, manoeuvre,
-                 sensor_range, decision_step)
+                 sensor_range, decision_step,
+                 intent_events(plans, paths, movers, s_hist, start))

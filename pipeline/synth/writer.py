@@ -1,12 +1,15 @@
 """Writing scenarios in AV2's on-disk layout, atomically, and the Dask batch task.
 
-``<root>/<split>/<scenario_id>/scenario_<id>.parquet`` and ``log_map_archive_<id>.json``.
+``<root>/<split>/<scenario_id>/scenario_<id>.parquet`` and ``log_map_archive_<id>.json``, and
+in a world of non-default parameters ``behaviour_<id>.json``: each tracked agent's intent
+events (``pipeline.synth.traffic.intent_events``), which the files alone cannot show.
 Each scenario is written into a hidden temporary folder and renamed into place, so an
 interrupted run never leaves a half-written scenario, and a rerun skips finished ones.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from dataclasses import dataclass
@@ -35,6 +38,9 @@ def write_scenario(root: Path, split: str, scenario: Scenario) -> None:
     pq.write_table(scenario.table, tmp / f"scenario_{sid}.parquet", compression="snappy",
                    version="2.6", data_page_version="1.0")
     (tmp / f"log_map_archive_{sid}.json").write_text(scenario.map_json)
+    if scenario.behaviour is not None:  # beside AV2's two files; AV2 readers ignore it
+        (tmp / f"behaviour_{sid}.json").write_text(
+            json.dumps(scenario.behaviour, sort_keys=True))
     final = root / split / sid
     if final.exists():  # incomplete: someone removed one of its files
         shutil.rmtree(final)

@@ -30,6 +30,7 @@ from pipeline.synth.roads import INBOUND, build_network
 from pipeline.synth.scenario import SPLITS, generate, sample_world, scenario_rng
 from pipeline.synth.tracks import FRAGMENT, SCORED
 from pipeline.synth.traffic import Plan, _leg, _second_thoughts, simulate
+from pipeline.synth.writer import write_scenario
 
 SEED = 31
 INDICES = range(6)
@@ -277,3 +278,31 @@ def test_the_av2_like_preset_is_inside_every_band_of_the_fixtures(tmp_path):
     assert rows["synthetic"]["scenarios"] == 40 and rows["outside"] == []
     default = WorldParams.from_record(json.loads((out / "synth.json").read_text())["world"])
     assert default == PRESETS["av2-like"]
+
+
+def test_intent_events_are_recorded_beside_the_scenario_and_match_the_motion(tmp_path):
+    params = WorldParams(Intent(abort_lane_change=1.0, late_decision=1.0, stop_and_go=1.0))
+    kinds = set()
+    halted = 0
+    for i in range(4):
+        scenario = generate(SEED, "val", i, params)
+        write_scenario(tmp_path, "val", scenario)
+        sid = scenario.scenario_id
+        on_disk = json.loads((tmp_path / "val" / sid / f"behaviour_{sid}.json").read_text())
+        assert on_disk == scenario.behaviour
+        table = scenario.table.to_pydict()
+        tracks = np.array(table["track_id"])
+        steps = np.array(table["timestep"])
+        speed = np.hypot(table["velocity_x"], table["velocity_y"])
+        assert set(on_disk) <= set(tracks)
+        for tid, events in on_disk.items():
+            kinds |= set(events)
+            if "stop" in events:
+                first, last = events["stop"]
+                rows = (tracks == tid) & (steps >= first) & (steps < last)
+                if rows.sum() > 25:  # a halt of 1-5 s whose end the window holds
+                    halted += speed[rows][-5:].min() < 0.3
+    assert {"stop", "late_decision"} <= kinds
+    assert halted > 0
+    default = generate(SEED, "val", 0)
+    assert default.behaviour is None and default.world.events == {}
