@@ -235,6 +235,14 @@ repro-seeds: $(STAMP)
 repro-save-state: $(STAMP)
 	$(TEMPENS) repro --profile $(REPRO_PROFILE) --save-state $(REPRO_ARGS)
 
+# Study AV1 (docs/repro-av1.md): Table VIII's setting, mmTrans on a synthetic AV1 world of its
+# own seed, the base under v2's rules, add and mean beside their control, 3 seeds each;
+# reports/repro-av1/. About 4 hours on 2 cores; resumable (`make repro-save-state
+# REPRO_PROFILE=av1` at the end of a sitting keeps the base's state).
+.PHONY: repro-av1
+repro-av1: $(STAMP)
+	$(AV1_ENV) $(TEMPENS) repro --profile av1 $(REPRO_ARGS)
+
 # Online replay of one scenario folder as a GIF (single-frame and aggregated predictions).
 SCENARIO ?=
 replay: $(STAMP)

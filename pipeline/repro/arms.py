@@ -1,6 +1,10 @@
 """Study v3's stages (``docs/repro-v3.md``): each injection point's TempEns decoders and
 latest-only controls, one pair per seed; the choice on ``select`` of the injection point the
-frame-dropout arm trains on; that arm; and ``eval-study`` on val.
+frame-dropout arm trains on; that arm; and ``eval-study`` on val. Study AV1's
+(``docs/repro-av1.md``) are the same with aggregations for arms, one shared control per seed,
+the decisive check after the first control, the pilot rule on ``select`` before val is
+touched, no dropout arm, and ``eval-val`` of the first seed's decoders beside
+``eval-study``.
 
 A trained decoder is kept under ``data/weights/<profile>-agg-<variant>/<run folder>/`` (its
 ``agg.ckpt``, weights and record only, and ``metrics.json``), to commit: a bare machine uses
@@ -10,10 +14,13 @@ a kept decoder instead of training it again, so the study resumes across sitting
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from model.checkpoint import sha256_file
+from model.errors import InputError
 from pipeline.aggregation.command import TrainAggSpec
+from pipeline.evaluate.command import EvalSpec
 from pipeline.files import atomic_copy, atomic_write
 from pipeline.repro.profiles import REPO_ROOT, Profile, VariantRun
 from pipeline.repro.stage import Stage
@@ -36,6 +43,18 @@ def choice(path: Path) -> str | None:
     return json.loads(path.read_text())["choice"] if path.is_file() else None
 
 
+#: The pilot rule's margin over the sequences a 1% MDE needs (docs/repro-av1.md).
+PILOT_MARGIN = 1.15
+
+
+def pilot_size(select_json: Path, arm: str) -> int:
+    """Scored agents val needs for an 80%-power MDE of ``arm``'s (b) at 1% of
+    ``single_frame``'s minFDE6, from ``select``'s eval-study: (2.80 SD / target)^2 x margin."""
+    scored = json.loads(select_json.read_text())["scored"]
+    sd = scored["arms"][arm]["b"]["agent_sd"]
+    return math.ceil((2.80 * sd / scored["mde_target"]) ** 2 * PILOT_MARGIN)
+
+
 def keep_decoder(profile: Profile, variant: str, run_folder: Path) -> str:
     """Copy a trained decoder's ``agg.ckpt`` and ``metrics.json`` to its kept folder and
     list its sha256 in ``SHA256SUMS``; -> what was done, in a line."""
@@ -51,43 +70,73 @@ def keep_decoder(profile: Profile, variant: str, run_folder: Path) -> str:
 
 
 def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shards: Path,
-               work: Path, out: Path, val_caches: list[Stage]) -> list[Stage]:
+               work: Path, out: Path, val_caches: list[Stage], root: Path) -> list[Stage]:
     """The decoders, the choice, the dropout arm (once the choice is made), ``val_caches``
     and the val evaluation of one variant; a kept decoder is used, not retrained."""
     v = run.variant
+    by_agg = profile.arm_axis == "agg"
 
-    def trainer(inject: str, seed: int, control: bool, dropout: bool = False) -> Stage:
-        name = decoder_name(inject, seed, control, dropout)
+    def trainer(arm: str, seed: int, control: bool, dropout: bool = False) -> Stage:
+        name = decoder_name(arm, seed, control, dropout)
         folder = work / "checkpoints" / f"agg-{v}-{name}"
         kept = kept_folder(profile, v) / folder.name / "agg.ckpt"  # as keep_decoder names it
         spec = TrainAggSpec(
-            cache, variant=v, agg=profile.arm_agg, base_ckpt=base, out=folder, seed=seed,
-            epochs=profile.agg_epochs, select_split=SELECT_SPLIT, select_agents="cached",
-            inject=inject, input="latest" if control else "temporal",
+            cache, variant=v, agg=arm if by_agg else profile.arm_agg, base_ckpt=base,
+            out=folder, seed=seed, epochs=profile.agg_epochs, select_split=SELECT_SPLIT,
+            select_agents="cached", inject="refine" if by_agg else arm,
+            input="latest" if control else "temporal",
             frame_dropout=profile.frame_dropout if dropout else 0.0,
             accelerator=profile.accelerator, devices="1")
         return Stage(f"train-agg-{v}-{name}", "train-agg", spec,
                      kept if kept.is_file() else folder / "agg.ckpt", single_process=True,
                      keep_decoder=not kept.is_file(), committed=kept.is_file())
 
-    plan = [trainer(inject, seed, control) for inject in profile.arms
-            for seed in profile.agg_seeds for control in (False, True)]
+    if by_agg:  # each seed's shared control first: the decisive check reads the first
+        plan = [trainer(arm, seed, arm == profile.arm_agg and control)
+                for seed in profile.agg_seeds
+                for arm, control in [(profile.arm_agg, True), *((a, False) for a in profile.arms)]]
+    else:
+        plan = [trainer(inject, seed, control) for inject in profile.arms
+                for seed in profile.agg_seeds for control in (False, True)]
+    if profile.decisive_check:
+        first = plan[0]
+        check_json = out / f"{v}-{SELECT_SPLIT}-check.json"
+        plan.insert(1, Stage(f"check-{v}-{SELECT_SPLIT}", "eval-val", EvalSpec(
+            base, cache, shards, variant=v, split=SELECT_SPLIT, agg_ckpts=(first.output,),
+            name=f"{v}-{SELECT_SPLIT}-check", av2_root=root, out=out,
+            n_resamples=profile.n_resamples, device=profile.cache_device), check_json))
     chosen_json = out / f"{v}-{SELECT_SPLIT}.json"
+    trained = tuple(s.output for s in plan if s.command == "train-agg")
     plan.append(Stage(f"choose-{v}", "eval-study", StudySpec(
-        base, tuple(s.output for s in plan), cache, shards, variant=v, split=SELECT_SPLIT,
+        base, trained, cache, shards, variant=v, split=SELECT_SPLIT,
         frames=profile.study_frames, name=f"{v}-{SELECT_SPLIT}", out=out,
         n_resamples=profile.n_resamples), chosen_json,
-        committed=chosen_json.is_file() and all(s.committed for s in plan)))
+        committed=chosen_json.is_file() and all(s.committed for s in plan
+                                                 if s.command == "train-agg")))
     chosen = choice(chosen_json)
     if chosen is None:
         return plan  # the dropout arm and the evaluation are planned once the choice is made
-    plan += [trainer(chosen, seed, False, dropout=True) for seed in profile.agg_seeds]
+    if profile.pilot_rule and (needed := pilot_size(chosen_json, profile.arms[0])) > profile.val:
+        raise InputError(
+            f"{chosen_json}: the pilot rule ({profile.protocol}) needs {needed} val sequences "
+            f"for a 1% MDE of {profile.arms[0]}'s (b), and the {profile.name} profile has "
+            f"{profile.val}: write the amendment, set its val to {needed}, and run again "
+            f"(synth grows the world)")
+    if profile.frame_dropout > 0:
+        plan += [trainer(chosen, seed, False, dropout=True) for seed in profile.agg_seeds]
     decoders = tuple(s.output for s in plan if s.command == "train-agg")
     plan += val_caches
     plan.append(Stage(f"eval-{v}", "eval-study", StudySpec(
         base, decoders, cache, shards, variant=v, split="val", frames=profile.study_frames,
         name=f"{v}-val", out=out, agents_out=work / f"{v}-val-agents.npz",
         n_resamples=profile.n_resamples), out / f"{v}-val.json"))
+    if by_agg:  # the first seed's decoders through eval-val: Table VIII's rows, the mechanism
+        first = [s.output for s in plan if s.command == "train-agg"
+                 and s.spec.seed == profile.agg_seeds[0]]
+        plan.append(Stage(f"eval-{v}-rows", "eval-val", EvalSpec(
+            base, cache, shards, variant=v, split="val", agg_ckpts=tuple(first),
+            name=f"{v}-val-rows", av2_root=root, out=out, n_resamples=profile.n_resamples,
+            device=profile.cache_device), out / f"{v}-val-rows.json"))
     return plan
 
 

@@ -41,8 +41,9 @@ SCORED_SPLIT = "val"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default="v2", choices=sorted(PROFILES),
-                        help="the study: v2 (protocol v2), cpu (version 1 on 2 cores), gpu "
-                             "(version 1's larger study), tiny (tests)")
+                        help="the study: v2 (protocol v2), v3 (study v3), av1 (study AV1, "
+                             "Table VIII), cpu (version 1 on 2 cores), gpu (version 1's "
+                             "larger study), demo, tiny* (tests)")
     parser.add_argument("--work", type=Path, default=None,
                         help="world, shards, caches, checkpoints (default <data>/repro/<profile>)")
     parser.add_argument("--out", type=Path, default=None,
@@ -110,7 +111,8 @@ def base_spec(profile: Profile, run: VariantRun, shards: Path, out: Path, seed: 
     """The profile's base recipe for one run folder. An interrupted stage continues from its
     own last epoch (``--resume``), a bare machine from ``resume_from`` (a committed state)."""
     return TrainBaseSpec(
-        shards, variant=run.variant, config=profile.base_config, out=out, seed=seed,
+        shards, variant=run.variant, base=profile.base_kind, config=profile.base_config,
+        out=out, seed=seed,
         epochs=epochs, batch_size=profile.base_batch_size, max_train_windows=run.base_windows,
         train_agents=profile.base_train_agents, warmup=profile.base_warmup,
         clip=profile.base_clip, open_shards=profile.base_open_shards or 8,
@@ -158,11 +160,12 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
            retrain: bool = False) -> list[Stage]:
     """Every stage of the study in order, for the runs whose variant is in ``variants``;
     a shipped base is used as it is unless ``retrain``."""
-    root, shards, cache = work / "av2-synth", work / "shards", work / "cache"
+    root, shards, cache = work / profile.world_folder, work / "shards", work / "cache"
     plan = [
         Stage("synth", "synth", SynthSpec(root, profile.world_seed, profile.train, profile.val,
-                                          0), root / "synth.json"),
-        Stage("shards", "shards", ShardSpec(root, shards, select_fraction=profile.select_fraction),
+                                          0, format=profile.format), root / "synth.json"),
+        Stage("shards", "shards", ShardSpec(root, shards, select_fraction=profile.select_fraction,
+                                            format=profile.format),
               shards / SCORED_SPLIT / "manifest.json"),
     ]
     for run in (r for r in profile.runs if r.variant in variants):
@@ -188,7 +191,7 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
             # The scored split's cache waits until its evaluation: decoders come first, as
             # they are what a sitting commits.
             scored = [c for c in caches if c.spec.split == SCORED_SPLIT]
-            arm_plan = arm_stages(profile, run, base, cache, shards, work, out, scored)
+            arm_plan = arm_stages(profile, run, base, cache, shards, work, out, scored, root)
             # Only the decoders and the choice read train's and select's caches: a machine
             # that holds them all committed builds val's cache alone.
             choosing = [s for s in arm_plan if s not in scored and s.name != f"eval-{v}"]

@@ -69,6 +69,8 @@ class Profile:
     select_fraction: float
     runs: tuple[VariantRun, ...]
     world_seed: int = 2024
+    format: str = "av2"  # the world's file format: av2, or av1 (synth and shards --format)
+    base_kind: str = "qcnet"  # train-base --base
     base_seed: int = 2023
     agg_seed: int = 2023
     agg_epochs: int = 8
@@ -103,12 +105,22 @@ class Profile:
     # seed of agg_seeds beside its latest-only control, with this aggregation; then the
     # frame-dropout arm on the one chosen on select. Empty: the decoders of each run's aggs.
     arms: tuple[str, ...] = ()
+    # What an arm varies: "inject" (v3: injection points, each with its own controls, all of
+    # arm_agg) or "agg" (study AV1: aggregations, all sharing the arm_agg controls).
+    arm_axis: str = "inject"
     agg_seeds: tuple[int, ...] = ()
     arm_agg: str = "add"
     frame_dropout: float = 0.0
     study_frames: tuple[int, ...] = (1, 2, 5, 10)  # frames-at-inference curve (eval-study)
     # The scored split's cached targets (None: cache-queries' default, the focal agent).
     val_agents: str | None = None
+    # The pilot rule (study AV1): val must hold the sequences that select's (b) of the first
+    # arm says a 1% MDE needs, with a 15% margin, before val is touched.
+    pilot_rule: bool = False
+
+    @property
+    def world_folder(self) -> str:
+        return f"{self.format}-synth"
 
 
 CPU = Profile(
@@ -188,4 +200,26 @@ TINY_ARMS = replace(TINY, name="tiny-arms", runs=(replace(TINY.runs[0], aggs=())
                     select_agents="scored", val_agents="scored", arms=("refine", "propose"),
                     agg_seeds=(1, 2), frame_dropout=0.5, study_frames=(1, 5))
 
-PROFILES = {p.name: p for p in (CPU, GPU, V2, V3, DEMO, TINY, TINY_ARMS)}
+#: Study AV1 (docs/repro-av1.md): Table VIII's setting at v2's rigour. A synthetic AV1 world
+#: of its own seed, the mmTrans base trained under v2's rules (R1's recipe, 32 epochs, the
+#: plateau and the decisive check), add and mean beside the add control, 3 seeds each, up to
+#: 40 epochs each, chosen on select; val sized by the pilot rule.
+AV1 = Profile(
+    name="av1", train=2240, val=5000, select_fraction=0.1, world_seed=8209, format="av1",
+    base_kind="mmtrans",
+    # The base's run resumes across sittings from its committed last state.
+    runs=(VariantRun("av1_20_30", base_epochs=32, base_windows=2600, train_cache_limit=None,
+                     aggs=(), resume_from="data/weights/av1-base-s2023/checkpoints/last.ckpt"),),
+    base_batch_size=8, base_warmup=0.05, base_clip=5.0, base_open_shards=8,
+    decisive_check=True, protocol="docs/repro-av1.md", summary="study.md", title="Study AV1",
+    arms=("add", "mean"), arm_axis="agg", agg_seeds=(2023, 2024, 2025), agg_epochs=40,
+    study_frames=(1, 2), pilot_rule=True)
+
+#: The test suite's study AV1: every stage on a handful of sequences.
+TINY_AV1 = replace(AV1, name="tiny-av1", train=10, val=4, select_fraction=0.2,
+                   runs=(replace(AV1.runs[0], base_epochs=1, base_windows=8,
+                                 resume_from=None),),
+                   base_devices=1, agg_seeds=(1, 2), agg_epochs=1, n_resamples=50,
+                   pilot_rule=False)
+
+PROFILES = {p.name: p for p in (CPU, GPU, V2, V3, DEMO, TINY, TINY_ARMS, AV1, TINY_AV1)}

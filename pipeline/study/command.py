@@ -2,9 +2,12 @@
 control, over every agent a split's cache holds (``docs/repro-v3.md``).
 
 A decoder's role comes from its record: ``--input latest`` ones are controls, the others
-TempEns decoders; its arm is its injection point (``refine``, ``propose``) and, when trained
-with frame dropout, ``+dropout``, which shares its injection point's controls. Decoders pair
-by their training seed. Every agent is scored with av2's metrics once per decoder, and each
+TempEns decoders. On a QCNet base its arm is its injection point (``refine``, ``propose``)
+and, when trained with frame dropout, ``+dropout``, which shares its injection point's
+controls; on an mmTrans base (study AV1, ``docs/repro-av1.md``) its arm is its aggregation
+(``add``, ``mean``), and every arm shares the ``add`` controls (the latest frame alone is
+the same input to both). Decoders pair by their training seed. An AV1 variant is scored
+with argoverse-api's metrics. Every agent is scored with av2's metrics once per decoder, and each
 TempEns decoder again with only its latest m frames valid (``--frames``). The intervals
 resample scenarios (``pipeline.study.stats``); the JSON keeps the per-agent minFDE6 of
 each row beside the summary, so an analysis can be redone without the decoders.
@@ -34,12 +37,15 @@ from tqdm import tqdm
 
 from model.aggregation.card import DecoderCard
 from model.aggregation.checkpoint import load_aggregation
+from model.base import MMTRANS
+from model.bases import base_card
 from model.checkpoint import sha256_file
 from model.errors import InputError
-from model.variant import get_variant
+from model.variant import AV1, get_variant
 from pipeline.cache.reader import QueryCache, cache_fingerprint, expected_provenance
 from pipeline.cache.store import cache_path
 from pipeline.cluster import ClusterSpec, add_cluster_arguments, dask_client
+from pipeline.evaluate.av1_metrics import av1_agent_metrics
 from pipeline.evaluate.baselines import softmax
 from pipeline.evaluate.metrics import agent_metrics, kept_agents
 from pipeline.files import atomic_write, shown_path
@@ -51,6 +57,7 @@ from pipeline.options import (
     add_variant,
     spec_from_args,
 )
+from pipeline.study.intent import behaviour_index, intent_flags
 from pipeline.study.report import study_markdown
 from pipeline.study.stats import Clusters, seeded_difference
 
@@ -77,6 +84,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("reports"))
     parser.add_argument("--agents-out", type=Path, default=None,
                         help="also write every row's per-agent minFDE6 here (.npz)")
+    parser.add_argument("--world", type=Path, default=None,
+                        help="the world's root, when it records its agents' intent "
+                             "(behaviour_<id>.json): also split every endpoint by whether the "
+                             "agent's intent changed within the frames")
     parser.add_argument("--batch-size", type=int, default=256)
     add_device(parser, help="where the decoders run")
     parser.add_argument("--n-resamples", type=int, default=2000)
@@ -97,6 +108,7 @@ class StudySpec:
     name: str | None = None
     out: Path = Path("reports")
     agents_out: Path | None = None  # the per-agent minFDE6 of every row (.npz)
+    world: Path | None = None  # a world with behaviour files: the split by intent change
     batch_size: int = 256
     device: str = "cpu"
     n_resamples: int = 2000
@@ -111,45 +123,49 @@ class Decoder:
     arm: str
     role: str
     seed: int | None
+    pairs: str  # the arm of the controls it is compared with (a control: its own)
 
     @property
     def label(self) -> str:
         """The decoder's row: ``<arm>/<role>/s<seed>``."""
         return f"{self.arm}/{self.role}/s{self.seed}"
 
-    @property
-    def injection(self) -> str:
-        """Its injection point: the arm whose controls it is compared with."""
-        return self.arm.split("+")[0]
+
+#: An mmTrans arm's controls: the latest frame alone, summed or averaged, is the same input.
+PROPOSAL_CONTROL = "add"
 
 
-def arm_of(card: DecoderCard) -> tuple[str, str]:
-    """(arm, role) of a decoder."""
+def arm_of(card: DecoderCard, base_kind: str) -> tuple[str, str, str]:
+    """(arm, role, the arm of its controls) of a decoder on a base of ``base_kind``."""
     if card.input not in ("temporal", "latest"):
         raise InputError(f"a {card.input}-ensemble decoder is not an arm of the study")
+    if base_kind == MMTRANS:
+        if card.input == "latest":
+            return card.agg, CONTROL, card.agg
+        return card.agg, TEMPENS, PROPOSAL_CONTROL
     if card.input == "latest":
-        return card.inject, CONTROL
-    return card.inject + ("+dropout" if card.frame_dropout else ""), TEMPENS
+        return card.inject, CONTROL, card.inject
+    return card.inject + ("+dropout" if card.frame_dropout else ""), TEMPENS, card.inject
 
 
-def load_arms(spec: StudySpec, base_sha: str) -> list[Decoder]:
+def load_arms(spec: StudySpec, base_sha: str, base_kind: str) -> list[Decoder]:
     """The decoders, checked (each loads, strictly, on this base): one per (arm, role,
     seed), each TempEns seed with its control."""
     decoders, seen = [], {}
     for path in spec.decoders:
         _, card = load_aggregation(path, expect_base_sha=base_sha)
         card.check_variant(get_variant(spec.variant), path)
-        arm, role = arm_of(card)
+        arm, role, pairs = arm_of(card, base_kind)
         key = (arm, role, card.seed)
         if key in seen:
             raise InputError(f"{path}: a second {role} of arm {arm} with seed {key[2]} "
                              f"(the first: {seen[key]})")
         seen[key] = path
-        decoders.append(Decoder(path, arm, role, card.seed))
+        decoders.append(Decoder(path, arm, role, card.seed, pairs))
     controls = {(d.arm, d.seed) for d in decoders if d.role == CONTROL}
     for d in decoders:
-        if d.role == TEMPENS and (d.injection, d.seed) not in controls:
-            raise InputError(f"{d.path}: no latest-only control of {d.injection} with "
+        if d.role == TEMPENS and (d.pairs, d.seed) not in controls:
+            raise InputError(f"{d.path}: no latest-only control of {d.pairs} with "
                              f"seed {d.seed} among --decoders")
     if not any(d.role == TEMPENS for d in decoders):
         raise InputError("--decoders: no TempEns decoder (all are --input latest controls)")
@@ -167,12 +183,12 @@ def limit_frames(frame_mask: torch.Tensor, m: int) -> torch.Tensor:
 @torch.inference_mode()
 def score_range(cache_path: Path, expect: dict, decoders: list[tuple[str, str, Path]],
                 frames: tuple[int, ...], lo: int, hi: int, batch_size: int, device: str,
-                threads: int = 1) -> dict[str, dict[str, np.ndarray]]:
+                threads: int = 1, av1: bool = False) -> dict[str, dict[str, np.ndarray]]:
     """Samples ``lo:hi`` of the cache: row -> metric -> per-agent values over those with a
     valid ground-truth step, and ``agents``: scenario_id, category. Rows: ``single_frame``,
     each decoder's ``label`` (all frames; a control its latest), ``<label>@m`` for a TempEns
     one at each m of ``frames`` but the last (all M). ``decoders``: (label, role, agg.ckpt)
-    of each. One Dask task."""
+    of each; ``av1``: scored with argoverse-api's metrics. One Dask task."""
     torch.set_num_threads(threads)
     cache = QueryCache(cache_path, expect)
     modules = [(label, role, load_aggregation(path)[0].to(device))
@@ -180,7 +196,8 @@ def score_range(cache_path: Path, expect: dict, decoders: list[tuple[str, str, P
     parts: dict[str, dict[str, list]] = {}
 
     def add(row: str, traj: torch.Tensor, pi: torch.Tensor, gt, gt_mask) -> None:
-        metrics = agent_metrics(traj.cpu().numpy(), softmax(pi.cpu().numpy()), gt, gt_mask)
+        score = av1_agent_metrics if av1 else agent_metrics
+        metrics = score(traj.cpu().numpy(), softmax(pi.cpu().numpy()), gt, gt_mask)
         for metric in METRICS:
             parts.setdefault(row, {}).setdefault(metric, []).append(metrics[metric])
 
@@ -191,6 +208,7 @@ def score_range(cache_path: Path, expect: dict, decoders: list[tuple[str, str, P
         agents = parts.setdefault("agents", {})
         agents.setdefault("scenario_id", []).append(np.asarray(batch.scenario_id)[keep])
         agents.setdefault("category", []).append(batch.category.numpy()[keep])
+        agents.setdefault("track_id", []).append(np.asarray(batch.track_id)[keep])
         add(SINGLE, batch.traj[:, -1], batch.pi[:, -1], gt, gt_mask)
         on_device = batch.to(device)
         for label, role, module in modules:
@@ -230,7 +248,7 @@ def load_part(path: Path) -> dict[str, dict[str, np.ndarray]]:
 
 def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
           batch_size: int, device: str, cluster: ClusterSpec, part_size: int = PART_SIZE,
-          parts: Path | None = None) -> dict[str, dict[str, np.ndarray]]:
+          parts: Path | None = None, av1: bool = False) -> dict[str, dict[str, np.ndarray]]:
     """``score_range`` over the whole cache in parts of ``part_size`` samples, on Dask;
     the parts' rows concatenated in the cache's order. With ``parts``, each finished part
     is saved there and a part already there is read instead of scored."""
@@ -242,7 +260,7 @@ def score(cache: QueryCache, decoders: list[Decoder], frames: tuple[int, ...],
         parts.mkdir(parents=True, exist_ok=True)
     with dask_client(cluster, device) as client:
         part_of = {client.submit(score_range, cache.path, cache.provenance, plan, frames, lo,
-                                 hi, batch_size, device, cluster.threads_per_worker,
+                                 hi, batch_size, device, cluster.threads_per_worker, av1,
                                  pure=False): i for i, (lo, hi) in enumerate(ranges)
                    if i not in done}
         reused = sum(ranges[i][1] - ranges[i][0] for i in done)
@@ -276,7 +294,7 @@ def summarise(rows: dict, decoders: list[Decoder], frames: tuple[int, ...], n_re
                       key=lambda d: str(d.seed))
         seeds = [d.seed for d in mine]
         control_of = {d.seed: d for d in decoders
-                      if d.role == CONTROL and d.arm == mine[0].injection}
+                      if d.role == CONTROL and d.arm == mine[0].pairs}
         tempens = np.stack([values(d.label) for d in mine])
         control = np.stack([values(control_of[s].label) for s in seeds])
         b = seeded_difference(tempens, control, clusters, n_resamples)
@@ -307,6 +325,18 @@ def summarise(rows: dict, decoders: list[Decoder], frames: tuple[int, ...], n_re
             "single_frame": single, "mde_target": 0.01 * single["minFDE6"], "arms": arms}
 
 
+def intent_split(rows: dict, decoders: list[Decoder], frames: tuple[int, ...],
+                 n_resamples: int, flags: dict[str, np.ndarray]) -> dict:
+    """How often each behaviour fires among the scored agents, and every endpoint over the
+    agents whose intent changed within the frames and over the others."""
+    rates = {name: float(value.mean()) for name, value in flags.items()}
+    split = {"rates": rates, "changed_agents": int(flags["changed"].sum())}
+    for name, subset in (("changed", flags["changed"]), ("unchanged", ~flags["changed"])):
+        if subset.sum() >= 2:  # a spread needs two
+            split[name] = summarise(rows, decoders, frames, n_resamples, subset)
+    return split
+
+
 def choose(summary: dict) -> str:
     """The injection point whose TempEns decoders have the lowest seed-mean minFDE6 (the
     frame-dropout arm is trained on the one chosen on ``select``)."""
@@ -332,19 +362,22 @@ def evaluate_study(spec: StudySpec) -> Path:
     bad = [m for m in spec.frames if not 1 <= m <= variant.num_frames]
     if bad:
         raise InputError(f"--frames {bad}: each must be in 1..{variant.num_frames}")
+    if spec.world is not None:
+        behaviour_index(spec.world)  # before any work: a world that records no intent
     base_sha = sha256_file(spec.base_ckpt)
     expect = expected_provenance(spec.base_ckpt, spec.shards, spec.split, variant)
     cache = QueryCache(cache_path(spec.cache, variant, spec.split), expect)
     if not cache.has_gt:
         raise InputError(f"{cache.path}: the {spec.split} split has no ground truth")
-    decoders = load_arms(spec, base_sha)
+    decoders = load_arms(spec, base_sha, base_card(spec.base_ckpt).kind)
     frames = tuple(sorted({*spec.frames, variant.num_frames}))  # the last: every frame
     parts = parts_folder(cache, decoders, frames, spec.batch_size, spec.device, PART_SIZE)
     rows = score(cache, decoders, frames, spec.batch_size, spec.device, spec.cluster,
-                 PART_SIZE, parts)
+                 PART_SIZE, parts, variant.dataset == AV1)
     everyone = np.ones(rows["agents"]["category"].shape, bool)
     focal = rows["agents"]["category"] == FOCAL
     summary = {
+        "study": "AV1" if variant.dataset == AV1 else "v3",
         "variant": variant.name, "split": spec.split, "cache": shown_path(cache.path),
         "shard_fingerprint": cache.attrs["shard_fingerprint"],
         "base": {"path": shown_path(spec.base_ckpt), "sha256": base_sha},
@@ -353,6 +386,11 @@ def evaluate_study(spec: StudySpec) -> Path:
         "scored": summarise(rows, decoders, frames, spec.n_resamples, everyone),
         "focal": summarise(rows, decoders, frames, spec.n_resamples, focal),
     }
+    if spec.world is not None:
+        summary["intent"] = intent_split(rows, decoders, frames, spec.n_resamples,
+                                         intent_flags(rows["agents"]["scenario_id"],
+                                                      rows["agents"]["track_id"], spec.world,
+                                                      variant))
     summary["choice"] = choose(summary["scored"])
     name = spec.name or f"study-{variant.name}-{spec.split}"
     spec.out.mkdir(parents=True, exist_ok=True)

@@ -65,21 +65,42 @@ def _frames(part: Mapping[str, Any], frames: list[int]) -> list[str]:
     return lines
 
 
+def _intent(split: Mapping[str, Any]) -> list[str]:
+    """How often each behaviour fires, and the endpoints split by intent change."""
+    rates = split["rates"]
+    lines = ["### Intent changed within the frames (the world's behaviour files)", "",
+             "| behaviour | agents with one | within the frames |", "|---|---|---|"]
+    lines += [f"| {kind} | {100 * rates[kind]:.1f}% | {100 * rates[kind + '_in_frames']:.1f}% |"
+              for kind in ("stop", "abort", "late_decision")]
+    lines += ["", f"Any of them within the frames: {100 * rates['changed']:.1f}% of the "
+                  f"scored agents ({split['changed_agents']}).", ""]
+    for name, title in (("changed", "Intent changed within the frames"),
+                        ("unchanged", "Intent unchanged within the frames")):
+        if name in split:
+            lines += _block(title, split[name]) + [""]
+    return lines
+
+
 def study_markdown(summary: Mapping[str, Any]) -> str:
     """The report of one variant's arms on one split."""
     frames = summary["frames"]
-    lines = [f"## Study v3, {summary['variant']} on `{summary['split']}`", "",
+    study = summary.get("study", "v3")  # reports written before study AV1 name none
+    lines = [f"## Study {study}, {summary['variant']} on `{summary['split']}`", "",
              f"- Base: `{summary['base']['path']}` (sha256 `{summary['base']['sha256'][:12]}...`)",
              f"- Cache: `{summary['cache']}` (shards `{summary['shard_fingerprint'][:8]}...`)",
              "- Intervals: the seed-averaged difference +- 1.96 se, se^2 = the cluster "
              "bootstrap's (scenarios resampled, "
              f"{summary['n_resamples']} resamples) + the seeds' variance / seeds; MDE80 = "
              "2.80 se.",
-             f"- Lowest TempEns minFDE6 on this split: `{summary['choice']}` (on `select`, the "
-             "split study v3 chooses its frame-dropout arm on, this is the choice)",
+             f"- Lowest TempEns minFDE6 on this split: `{summary['choice']}`" + (
+                 " (on `select`, the split study v3 chooses its frame-dropout arm on, this "
+                 "is the choice)" if study == "v3" else ""),
              ""]
     lines += _block("Every scored agent", summary["scored"]) + [""]
-    lines += _block("Focal agents only (v2's rows)", summary["focal"]) + [""]
+    if summary["focal"]["agents"] != summary["scored"]["agents"]:  # AV1 scores one a scene
+        lines += _block("Focal agents only (v2's rows)", summary["focal"]) + [""]
+    if "intent" in summary:
+        lines += _intent(summary["intent"])
     lines += ["### Each seed, every scored agent", ""] + _per_seed(summary["scored"]) + [""]
     lines += [f"### Frames used at inference: minFDE6 with only the latest m valid "
               f"(difference from m={frames[-1]} [95%]), every scored agent", ""]

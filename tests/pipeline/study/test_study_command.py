@@ -6,6 +6,7 @@ import json
 import re
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import torch
 from av2_testing import replicate_fixtures, tiny_base_config
@@ -188,7 +189,7 @@ def test_eval_study_resumes_from_the_parts_a_stopped_run_kept(world):
                      frames=(1,), out=root / "resumed", n_resamples=50)
     cache = QueryCache(cache_path(root / "cache", V50_60, "val"),
                        expected_provenance(ckpt, root / "shards", "val", V50_60))
-    decoders = load_arms(spec, sha256_file(ckpt))
+    decoders = load_arms(spec, sha256_file(ckpt), "qcnet")
     frames, one = (1, 10), ClusterSpec(workers=1)
     folder = parts_folder(cache, decoders, frames, 256, "cpu", 8)
     assert folder != parts_folder(cache, decoders, (2, 10), 256, "cpu", 8)
@@ -210,3 +211,33 @@ def test_eval_study_resumes_from_the_parts_a_stopped_run_kept(world):
     own = parts_folder(cache, decoders, frames, 256, "cpu", PART_SIZE)
     evaluate_study(spec)
     assert not own.exists() and folder.exists()
+
+
+def test_eval_study_splits_its_endpoints_by_intent(world, tmp_path):
+    """The changed and unchanged blocks partition the scored agents (issue 43's split)."""
+    root, ckpt = world
+    first = V50_60.frame_steps[0]
+    scenario = sorted(p.name for p in (root / "av2" / "val").iterdir())[0]
+    table = next((root / "av2" / "val" / scenario).glob("scenario_*.parquet"))
+    tracks = pq.read_table(table, columns=["track_id", "object_category"]).to_pydict()
+    scored = sorted({t for t, c in zip(tracks["track_id"], tracks["object_category"],
+                                       strict=True) if c >= 2})
+    behaviour = table.parent / f"behaviour_{scenario}.json"
+    behaviour.write_text(json.dumps({scored[0]: {"stop": [first + 1, first + 20]},
+                                     scored[1]: {"late_decision": [first + 4]},
+                                     scored[2]: {"stop": [first - 30, first - 2]}}))
+    try:
+        spec = StudySpec(ckpt, tuple(arms(root, ckpt)[:4]), root / "cache", root / "shards",
+                         frames=(1,), out=tmp_path, n_resamples=20, world=root / "av2")
+        summary = json.loads(evaluate_study(spec).read_text())
+    finally:
+        behaviour.unlink()
+    split = summary["intent"]
+    assert split["changed_agents"] == 2  # the third stopped before the frames
+    assert split["changed"]["agents"] + split["unchanged"]["agents"] == summary["scored"][
+        "agents"]
+    assert np.isclose(split["rates"]["changed"], 2 / summary["scored"]["agents"])
+    assert np.isclose(split["rates"]["stop"], 2 / summary["scored"]["agents"])
+    assert "### Intent changed within the frames" in (tmp_path / "study-50_60-val.md").read_text()
+    with pytest.raises(InputError, match="no behaviour_<id>.json"):
+        evaluate_study(spec)

@@ -1,0 +1,84 @@
+"""Study AV1's plan (``docs/repro-av1.md``): its world, base, arms, decisive check and pilot."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from model.errors import InputError
+from pipeline.repro import arms
+from pipeline.repro.command import stages
+from pipeline.repro.profiles import AV1, PROFILES
+from pipeline.shards.layout import SELECT_SPLIT
+
+V = "av1_20_30"
+
+
+def test_the_plan_is_the_protocols(tmp_path, monkeypatch):
+    monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
+    out = tmp_path / "out"
+    plan = stages(AV1, tmp_path, out, [V])
+    by_name = {s.name: s for s in plan}
+    synth, shards = by_name["synth"].spec, by_name["shards"].spec
+    assert (synth.format, synth.seed, synth.train, synth.val) == ("av1", 8209, 2240, 5000)
+    assert shards.format == "av1" and shards.select_fraction == 0.1
+    base = by_name[f"train-base-{V}"].spec
+    assert (base.base, base.epochs, base.max_train_windows, base.batch_size) == (
+        "mmtrans", 32, 2600, 8)
+    assert (base.warmup, base.clip, base.open_shards, base.devices) == (0.05, 5.0, 8, "2")
+    trained = [s for s in plan if s.command == "train-agg"]
+    assert len(trained) == 9
+    assert {(s.spec.agg, s.spec.input) for s in trained} == {
+        ("add", "temporal"), ("mean", "temporal"), ("add", "latest")}
+    assert all(s.spec.epochs == 40 and s.spec.inject == "refine" for s in trained)
+    # The decisive check reads the first control, and runs before any other decoder.
+    listed = [s.name for s in plan]
+    check = by_name[f"check-{V}-{SELECT_SPLIT}"]
+    assert listed.index(check.name) == listed.index(f"train-agg-{V}-add-latest-s2023") + 1
+    assert check.spec.agg_ckpts == (by_name[f"train-agg-{V}-add-latest-s2023"].output,)
+    assert listed[-1] == f"choose-{V}"
+
+
+def write_select(out, sd, target):
+    (out / f"{V}-{SELECT_SPLIT}.json").parent.mkdir(parents=True, exist_ok=True)
+    (out / f"{V}-{SELECT_SPLIT}.json").write_text(json.dumps({
+        "choice": "add", "scored": {"mde_target": target,
+                                    "arms": {"add": {"b": {"agent_sd": sd}}}}}))
+
+
+def test_the_pilot_rule_stops_the_plan_before_val_when_val_is_too_small(tmp_path, monkeypatch):
+    monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
+    out = tmp_path / "out"
+    write_select(out, sd=0.29, target=0.0175)  # the demo's figures: 2,153 x 1.15 = 2,476
+    assert arms.pilot_size(out / f"{V}-{SELECT_SPLIT}.json", "add") == 2476
+    plan = stages(AV1, tmp_path, out, [V])
+    names = [s.name for s in plan]
+    assert f"cache-{V}-val" in names and names[-2:] == [f"eval-{V}", f"eval-{V}-rows"]
+    rows = {s.name: s for s in plan}[f"eval-{V}-rows"].spec
+    assert len(rows.agg_ckpts) == 3  # seed 2023's add, mean and control
+    assert not any("dropout" in n for n in names)
+    write_select(out, sd=0.5, target=0.012)  # needs about 12,000
+    with pytest.raises(InputError, match="the pilot rule .* needs 1[0-9]{4} val sequences"):
+        stages(AV1, tmp_path, out, [V])
+
+
+def test_the_tiny_av1_study_runs_end_to_end(tmp_path, monkeypatch):
+    from pipeline.cli import main
+
+    monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
+    work, out = tmp_path / "work", tmp_path / "out"
+    profile = PROFILES["tiny-av1"]
+    assert main(["repro", "--profile", "tiny-av1", "--work", str(work), "--out",
+                 str(out)]) == 0
+    record = json.loads((work / "stages.json").read_text())
+    assert {f"check-{V}-{SELECT_SPLIT}", f"choose-{V}", f"eval-{V}", f"eval-{V}-rows"} <= set(
+        record)
+    report = json.loads((out / f"{V}-val.json").read_text())
+    assert report["study"] == "AV1" and set(report["scored"]["arms"]) == {"add", "mean"}
+    assert report["scored"]["arms"]["mean"]["seeds"] == list(profile.agg_seeds)
+    rows = json.loads((out / f"{V}-val-rows.json").read_text())
+    assert rows["tables"]["main"]["paper"]["table"] == "VIII"
+    kept = tmp_path / "repo" / "data" / "weights" / f"tiny-av1-agg-{V}"
+    assert len(list(kept.glob("*/agg.ckpt"))) == 3 * len(profile.agg_seeds)
+    assert "## Study AV1, av1_20_30 on `val`" in (out / profile.summary).read_text()
