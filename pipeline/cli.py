@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-bases": ("pipeline.ensemble.train_bases", "train K base instances as Dask tasks"),
     "base-outputs": ("pipeline.export", "export base-model tensors in the parity layout"),
     "bench-model": ("pipeline.bench.model", "benchmark the base model"),
+    "bench-worlds": ("pipeline.bench.worlds",
+                     "the base's training step on two worlds' shards, side by side"),
     "bench-bases": ("pipeline.bench.bases", "the two bases side by side: parameters, forward"),
     "cache-queries": ("pipeline.cache.command", "run the frozen base and cache its mode queries"),
     "bench-cache": ("pipeline.bench.cache", "benchmark the query cache"),
