@@ -129,6 +129,7 @@ def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shard
     plan.append(Stage(f"eval-{v}", "eval-study", StudySpec(
         base, decoders, cache, shards, variant=v, split="val", frames=profile.study_frames,
         name=f"{v}-val", out=out, agents_out=work / f"{v}-val-agents.npz",
+        world=None if profile.world.is_default else root,
         n_resamples=profile.n_resamples), out / f"{v}-val.json"))
     if by_agg:  # the first seed's decoders through eval-val: Table VIII's rows, the mechanism
         first = [s.output for s in plan if s.command == "train-agg"

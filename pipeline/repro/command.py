@@ -163,7 +163,8 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
     root, shards, cache = work / profile.world_folder, work / "shards", work / "cache"
     plan = [
         Stage("synth", "synth", SynthSpec(root, profile.world_seed, profile.train, profile.val,
-                                          0, format=profile.format), root / "synth.json"),
+                                          0, format=profile.format, world=profile.world),
+              root / "synth.json"),
         Stage("shards", "shards", ShardSpec(root, shards, select_fraction=profile.select_fraction,
                                             format=profile.format),
               shards / SCORED_SPLIT / "manifest.json"),

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from pipeline.synth.params import DEFAULT_WORLD, WorldParams
+
 #: Committed artefacts (shipped bases) are named relative to the repository's root.
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -70,6 +72,9 @@ class Profile:
     runs: tuple[VariantRun, ...]
     world_seed: int = 2024
     format: str = "av2"  # the world's file format: av2, or av1 (synth and shards --format)
+    # The world's behaviour, tracker and density (synth --world): a non-default one records
+    # its agents' intent, and eval-study splits its endpoints by it.
+    world: WorldParams = DEFAULT_WORLD
     base_kind: str = "qcnet"  # train-base --base
     base_seed: int = 2023
     agg_seed: int = 2023

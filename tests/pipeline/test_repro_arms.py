@@ -115,3 +115,23 @@ def test_the_tiny_arms_study_runs_end_to_end(tmp_path, monkeypatch):
     (out / f"50_60-{SELECT_SPLIT}.json").unlink()
     replanned = names(stages(profile, tmp_path / "bare", out, ["50_60"]))
     assert {"cache-50_60-train", "cache-50_60-select", "choose-50_60"} <= set(replanned)
+
+
+def test_a_profile_of_another_world_generates_it_and_splits_by_intent(tmp_path, monkeypatch):
+    """Study v4's shape: the av2-like world through synth, eval-study reading its intent."""
+    from dataclasses import replace
+
+    from pipeline.synth.params import PRESETS
+
+    monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
+    out = tmp_path / "out"
+    profile = replace(V3, name="v4-like", world=PRESETS["av2-like"])
+    (out / f"50_60-{SELECT_SPLIT}.json").parent.mkdir(parents=True)
+    (out / f"50_60-{SELECT_SPLIT}.json").write_text(json.dumps({"choice": "refine"}))
+    by_name = {s.name: s for s in stages(profile, tmp_path, out, ["50_60"])}
+    assert by_name["synth"].spec.world == PRESETS["av2-like"]
+    assert "--world" not in by_name["synth"].argv and "--score-stationary" in by_name[
+        "synth"].argv
+    assert by_name["eval-50_60"].spec.world == tmp_path / "av2-synth"
+    assert {s.name: s for s in stages(V3, tmp_path, out, ["50_60"])}[
+        "eval-50_60"].spec.world is None
