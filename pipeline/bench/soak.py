@@ -92,6 +92,14 @@ def tempens(*argv: str) -> list[str]:
     return [sys.executable, "-m", "pipeline.cli", *argv]
 
 
+def spawn(argv: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen:
+    """``argv`` in its own session, its output appended to ``log`` (the child holds the
+    file; this process closes its own handle at once)."""
+    with log.open("a") as sink:
+        return subprocess.Popen(argv, env=env, start_new_session=True, stdout=sink,
+                                stderr=subprocess.STDOUT)
+
+
 class Cluster:
     """``dask scheduler`` and ``workers`` ``dask worker`` processes, each in its own session
     (so that one signal reaches a process and its children), and their RSS sampled."""
@@ -104,10 +112,9 @@ class Cluster:
         address_file.unlink(missing_ok=True)
         env = {**os.environ, TIMELINE_ENV: str(self.timeline), "OMP_NUM_THREADS": "1"}
         dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
-        self.procs = [subprocess.Popen(
-            [*dask, "--scheduler-file", str(address_file), "--port", "0", "--no-dashboard",
-             "--preload", "pipeline.bench.timeline"], env=env, start_new_session=True,
-            stdout=open(folder / "scheduler.log", "a"), stderr=subprocess.STDOUT)]
+        self.procs = [spawn([*dask, "--scheduler-file", str(address_file), "--port", "0",
+                             "--no-dashboard", "--preload", "pipeline.bench.timeline"],
+                            folder / "scheduler.log", env)]
         deadline = time.monotonic() + 60
         while not address_file.is_file():
             if time.monotonic() > deadline or self.procs[0].poll() is not None:
@@ -116,11 +123,10 @@ class Cluster:
             time.sleep(0.2)
         self.address = json.loads(address_file.read_text())["address"]
         for i in range(workers):
-            self.procs.append(subprocess.Popen(
+            self.procs.append(spawn(
                 [sys.executable, "-m", "distributed.cli.dask_worker", self.address,
                  "--nthreads", "1", "--nworkers", "1", "--no-dashboard",
-                 "--memory-limit", "0"], env=env, start_new_session=True,
-                stdout=open(folder / f"worker-{i}.log", "a"), stderr=subprocess.STDOUT))
+                 "--memory-limit", "0"], folder / f"worker-{i}.log", env))
         self.samples: list[tuple[float, int, float]] = []  # (epoch s, pid, RSS MiB)
         self._stop = threading.Event()
         self._sampler = threading.Thread(target=self._sample, daemon=True)
