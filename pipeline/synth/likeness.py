@@ -45,8 +45,8 @@ from scipy.signal import savgol_filter
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.synth.geometry import arc, wrap
+from pipeline.synth.params import DT
 
-DT = 0.1  # s between steps
 LAST_OBSERVED = BENCHMARK_OBSERVED - 1  # t = 49
 SMOOTH_WINDOW, SMOOTH_ORDER = 11, 2
 MOVING_SPEED = 1.0  # m/s, from the positions' central differences

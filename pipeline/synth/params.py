@@ -227,15 +227,20 @@ def behaviour_rng(seed: int, split_index: int, index: int) -> np.random.Generato
     return np.random.default_rng(np.random.SeedSequence([seed, split_index, index, 1]))
 
 
+def ar1_noise(rng: np.random.Generator, shape: tuple[int, ...], rho: float = DEFAULT_NOISE_RHO
+              ) -> np.ndarray:
+    """Stationary AR(1) noise ``shape`` (last axis time) of unit marginal std."""
+    e = rng.normal(0.0, 1.0, shape)
+    gain = np.sqrt(1 - rho ** 2)
+    # y[t] = rho y[t-1] + gain e[t], started at y[0] = e[0] through the filter state.
+    return lfilter([gain], [1.0, -rho], e, axis=-1, zi=(1 - gain) * e[..., :1])[0]
+
+
 def ou_process(rng: np.random.Generator, shape: tuple[int, ...], std: float, time: float,
                step: float = DT) -> np.ndarray:
     """Stationary Ornstein-Uhlenbeck samples ``shape`` (last axis: one per ``step``) of
     marginal std ``std`` and correlation ``time`` (in the unit of ``step``: s, or m)."""
-    rho = math.exp(-step / time)
-    gain = math.sqrt(1 - rho ** 2)
-    e = rng.normal(0.0, 1.0, shape)
-    # Started in its stationary law: y[0] = e[0], through the filter's state.
-    return std * lfilter([gain], [1.0, -rho], e, axis=-1, zi=(1 - gain) * e[..., :1])[0]
+    return std * ar1_noise(rng, shape, math.exp(-step / time))
 
 
 def smooth_process(rng: np.random.Generator, shape: tuple[int, ...], std: float,

@@ -16,16 +16,9 @@ import uuid
 
 import numpy as np
 import pyarrow as pa
-from scipy.signal import lfilter
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
-from pipeline.synth.params import (
-    DEFAULT_NOISE_RHO,
-    DEFAULT_WORLD,
-    DT,
-    WorldParams,
-    smooth_process,
-)
+from pipeline.synth.params import DEFAULT_WORLD, DT, WorldParams, ar1_noise, smooth_process
 from pipeline.synth.traffic import World
 
 FRAGMENT, UNSCORED, SCORED, FOCAL = 0, 1, 2, 3
@@ -77,15 +70,6 @@ def _pandas_metadata(rows: int) -> bytes:
         "column_indexes": [], "columns": columns,
         "creator": {"library": "pyarrow", "version": pa.__version__},
     }).encode()
-
-
-def ar1_noise(rng: np.random.Generator, shape: tuple[int, ...], rho: float = DEFAULT_NOISE_RHO
-              ) -> np.ndarray:
-    """Stationary AR(1) noise ``shape`` (last axis time) of unit marginal std."""
-    e = rng.normal(0.0, 1.0, shape)
-    gain = np.sqrt(1 - rho ** 2)
-    # y[t] = rho y[t-1] + gain e[t], started at y[0] = e[0] through the filter state.
-    return lfilter([gain], [1.0, -rho], e, axis=-1, zi=(1 - gain) * e[..., :1])[0]
 
 
 def noise_scales(world: World) -> np.ndarray:
@@ -184,8 +168,9 @@ def track_table(world: World, scenario_id: str, city: str, rng: np.random.Genera
         kind = world.kinds[a]
         sp, sh, sv = scales[a]
         pos = world.positions[a, t] + sp * noise[a, :2, t]
-        vel = world.velocities[a, t] + sv * noise[a, 3:, t]
-        if obs.velocity_from_positions:
+        if not obs.velocity_from_positions:
+            vel = world.velocities[a, t] + sv * noise[a, 3:, t]
+        else:
             vel = np.gradient(pos, DT, axis=0) if len(t) > 1 else np.zeros_like(pos)
         true_heading = world.headings[a, t]
         if errors is not None and kind in DYNAMIC:

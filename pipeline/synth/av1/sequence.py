@@ -18,9 +18,10 @@ import pyarrow as pa
 from model.variant import TOTAL_STEPS as AV2_STEPS
 from pipeline.av1 import schema
 from pipeline.synth.av1.city import CITY_NAMES, num_tiles, tile_network
+from pipeline.synth.params import ar1_noise
 from pipeline.synth.roads import RoadNetwork
 from pipeline.synth.scenario import sample_world
-from pipeline.synth.tracks import ar1_noise, noise_scales, tracked_runs
+from pipeline.synth.tracks import noise_scales, tracked_runs
 from pipeline.synth.traffic import World
 
 #: The AV1 splits in the order of the ``--train/--val/--test`` counts and of the seed streams.
