@@ -47,6 +47,16 @@ def choice(path: Path) -> str | None:
 PILOT_MARGIN = 1.15
 
 
+def eval_val_stage(profile: Profile, name: str, report: str, base: Path, cache: Path,
+                   shards: Path, root: Path, out: Path, variant: str, split: str,
+                   decoders: tuple[Path, ...], **extra) -> Stage:
+    """An ``eval-val`` stage of ``decoders`` on ``split``, its report ``<out>/<report>.*``."""
+    return Stage(name, "eval-val", EvalSpec(
+        base, cache, shards, variant=variant, split=split, agg_ckpts=decoders, name=report,
+        av2_root=root, out=out, n_resamples=profile.n_resamples, device=profile.cache_device,
+        **extra), out / f"{report}.json")
+
+
 def pilot_size(select_json: Path, arm: str) -> int:
     """Scored agents val needs for an 80%-power MDE of ``arm``'s (b) at 1% of
     ``single_frame``'s minFDE6, from ``select``'s eval-study: (2.80 SD / target)^2 x margin."""
@@ -99,12 +109,9 @@ def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shard
         plan = [trainer(inject, seed, control) for inject in profile.arms
                 for seed in profile.agg_seeds for control in (False, True)]
     if profile.decisive_check:
-        first = plan[0]
-        check_json = out / f"{v}-{SELECT_SPLIT}-check.json"
-        plan.insert(1, Stage(f"check-{v}-{SELECT_SPLIT}", "eval-val", EvalSpec(
-            base, cache, shards, variant=v, split=SELECT_SPLIT, agg_ckpts=(first.output,),
-            name=f"{v}-{SELECT_SPLIT}-check", av2_root=root, out=out,
-            n_resamples=profile.n_resamples, device=profile.cache_device), check_json))
+        plan.insert(1, eval_val_stage(profile, f"check-{v}-{SELECT_SPLIT}",
+                                      f"{v}-{SELECT_SPLIT}-check", base, cache, shards, root,
+                                      out, v, SELECT_SPLIT, (plan[0].output,)))
     chosen_json = out / f"{v}-{SELECT_SPLIT}.json"
     trained = tuple(s.output for s in plan if s.command == "train-agg")
     plan.append(Stage(f"choose-{v}", "eval-study", StudySpec(
@@ -134,10 +141,8 @@ def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shard
     if by_agg:  # the first seed's decoders through eval-val: Table VIII's rows, the mechanism
         first = [s.output for s in plan if s.command == "train-agg"
                  and s.spec.seed == profile.agg_seeds[0]]
-        plan.append(Stage(f"eval-{v}-rows", "eval-val", EvalSpec(
-            base, cache, shards, variant=v, split="val", agg_ckpts=tuple(first),
-            name=f"{v}-val-rows", av2_root=root, out=out, n_resamples=profile.n_resamples,
-            device=profile.cache_device), out / f"{v}-val-rows.json"))
+        plan.append(eval_val_stage(profile, f"eval-{v}-rows", f"{v}-val-rows", base, cache,
+                                   shards, root, out, v, "val", tuple(first)))
     return plan
 
 

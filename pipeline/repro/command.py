@@ -24,10 +24,9 @@ from model.checkpoint import CheckpointError, read_checkpoint, sha256_file
 from model.errors import InputError, StageError
 from pipeline.aggregation.command import TrainAggSpec
 from pipeline.cache.command import CacheSpec
-from pipeline.evaluate.command import EvalSpec
 from pipeline.files import atomic_copy, atomic_write
 from pipeline.options import data_path
-from pipeline.repro.arms import arm_stages, keep_decoder, write_arms_study
+from pipeline.repro.arms import arm_stages, eval_val_stage, keep_decoder, write_arms_study
 from pipeline.repro.profiles import PROFILES, REPO_ROOT, Profile, VariantRun
 from pipeline.repro.stage import Stage
 from pipeline.shards.command import ShardSpec
@@ -214,21 +213,16 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
             # before the rest, so a base that fails it costs the least.
             first = [c for c in caches if c.spec.split in ("train", SELECT_SPLIT)]
             controls = [t for t in training if t.output in control]
-            plan += [*first, *controls, Stage(
-                f"check-{v}-{SELECT_SPLIT}", "eval-val", EvalSpec(
-                    base, cache, shards, variant=v, split=SELECT_SPLIT, agg_ckpts=control,
-                    name=f"{v}-{SELECT_SPLIT}", av2_root=root, out=out,
-                    n_resamples=profile.n_resamples, device=profile.cache_device),
-                out / f"{v}-{SELECT_SPLIT}.json")]
+            plan += [*first, *controls, eval_val_stage(
+                profile, f"check-{v}-{SELECT_SPLIT}", f"{v}-{SELECT_SPLIT}", base, cache,
+                shards, root, out, v, SELECT_SPLIT, control)]
             caches = [c for c in caches if c not in first]
             training = [t for t in training if t not in controls]
         plan += [*caches, *training]
-        plan.append(Stage(f"eval-{v}", "eval-val", EvalSpec(
-            base, cache, shards, variant=v, split=SCORED_SPLIT,
-            agg_ckpts=tuple(ckpt for _, _, ckpt, _ in decoders),
-            previous_cache=cache if lagged else None, name=f"{v}-{SCORED_SPLIT}", av2_root=root,
-            out=out, n_resamples=profile.n_resamples, device=profile.cache_device),
-            out / f"{v}-{SCORED_SPLIT}.json"))
+        plan.append(eval_val_stage(
+            profile, f"eval-{v}", f"{v}-{SCORED_SPLIT}", base, cache, shards, root, out, v,
+            SCORED_SPLIT, tuple(ckpt for _, _, ckpt, _ in decoders),
+            previous_cache=cache if lagged else None))
     return plan
 
 

@@ -362,8 +362,8 @@ def evaluate_study(spec: StudySpec) -> Path:
     bad = [m for m in spec.frames if not 1 <= m <= variant.num_frames]
     if bad:
         raise InputError(f"--frames {bad}: each must be in 1..{variant.num_frames}")
-    if spec.world is not None:
-        behaviour_index(spec.world)  # before any work: a world that records no intent
+    # Before any work: a world that records no intent is refused here.
+    behaviour = None if spec.world is None else behaviour_index(spec.world)
     base_sha = sha256_file(spec.base_ckpt)
     expect = expected_provenance(spec.base_ckpt, spec.shards, spec.split, variant)
     cache = QueryCache(cache_path(spec.cache, variant, spec.split), expect)
@@ -386,10 +386,10 @@ def evaluate_study(spec: StudySpec) -> Path:
         "scored": summarise(rows, decoders, frames, spec.n_resamples, everyone),
         "focal": summarise(rows, decoders, frames, spec.n_resamples, focal),
     }
-    if spec.world is not None:
+    if behaviour is not None:
         summary["intent"] = intent_split(rows, decoders, frames, spec.n_resamples,
                                          intent_flags(rows["agents"]["scenario_id"],
-                                                      rows["agents"]["track_id"], spec.world,
+                                                      rows["agents"]["track_id"], behaviour,
                                                       variant))
     summary["choice"] = choose(summary["scored"])
     name = spec.name or f"study-{variant.name}-{spec.split}"

@@ -11,7 +11,7 @@ start or its turning back (the middle of its span), a late decision's step.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -38,12 +38,12 @@ def change_moments(kind: str, steps: Sequence[int]) -> list[int]:
     return list(steps)
 
 
-def intent_flags(scenario_ids: Sequence[str], track_ids: Sequence[str], world: Path,
-                 variant: Variant) -> dict[str, np.ndarray]:
+def intent_flags(scenario_ids: Sequence[str], track_ids: Sequence[str],
+                 index: Mapping[str, Path], variant: Variant) -> dict[str, np.ndarray]:
     """Per agent (bool [A]): ``changed`` (any event's moment within the frames), and for each
     event kind whether the agent has one at all (``<kind>``) and within the frames
-    (``<kind>_in_frames``). An agent of a scenario without a behaviour file has none."""
-    index = behaviour_index(world)
+    (``<kind>_in_frames``). ``index``: ``behaviour_index`` of the world; an agent of a
+    scenario without a behaviour file has none."""
     first, last = variant.frame_steps[0], variant.latest_step
     flags = {name: np.zeros(len(scenario_ids), bool)
              for kind in EVENTS for name in (kind, f"{kind}_in_frames")}

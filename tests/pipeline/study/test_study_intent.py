@@ -8,7 +8,7 @@ import pytest
 
 from model.errors import InputError
 from model.variant import V50_60
-from pipeline.study.intent import change_moments, intent_flags
+from pipeline.study.intent import behaviour_index, change_moments, intent_flags
 
 FIRST, LAST = V50_60.frame_steps[0], V50_60.latest_step  # 50, 59
 
@@ -34,7 +34,8 @@ def test_an_agent_changed_when_a_moment_lies_between_the_frames(tmp_path):
                                    "4": {"abort": [FIRST - 20, FIRST + 22]}},
                             "s2": {}})
     flags = intent_flags(["s1", "s1", "s1", "s1", "s1", "s2", "s3"],
-                         ["1", "2", "3", "4", "5", "1", "1"], root, V50_60)
+                         ["1", "2", "3", "4", "5", "1", "1"], behaviour_index(root),
+                         V50_60)
     assert flags["changed"].tolist() == [True, False, True, True, False, False, False]
     assert flags["stop"].tolist() == [True, True, False, False, False, False, False]
     assert flags["stop_in_frames"].tolist() == [True, False, False, False, False, False, False]
@@ -44,5 +45,5 @@ def test_an_agent_changed_when_a_moment_lies_between_the_frames(tmp_path):
 def test_a_world_without_behaviour_files_is_refused(tmp_path):
     (tmp_path / "val" / "s1").mkdir(parents=True)
     with pytest.raises(InputError, match="no behaviour_<id>.json"):
-        intent_flags(["s1"], ["1"], tmp_path, V50_60)
+        behaviour_index(tmp_path)
 
