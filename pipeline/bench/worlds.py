@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from model.errors import InputError
-from model.variant import VARIANTS, get_variant
+from model.variant import get_variant
+from pipeline import options
 from pipeline.bench.harness import Host, add_out, check_counts, print_summary, write_result
 
 
@@ -28,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="shard roots (each with train/), the first the reference")
     parser.add_argument("--names", nargs="+", default=None,
                         help="a name per shard root (default: the roots' folder names)")
-    parser.add_argument("--variant", default="50_60", choices=sorted(VARIANTS))
+    options.add_variant(parser)
     parser.add_argument("--size", choices=["full", "small"], default="small")
     parser.add_argument("--batch-size", type=int, default=4, help="windows per step")
     parser.add_argument("--repeats", type=int, default=10, help="timed steps per world")

@@ -14,10 +14,11 @@ from pipeline.cli import COMMANDS, leading_options, main
 
 ROOT = Path(__file__).resolve().parents[2]
 #: Options that pipeline/options.py declares; nowhere else may declare them again. (The
-#: cache benchmark's --shards means "shards to time, default: built from the fixtures" and
-#: diagnose-base's --base-ckpt takes several: both keep their own.)
+#: cache benchmark's --shards means "shards to time, default: built from the fixtures";
+#: bench-worlds' --shards and diagnose-base's --base-ckpt take several: they keep their own.)
 SHARED = ("--variant", "--base-ckpt", "--shards", "--cache", "--device")
-OWN = {("pipeline/bench/cache.py", "--shards"), ("pipeline/train/diagnose.py", "--base-ckpt"),
+OWN = {("pipeline/bench/cache.py", "--shards"), ("pipeline/bench/worlds.py", "--shards"),
+       ("pipeline/train/diagnose.py", "--base-ckpt"),
        ("pipeline/bench/agg.py", "--cache")}
 
 

@@ -21,12 +21,11 @@ def two_worlds(tmp_path_factory):
     return root
 
 
-def test_it_times_each_world_and_its_ratio_to_the_first(two_worlds, tmp_path, capsys):
+def test_it_times_each_world_and_its_ratio_to_the_first(two_worlds, tmp_path, tempens):
     out = tmp_path / "worlds.json"
-    assert main(["bench-worlds", "--shards", str(two_worlds / "default-s"),
-                 str(two_worlds / "av2-like-s"), "--names", "default", "av2-like",
-                 "--repeats", "2", "--warmup", "0", "--batch-size", "2", "--out",
-                 str(out)]) == 0
+    done = tempens("bench-worlds", "--shards", two_worlds / "default-s",
+                   two_worlds / "av2-like-s", "--names", "default", "av2-like",
+                   "--repeats", "2", "--warmup", "0", "--batch-size", "2", "--out", out)
     worlds = json.loads(out.read_text())["worlds"]
     assert [w["name"] for w in worlds] == ["default", "av2-like"]
     assert worlds[0]["ratio_to_first"] == 1.0 and len(worlds[1]["seconds"]) == 2
@@ -34,8 +33,7 @@ def test_it_times_each_world_and_its_ratio_to_the_first(two_worlds, tmp_path, ca
         worlds[1]["median_s"] / worlds[0]["median_s"])
     # The av2-like world's scenes hold more agents: what makes its steps dearer.
     assert worlds[1]["agents_per_batch"] > 1.5 * worlds[0]["agents_per_batch"]
-    assert capsys.readouterr().out.strip().splitlines()[-1].startswith(
-        "bench-worlds: av2-like x")
+    assert done.stdout.strip().splitlines()[-1].startswith("bench-worlds: av2-like x")
 
 
 def test_bad_input_is_refused(two_worlds, tmp_path):
