@@ -243,6 +243,13 @@ repro-save-state: $(STAMP)
 repro-av1: $(STAMP)
 	$(AV1_ENV) $(TEMPENS) repro --profile av1 $(REPRO_ARGS)
 
+# Study v4 (docs/repro-v4.md): v3's question on the av2-like world of its own seed, a 50_60
+# base under v2's rules (about 10 hours here, across sittings: `make repro-save-state
+# REPRO_PROFILE=v4` at the end of each), refine beside its control, 3 seeds; reports/repro-v4/.
+.PHONY: repro-v4
+repro-v4: $(STAMP)
+	$(TEMPENS) repro --profile v4 $(REPRO_ARGS)
+
 # Online replay of one scenario folder as a GIF (single-frame and aggregated predictions).
 SCENARIO ?=
 replay: $(STAMP)

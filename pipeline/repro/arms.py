@@ -58,11 +58,16 @@ def eval_val_stage(profile: Profile, name: str, report: str, base: Path, cache: 
 
 
 def pilot_size(select_json: Path, arm: str) -> int:
-    """Scored agents val needs for an 80%-power MDE of ``arm``'s (b) at 1% of
-    ``single_frame``'s minFDE6, from ``select``'s eval-study: (2.80 SD / target)^2 x margin."""
+    """Scenarios val needs for an 80%-power MDE of ``arm``'s (b) at 1% of ``single_frame``'s
+    minFDE6, from ``select``'s eval-study, with the pilot's margin. One agent a scenario
+    (AV1): (2.80 SD / target)^2; several: that many agents times the clustering's design
+    effect (at least 1), over the agents a scenario holds."""
     scored = json.loads(select_json.read_text())["scored"]
-    sd = scored["arms"][arm]["b"]["agent_sd"]
-    return math.ceil((2.80 * sd / scored["mde_target"]) ** 2 * PILOT_MARGIN)
+    b = scored["arms"][arm]["b"]
+    per_scenario = scored["agents"] / scored["scenarios"]
+    design = 1.0 if per_scenario == 1 else max(1.0, b["design_effect"])
+    needed = (2.80 * b["agent_sd"] / scored["mde_target"]) ** 2 * design / per_scenario
+    return math.ceil(needed * PILOT_MARGIN)
 
 
 def keep_decoder(profile: Profile, variant: str, run_folder: Path) -> str:
@@ -108,16 +113,17 @@ def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shard
     else:
         plan = [trainer(inject, seed, control) for inject in profile.arms
                 for seed in profile.agg_seeds for control in (False, True)]
-    if profile.decisive_check:
-        plan.insert(1, eval_val_stage(profile, f"check-{v}-{SELECT_SPLIT}",
-                                      f"{v}-{SELECT_SPLIT}-check", base, cache, shards, root,
-                                      out, v, SELECT_SPLIT, (plan[0].output,)))
+    if profile.decisive_check:  # right after the first control: a base that fails costs least
+        first = next(i for i, s in enumerate(plan) if s.spec.input == "latest")
+        plan.insert(first + 1, eval_val_stage(
+            profile, f"check-{v}-{SELECT_SPLIT}", f"{v}-{SELECT_SPLIT}-check", base, cache,
+            shards, root, out, v, SELECT_SPLIT, (plan[first].output,)))
     chosen_json = out / f"{v}-{SELECT_SPLIT}.json"
     trained = tuple(s.output for s in plan if s.command == "train-agg")
     plan.append(Stage(f"choose-{v}", "eval-study", StudySpec(
         base, trained, cache, shards, variant=v, split=SELECT_SPLIT,
         frames=profile.study_frames, name=f"{v}-{SELECT_SPLIT}", out=out,
-        n_resamples=profile.n_resamples), chosen_json,
+        study=profile.study, n_resamples=profile.n_resamples), chosen_json,
         committed=chosen_json.is_file() and all(s.committed for s in plan
                                                  if s.command == "train-agg")))
     chosen = choice(chosen_json)
@@ -136,13 +142,14 @@ def arm_stages(profile: Profile, run: VariantRun, base: Path, cache: Path, shard
     plan.append(Stage(f"eval-{v}", "eval-study", StudySpec(
         base, decoders, cache, shards, variant=v, split="val", frames=profile.study_frames,
         name=f"{v}-val", out=out, agents_out=work / f"{v}-val-agents.npz",
-        world=None if profile.world.is_default else root,
+        world=None if profile.world.is_default else root, study=profile.study,
         n_resamples=profile.n_resamples), out / f"{v}-val.json"))
-    if by_agg:  # the first seed's decoders through eval-val: Table VIII's rows, the mechanism
+    if profile.mechanism_rows:  # the first seed's decoders through eval-val: v2's rows
         first = [s.output for s in plan if s.command == "train-agg"
                  and s.spec.seed == profile.agg_seeds[0]]
         plan.append(eval_val_stage(profile, f"eval-{v}-rows", f"{v}-val-rows", base, cache,
-                                   shards, root, out, v, "val", tuple(first)))
+                                   shards, root, out, v, "val", tuple(first),
+                                   previous_cache=cache if profile.consistency else None))
     return plan
 
 

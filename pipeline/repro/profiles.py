@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from pipeline.synth.params import DEFAULT_WORLD, WorldParams
+from pipeline.synth.params import AV2_LIKE, DEFAULT_WORLD, WorldParams
 
 #: Committed artefacts (shipped bases) are named relative to the repository's root.
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -106,6 +106,7 @@ class Profile:
     # The study's generated summary, beside the eval reports (v2 keeps a written README).
     summary: str = "README.md"
     title: str = "Reproduction study"  # the summary's heading
+    study: str | None = None  # eval-study's name for it (None: v3's, or AV1 on AV1)
     # Study v3's arms (pipeline.repro.arms): the injection points, each trained with every
     # seed of agg_seeds beside its latest-only control, with this aggregation; then the
     # frame-dropout arm on the one chosen on select. Empty: the decoders of each run's aggs.
@@ -122,6 +123,9 @@ class Profile:
     # The pilot rule (study AV1): val must hold the sequences that select's (b) of the first
     # arm says a 1% MDE needs, with a 15% margin, before val is touched.
     pilot_rule: bool = False
+    # After eval-study on val, eval-val of the first seed's decoders: v2's rows and mechanism
+    # figures (the oracle, the per-frame table; consistency when val is cached lagged too).
+    mechanism_rows: bool = False
 
     @property
     def world_folder(self) -> str:
@@ -218,7 +222,7 @@ AV1 = Profile(
     base_batch_size=8, base_warmup=0.05, base_clip=5.0, base_open_shards=8,
     decisive_check=True, protocol="docs/repro-av1.md", summary="study.md", title="Study AV1",
     arms=("add", "mean"), arm_axis="agg", agg_seeds=(2023, 2024, 2025), agg_epochs=40,
-    study_frames=(1, 2), pilot_rule=True)
+    study_frames=(1, 2), pilot_rule=True, mechanism_rows=True)
 
 #: The test suite's study AV1: every stage on a handful of sequences.
 TINY_AV1 = replace(AV1, name="tiny-av1", train=10, val=4, select_fraction=0.2,
@@ -227,4 +231,27 @@ TINY_AV1 = replace(AV1, name="tiny-av1", train=10, val=4, select_fraction=0.2,
                    base_devices=1, agg_seeds=(1, 2), agg_epochs=1, n_resamples=50,
                    pilot_rule=False)
 
-PROFILES = {p.name: p for p in (CPU, GPU, V2, V3, DEMO, TINY, TINY_ARMS, AV1, TINY_AV1)}
+#: Study v4 (docs/repro-v4.md): v3's question on the av2-like world of its own seed. A 50_60
+#: base under v2's recipe and rules, trained across sittings from a committed last state;
+#: v3's chosen arm (refine) beside its latest-only control, 3 seeds; train's cache capped at
+#: 450 scenarios (about v3's 9,600 samples); val cached lagged too, for v2's mechanism rows;
+#: val sized by the pilot rule on select, its (b) split by the agents' intent changes.
+V4 = replace(
+    V2, name="v4", train=2240, val=3000, world_seed=3517, world=AV2_LIKE,
+    runs=(VariantRun("50_60", base_epochs=32, base_windows=2600, train_cache_limit=450,
+                     aggs=(), resume_from="data/weights/v4-base-50_60-s2023/checkpoints/"
+                                          "last.ckpt"),),
+    select_agents="scored", val_agents="scored", consistency=True, decisive_check=True,
+    co_primary_control=False, protocol="docs/repro-v4.md", summary="study.md",
+    title="Study v4", study="v4", arms=("refine",), agg_seeds=(2023, 2024, 2025),
+    study_frames=(10,), pilot_rule=True, mechanism_rows=True)
+
+#: The test suite's study v4: every stage on a handful of av2-like scenarios.
+TINY_V4 = replace(V4, name="tiny-v4", train=10, val=4, select_fraction=0.2,
+                  runs=(replace(V4.runs[0], base_epochs=1, base_windows=8,
+                                train_cache_limit=None, resume_from=None),),
+                  base_devices=1, agg_seeds=(1, 2), agg_epochs=1, n_resamples=50,
+                  pilot_rule=False)
+
+PROFILES = {p.name: p for p in (CPU, GPU, V2, V3, DEMO, TINY, TINY_ARMS, AV1, TINY_AV1, V4,
+                                TINY_V4)}

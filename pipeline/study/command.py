@@ -88,6 +88,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the world's root, when it records its agents' intent "
                              "(behaviour_<id>.json): also split every endpoint by whether the "
                              "agent's intent changed within the frames")
+    parser.add_argument("--study", default=None,
+                        help="the study the report's heading names (default: v3, or AV1 on an "
+                             "AV1 variant)")
     parser.add_argument("--batch-size", type=int, default=256)
     add_device(parser, help="where the decoders run")
     parser.add_argument("--n-resamples", type=int, default=2000)
@@ -109,6 +112,7 @@ class StudySpec:
     out: Path = Path("reports")
     agents_out: Path | None = None  # the per-agent minFDE6 of every row (.npz)
     world: Path | None = None  # a world with behaviour files: the split by intent change
+    study: str | None = None  # the heading's name (None: v3, or AV1 on an AV1 variant)
     batch_size: int = 256
     device: str = "cpu"
     n_resamples: int = 2000
@@ -377,7 +381,7 @@ def evaluate_study(spec: StudySpec) -> Path:
     everyone = np.ones(rows["agents"]["category"].shape, bool)
     focal = rows["agents"]["category"] == FOCAL
     summary = {
-        "study": "AV1" if variant.dataset == AV1 else "v3",
+        "study": spec.study or ("AV1" if variant.dataset == AV1 else "v3"),
         "variant": variant.name, "split": spec.split, "cache": shown_path(cache.path),
         "shard_fingerprint": cache.attrs["shard_fingerprint"],
         "base": {"path": shown_path(spec.base_ckpt), "sha256": base_sha},

@@ -242,7 +242,7 @@ def test_list_and_bad_options(tmp_path, capsys):
 
 def test_profiles_follow_the_protocol():
     assert set(PROFILES) == {"cpu", "gpu", "v2", "v3", "demo", "tiny", "tiny-arms", "av1",
-                             "tiny-av1"}
+                             "tiny-av1", "v4", "tiny-v4"}
     assert CPU.val >= 1000 and round(CPU.train * (1 - CPU.select_fraction)) >= 2000
     main_run = CPU.runs[0]
     assert main_run.variant == "50_60" and main_run.train_cache_limit is None

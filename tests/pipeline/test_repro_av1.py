@@ -43,8 +43,10 @@ def test_the_plan_is_the_protocols(tmp_path, monkeypatch):
 def write_select(out, sd, target):
     (out / f"{V}-{SELECT_SPLIT}.json").parent.mkdir(parents=True, exist_ok=True)
     (out / f"{V}-{SELECT_SPLIT}.json").write_text(json.dumps({
-        "choice": "add", "scored": {"mde_target": target,
-                                    "arms": {"add": {"b": {"agent_sd": sd}}}}}))
+        "choice": "add", "scored": {
+            "mde_target": target, "agents": 224, "scenarios": 224,
+            # One AGENT a sequence: the design effect is not read (a bootstrap's is noise).
+            "arms": {"add": {"b": {"agent_sd": sd, "design_effect": 1.3}}}}}))
 
 
 def test_the_pilot_rule_stops_the_plan_before_val_when_val_is_too_small(tmp_path, monkeypatch):
