@@ -40,9 +40,9 @@ SCORED_SPLIT = "val"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default="v2", choices=sorted(PROFILES),
-                        help="the study: v2 (protocol v2), v3 (study v3), av1 (study AV1, "
-                             "Table VIII), cpu (version 1 on 2 cores), gpu (version 1's "
-                             "larger study), demo, tiny* (tests)")
+                        help="the study: v2 (protocol v2), v3 (study v3), v4 (study v4, the "
+                             "av2-like world), av1 (study AV1, Table VIII), cpu (version 1 "
+                             "on 2 cores), gpu (version 1's larger study), demo, tiny* (tests)")
     parser.add_argument("--work", type=Path, default=None,
                         help="world, shards, caches, checkpoints (default <data>/repro/<profile>)")
     parser.add_argument("--out", type=Path, default=None,
