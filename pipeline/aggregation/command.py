@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -42,6 +43,7 @@ from pipeline.cache.store import cache_path
 from pipeline.ensemble.cache import open_ensemble
 from pipeline.ensemble.dataset import EnsembleCacheDataset
 from pipeline.ensemble.members import add_ensemble_arguments, member_cache_root, member_name
+from pipeline.files import atomic_write
 from pipeline.options import add_base_ckpt, add_cache, add_variant, data_path, spec_from_args
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.train.module import (
@@ -141,6 +143,8 @@ def fit(card: DecoderCard, optim: Optimiser, base_state: Mapping[str, Tensor],
         # Lightning would restore the weights silently; they must come from the same inputs.
         state = read_checkpoint(last, trusted=True)["hyper_parameters"]
         card.check_resumes(DecoderCard.from_hparams(state, last), last)
+    else:  # a fresh start: a stopped run's epoch files would otherwise lie among this one's
+        shutil.rmtree(out / "checkpoints", ignore_errors=True)
     checkpoints, saving, loggers = run_outputs(out)
     trainer_args = {"max_epochs": optim.epochs, "log_every_n_steps": 10, **trainer_args}
     with quiet_training():
@@ -155,9 +159,10 @@ def fit(card: DecoderCard, optim: Optimiser, base_state: Mapping[str, Tensor],
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val_")}
     if checkpoints.best_model_score is not None:
         metrics["val_minFDE_best"] = float(checkpoints.best_model_score)
-    if trainer.is_global_zero:
+    if trainer.is_global_zero:  # agg.ckpt last: its presence marks the run done
+        atomic_write(out / "metrics.json",
+                     lambda tmp: tmp.write_text(json.dumps(metrics, indent=1, sort_keys=True)))
         save_aggregation(best_module.net, out / "agg.ckpt", card)
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True))
     return metrics
 
 

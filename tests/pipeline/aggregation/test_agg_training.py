@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import pytest
 import torch
@@ -57,6 +58,13 @@ def test_trains_without_the_encoder(agg, base, cache_batch, tmp_path, monkeypatc
     assert card.agg == agg and card.cache_fingerprint == "c" * 64
     assert (out / "checkpoints" / "last.ckpt").exists()
     assert list((out / "logs").glob("version_*/metrics.csv"))
+
+    # A fresh start over a stopped run's folder trains among none of its epoch files.
+    stale = out / "checkpoints" / "epoch=7-val_minFDE=0.001.ckpt"
+    stale.write_bytes(b"a stopped run's")
+    fit(card_for(base, agg, sha), OPTIM, state, data, out, max_steps=2, **TRAINER)
+    assert not stale.exists() and (out / "checkpoints" / "last.ckpt").exists()
+    assert json.loads((out / "metrics.json").read_text())["val_minFDE"] >= 0
 
     # Resuming the run against another base is refused before anything is trained.
     with pytest.raises(ProvenanceError, match="base_sha256"):
