@@ -23,6 +23,7 @@ from pathlib import Path
 from model.checkpoint import CheckpointError, read_checkpoint, sha256_file
 from model.errors import InputError, StageError
 from pipeline.aggregation.command import TrainAggSpec
+from pipeline.bench.harness import AV2_FIXTURES
 from pipeline.cache.command import CacheSpec
 from pipeline.files import atomic_copy, atomic_write
 from pipeline.options import data_path
@@ -32,6 +33,7 @@ from pipeline.repro.stage import Stage
 from pipeline.shards.command import ShardSpec
 from pipeline.shards.layout import SELECT_SPLIT
 from pipeline.synth.command import SynthSpec
+from pipeline.synth.report import SynthReportSpec
 from pipeline.train.command import TrainBaseSpec
 from pipeline.train.diagnose import DiagnoseSpec
 
@@ -164,6 +166,11 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
         Stage("synth", "synth", SynthSpec(root, profile.world_seed, profile.train, profile.val,
                                           0, format=profile.format, world=profile.world),
               root / "synth.json"),
+        # A calibrated world's likeness to the real scenes, where they are on this machine.
+        *([] if profile.world.is_default or not AV2_FIXTURES.is_dir() else [Stage(
+            "likeness", "synth-report", SynthReportSpec(
+                root, AV2_FIXTURES, work / "likeness" / "gallery.png",
+                json=out / "likeness.json"), out / "likeness.json")]),
         Stage("shards", "shards", ShardSpec(root, shards, select_fraction=profile.select_fraction,
                                             format=profile.format),
               shards / SCORED_SPLIT / "manifest.json"),

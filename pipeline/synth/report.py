@@ -22,6 +22,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
+from pipeline.files import atomic_write
 from pipeline.options import data_path
 from pipeline.synth.geometry import arc, wrap
 from pipeline.synth.likeness import compare, likeness_table, measure
@@ -262,6 +263,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "as JSON")
 
 
+@dataclass(frozen=True)
+class SynthReportSpec:
+    """``synth-report`` as a study's stage: a world's likeness to the real fixtures."""
+
+    root: Path
+    fixtures: Path
+    out: Path  # the gallery PNG
+    json: Path | None = None
+    max_scenarios: int = 500
+    gallery: int = 5
+    likeness_scenarios: int = 300
+
+
 def run(args: argparse.Namespace) -> int:
     for path in (args.root, args.fixtures):
         if not path.is_dir():
@@ -289,10 +303,11 @@ def run(args: argparse.Namespace) -> int:
           f"(real: {len(real_likeness)} scenarios, synthetic: {len(synth_likeness)})")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
+        text = json.dumps({
             "real": {"root": str(args.fixtures), "scenarios": len(real_likeness)},
             "synthetic": {"root": str(args.root), "scenarios": len(synth_likeness)},
-            "rows": [r.as_json() for r in rows], "outside": outside}, indent=2) + "\n")
+            "rows": [r.as_json() for r in rows], "outside": outside}, indent=2) + "\n"
+        atomic_write(args.json, lambda tmp: tmp.write_text(text))
         print(f"likeness: {args.json}")
     picked = [(path, f"synthetic {path.parent.parent.name}/{path.parent.name[:8]}: "
                      f"{stats.manoeuvre}, {stats.tracks} tracks")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from shared_fixtures import require
 
 from model.errors import InputError
 from pipeline.repro import arms
@@ -18,11 +19,15 @@ V = "50_60"
 
 
 def test_the_plan_is_the_protocols(tmp_path, monkeypatch):
+    require("av2-fixtures")  # the likeness stage compares with the real scenes
     monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
     plan = stages(V4, tmp_path, tmp_path / "out", [V])
     by_name = {s.name: s for s in plan}
     synth = by_name["synth"].spec
     assert (synth.seed, synth.train, synth.val, synth.world) == (3517, 2240, 3000, AV2_LIKE)
+    likeness = by_name["likeness"].spec  # the world's rows against the real fixtures
+    assert (likeness.root, likeness.json) == (synth.out, tmp_path / "out" / "likeness.json")
+    assert [s.name for s in plan[:3]] == ["synth", "likeness", "shards"]
     base = by_name[f"train-base-{V}"].spec
     assert (base.epochs, base.max_train_windows, base.batch_size, base.devices) == (
         32, 2600, 4, "2")
@@ -83,6 +88,7 @@ def test_after_the_pilot_val_is_cached_lagged_and_scored_with_the_mechanism_rows
 def test_the_tiny_v4_study_runs_end_to_end(tmp_path, monkeypatch):
     from pipeline.cli import main
 
+    require("av2-fixtures")
     monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
     work, out = tmp_path / "work", tmp_path / "out"
     profile = PROFILES["tiny-v4"]
@@ -92,6 +98,8 @@ def test_the_tiny_v4_study_runs_end_to_end(tmp_path, monkeypatch):
     assert {f"check-{V}-{SELECT_SPLIT}", f"choose-{V}", f"eval-{V}", f"eval-{V}-rows"} <= set(
         record)
     assert json.loads((work / "av2-synth" / "synth.json").read_text())["world"]
+    rows = json.loads((out / "likeness.json").read_text())["rows"]
+    assert {r["key"] for r in rows} >= {"tracks", "scored", "churn"}
     report = json.loads((out / f"{V}-val.json").read_text())
     assert report["study"] == "v4" and set(report["scored"]["arms"]) == {"refine"}
     assert report["scored"]["arms"]["refine"]["seeds"] == list(profile.agg_seeds)
