@@ -4,7 +4,8 @@ frame-dropout arm trains on; that arm; and ``eval-study`` on val. Study AV1's
 (``docs/repro-av1.md``) are the same with aggregations for arms, one shared control per seed,
 the decisive check after the first control, the pilot rule on ``select`` before val is
 touched, no dropout arm, and ``eval-val`` of the first seed's decoders beside
-``eval-study``.
+``eval-study``. Study v4's (``docs/repro-v4.md``) are v3's with one injection point and no
+dropout arm, and AV1's check, pilot and ``eval-val`` rows.
 
 A trained decoder is kept under ``data/weights/<profile>-agg-<variant>/<run folder>/`` (its
 ``agg.ckpt``, weights and record only, and ``metrics.json``), to commit: a bare machine uses
