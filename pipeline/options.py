@@ -18,6 +18,9 @@ from model.variant import DATASETS, VARIANTS
 
 #: The environment variable that carries the data root (to DDP ranks and study stages too).
 DATA_ENV = "TEMPENS_DATA"
+#: The read-only folder beside the repository, and its four real AV2 scenarios (val/).
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+AV2_FIXTURES = SHARED / "av2-fixtures"
 
 
 def data_root() -> Path:

@@ -37,14 +37,11 @@ import torch
 
 from model.errors import InputError
 from pipeline.files import atomic_write
-from pipeline.options import data_path
+from pipeline.options import AV2_FIXTURES, SHARED, data_path
 
 T = TypeVar("T")
 
 REPO = Path(__file__).resolve().parents[2]
-SHARED = REPO.parent / "shared"
-#: An AV2 root whose val/ holds the four real scenarios.
-AV2_FIXTURES = SHARED / "av2-fixtures"
 AV2_VAL = AV2_FIXTURES / "val"
 #: The reference QCNet's features_<id>.npz and its random-weight checkpoint.
 PARITY = SHARED / "qcnet-parity"

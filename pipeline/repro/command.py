@@ -23,10 +23,9 @@ from pathlib import Path
 from model.checkpoint import CheckpointError, read_checkpoint, sha256_file
 from model.errors import InputError, StageError
 from pipeline.aggregation.command import TrainAggSpec
-from pipeline.bench.harness import AV2_FIXTURES
 from pipeline.cache.command import CacheSpec
 from pipeline.files import atomic_copy, atomic_write
-from pipeline.options import data_path
+from pipeline.options import AV2_FIXTURES, data_path
 from pipeline.repro.arms import arm_stages, eval_val_stage, keep_decoder, write_arms_study
 from pipeline.repro.profiles import PROFILES, REPO_ROOT, Profile, VariantRun
 from pipeline.repro.stage import Stage

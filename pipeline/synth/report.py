@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 from model.variant import BENCHMARK_OBSERVED, TOTAL_STEPS
 from pipeline.files import atomic_write
-from pipeline.options import data_path
+from pipeline.options import AV2_FIXTURES, data_path, spec_from_args
 from pipeline.synth.geometry import arc, wrap
 from pipeline.synth.likeness import compare, likeness_table, measure
 
@@ -247,7 +247,7 @@ def _gallery_picks(files: list[Path], stats: list[ScenarioStats], count: int
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--root", type=Path, default=data_path("av2-synth"),
                         help="synthetic world (default: data/av2-synth)")
-    parser.add_argument("--fixtures", type=Path, default=Path("../shared/av2-fixtures"),
+    parser.add_argument("--fixtures", type=Path, default=AV2_FIXTURES,
                         help="real AV2 scenarios (default: ../shared/av2-fixtures)")
     parser.add_argument("--out", type=Path, default=data_path("av2-synth-report", "gallery.png"),
                         help="gallery PNG (default: data/av2-synth-report/gallery.png)")
@@ -277,19 +277,25 @@ class SynthReportSpec:
 
 
 def run(args: argparse.Namespace) -> int:
-    for path in (args.root, args.fixtures):
+    return synth_report(spec_from_args(SynthReportSpec, args))
+
+
+def synth_report(spec: SynthReportSpec) -> int:
+    """Print the world's statistics and likeness beside the fixtures', write the gallery
+    (and the likeness JSON); -> the exit status."""
+    for path in (spec.root, spec.fixtures):
         if not path.is_dir():
             print(f"tempens synth-report: error: {path} is not a directory", file=sys.stderr)
             return 2
-    synth_files = _scenario_files(args.root, args.max_scenarios)
-    real_files = _scenario_files(args.fixtures, args.max_scenarios)
+    synth_files = _scenario_files(spec.root, spec.max_scenarios)
+    real_files = _scenario_files(spec.fixtures, spec.max_scenarios)
     if not synth_files or not real_files:
         print("tempens synth-report: error: no scenario_*.parquet files found", file=sys.stderr)
         return 2
     synth = [scenario_stats(p) for p in synth_files]
     print(comparison_table(synth, [scenario_stats(p) for p in real_files]))
     real_likeness = measure(real_files)
-    synth_likeness = measure(_spread(synth_files, args.likeness_scenarios))
+    synth_likeness = measure(_spread(synth_files, spec.likeness_scenarios))
     for name, found in (("--fixtures", real_likeness), ("--root", synth_likeness)):
         if not found:
             print(f"tempens synth-report: error: {name} has no scenario with a future "
@@ -301,20 +307,20 @@ def run(args: argparse.Namespace) -> int:
     outside = [r.statistic.key for r in rows if not r.inside]
     print(f"{len(rows) - len(outside)} of {len(rows)} synthetic figures inside their bands "
           f"(real: {len(real_likeness)} scenarios, synthetic: {len(synth_likeness)})")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
+    if spec.json is not None:
+        spec.json.parent.mkdir(parents=True, exist_ok=True)
         text = json.dumps({
-            "real": {"root": str(args.fixtures), "scenarios": len(real_likeness)},
-            "synthetic": {"root": str(args.root), "scenarios": len(synth_likeness)},
+            "real": {"root": str(spec.fixtures), "scenarios": len(real_likeness)},
+            "synthetic": {"root": str(spec.root), "scenarios": len(synth_likeness)},
             "rows": [r.as_json() for r in rows], "outside": outside}, indent=2) + "\n"
-        atomic_write(args.json, lambda tmp: tmp.write_text(text))
-        print(f"likeness: {args.json}")
+        atomic_write(spec.json, lambda tmp: tmp.write_text(text))
+        print(f"likeness: {spec.json}")
     picked = [(path, f"synthetic {path.parent.parent.name}/{path.parent.name[:8]}: "
                      f"{stats.manoeuvre}, {stats.tracks} tracks")
-              for path, stats in _gallery_picks(synth_files, synth, args.gallery)]
+              for path, stats in _gallery_picks(synth_files, synth, spec.gallery)]
     real_stats = scenario_stats(real_files[0])
     picked.append((real_files[0], f"real AV2 {real_files[0].parent.name[:8]}: "
                                   f"{real_stats.manoeuvre}, {real_stats.tracks} tracks"))
-    gallery(picked, args.out)
-    print(f"gallery: {args.out}")
+    gallery(picked, spec.out)
+    print(f"gallery: {spec.out}")
     return 0
