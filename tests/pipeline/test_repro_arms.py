@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from repro_testing import run_tiny_study
 
 from pipeline.repro import arms
 from pipeline.repro.command import side_by_side, stages
@@ -83,15 +84,10 @@ def test_decoder_names(inject, seed, control, dropout, name):
 
 
 def test_the_tiny_arms_study_runs_end_to_end(tmp_path, monkeypatch):
-    from pipeline.cli import main
     from pipeline.repro.profiles import PROFILES
 
-    monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
-    work, out = tmp_path / "work", tmp_path / "out"
     profile = PROFILES["tiny-arms"]
-    assert main(["repro", "--profile", "tiny-arms", "--work", str(work), "--out",
-                 str(out)]) == 0
-    record = json.loads((work / "stages.json").read_text())
+    _, out, record = run_tiny_study("tiny-arms", tmp_path, monkeypatch)
     chosen = json.loads((out / f"50_60-{SELECT_SPLIT}.json").read_text())["choice"]
     dropout = [f"train-agg-50_60-{chosen}-dropout-s{s}" for s in profile.agg_seeds]
     assert {"choose-50_60", "cache-50_60-val", "eval-50_60", *dropout} <= set(record)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from repro_testing import run_tiny_study
 
 from model.errors import InputError
 from pipeline.repro import arms
@@ -66,14 +67,8 @@ def test_the_pilot_rule_stops_the_plan_before_val_when_val_is_too_small(tmp_path
 
 
 def test_the_tiny_av1_study_runs_end_to_end(tmp_path, monkeypatch):
-    from pipeline.cli import main
-
-    monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
-    work, out = tmp_path / "work", tmp_path / "out"
     profile = PROFILES["tiny-av1"]
-    assert main(["repro", "--profile", "tiny-av1", "--work", str(work), "--out",
-                 str(out)]) == 0
-    record = json.loads((work / "stages.json").read_text())
+    _, out, record = run_tiny_study("tiny-av1", tmp_path, monkeypatch)
     assert {f"check-{V}-{SELECT_SPLIT}", f"choose-{V}", f"eval-{V}", f"eval-{V}-rows"} <= set(
         record)
     report = json.loads((out / f"{V}-val.json").read_text())

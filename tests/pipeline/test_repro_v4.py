@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from repro_testing import run_tiny_study
 from shared_fixtures import require
 
 from model.errors import InputError
@@ -86,15 +87,9 @@ def test_after_the_pilot_val_is_cached_lagged_and_scored_with_the_mechanism_rows
 
 
 def test_the_tiny_v4_study_runs_end_to_end(tmp_path, monkeypatch):
-    from pipeline.cli import main
-
     require("av2-fixtures")
-    monkeypatch.setattr(arms, "REPO_ROOT", tmp_path / "repo")
-    work, out = tmp_path / "work", tmp_path / "out"
     profile = PROFILES["tiny-v4"]
-    assert main(["repro", "--profile", "tiny-v4", "--work", str(work), "--out",
-                 str(out)]) == 0
-    record = json.loads((work / "stages.json").read_text())
+    work, out, record = run_tiny_study("tiny-v4", tmp_path, monkeypatch)
     assert {f"check-{V}-{SELECT_SPLIT}", f"choose-{V}", f"eval-{V}", f"eval-{V}-rows"} <= set(
         record)
     assert json.loads((work / "av2-synth" / "synth.json").read_text())["world"]
