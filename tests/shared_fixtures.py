@@ -11,8 +11,10 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+# The one definition of where ../shared lies; AV2_FIXTURES is re-exported for the tests.
+from pipeline.options import AV2_FIXTURES as AV2_FIXTURES
+from pipeline.options import SHARED
+
 #: Each fixture folder and what it holds (each has a README saying how it was made).
 FIXTURES: dict[str, str] = {
     "av2-fixtures": "four real AV2 motion-forecasting scenarios under val/",
@@ -20,7 +22,6 @@ FIXTURES: dict[str, str] = {
 }
 SKIP_PREFIX = "shared fixture missing:"
 
-AV2_FIXTURES = SHARED / "av2-fixtures"
 PARITY_DIR = SHARED / "qcnet-parity"
 
 
