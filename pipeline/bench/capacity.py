@@ -82,14 +82,19 @@ def plan(shards: dict, scored: dict, focal: dict | None, gpu_s: float | None) ->
     train = AV2_SPLIT_SCENARIOS["train"]
     rows = [{"what": "shard bytes", "per_scenario": f"{shards['bytes_per_scenario'] / 1e3:.0f} kB",
              "av2": f"{shards['bytes_per_scenario'] * total / 1e9:.1f} GB", "by": "shards"}]
-    # A sample's bytes and a scene's do not depend on how many targets a scenario has.
-    for name, targets in (("focal", 1.0), ("scored", scored["targets_per_scenario"])):
-        per = targets * scored["bytes_per_sample"] + scored["bytes_per_scene"]
+    # Without a focal bench, its bytes are the scored bench's sample and scene (neither
+    # depends on how many targets a scenario has) at one target a scenario.
+    bytes_from = (("focal", focal, "cache-focal") if focal else
+                  ("focal", {**scored, "targets_per_scenario": 1.0}, "cache-scored"),
+                  ("scored", scored, "cache-scored"))
+    for name, fig, by in bytes_from:
+        targets = fig["targets_per_scenario"]
+        per = targets * fig["bytes_per_sample"] + fig["bytes_per_scene"]
         rows.append({"what": f"cache bytes, {name} agents ({targets:.1f} per scenario; "
-                             f"{scored['bytes_per_sample'] / 1e3:.1f} kB per sample, "
-                             f"{scored['bytes_per_scene'] / 1e3:.1f} kB per scene)",
+                             f"{fig['bytes_per_sample'] / 1e3:.1f} kB per sample, "
+                             f"{fig['bytes_per_scene'] / 1e3:.1f} kB per scene)",
                      "per_scenario": f"{per / 1e6:.2f} MB", "av2": f"{per * total / 1e9:.0f} GB",
-                     "by": "cache-scored"})
+                     "by": by})
     cpu_h = shards["cpu_s_per_scenario"] * total / 3600
     rows.append({"what": "shards, CPU", "per_scenario": f"{shards['cpu_s_per_scenario']:.3f} s",
                  "av2": f"{cpu_h:.1f} CPU-hours", "by": "shards"})
