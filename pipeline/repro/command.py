@@ -121,6 +121,13 @@ def base_spec(profile: Profile, run: VariantRun, shards: Path, out: Path, seed: 
         epoch_seeds=epoch_seeds)
 
 
+def committed_state(run: VariantRun) -> Path | None:
+    """The base training's state committed by an earlier sitting, if one was: the first
+    sitting of a study has none yet, and trains from scratch."""
+    state = REPO_ROOT / run.resume_from if run.resume_from else None
+    return state if state is not None and state.is_file() else None
+
+
 def committed_seed_state(profile: Profile, variant: str, seed: int, epochs: int) -> Path:
     """Where a sitting commits a seed run's phase (its ``last.ckpt`` and logs)."""
     return REPO_ROOT / "data" / "weights" / f"{profile.name}-seed-{variant}-s{seed}-e{epochs}"
@@ -180,7 +187,7 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
         if run.shipped is None or retrain:
             plan.append(Stage(f"train-base-{v}", "train-base", base_spec(
                 profile, run, shards, base.parent, profile.base_seed, run.base_epochs,
-                REPO_ROOT / run.resume_from if run.resume_from else None), base,
+                committed_state(run)), base,
                 keep=Path(run.resume_from).parent.parent if run.resume_from else None))
         lagged = (f"{v}-lag1",) if profile.consistency else ()
         caches = []

@@ -388,18 +388,25 @@ def test_the_shipped_v2_decoders_are_the_shipped_bases(variant):
         load_aggregation(folder / "add" / "agg.ckpt", expect_base_sha="0" * 64)
 
 
-def test_a_committed_checkpoint_resumes_the_base_on_a_bare_machine(tmp_path):
+def test_a_committed_checkpoint_resumes_the_base_on_a_bare_machine(tmp_path, monkeypatch):
     import dataclasses
 
-    from pipeline.repro.profiles import REPO_ROOT
+    from pipeline.repro import command
+    monkeypatch.setattr(command, "REPO_ROOT", tmp_path / "repo")
     run = dataclasses.replace(TINY.runs[0], resume_from="data/weights/run/last.ckpt")
-    plan = {s.name: s for s in stages(dataclasses.replace(TINY, runs=(run,)), tmp_path,
-                                      tmp_path / "out", ["50_60"])}
-    argv = " ".join(plan["train-base-50_60"].argv)
+    profile = dataclasses.replace(TINY, runs=(run,))
+
+    def base_argv(profile) -> str:
+        plan = {s.name: s for s in stages(profile, tmp_path, tmp_path / "out", ["50_60"])}
+        return " ".join(plan["train-base-50_60"].argv)
+    # The study's first sitting: nothing committed yet, so it trains from scratch.
+    assert "--resume-from" not in base_argv(profile)
+    state = tmp_path / "repo" / "data" / "weights" / "run" / "last.ckpt"
+    state.parent.mkdir(parents=True)
+    state.write_bytes(b"state")
     # Its own last.ckpt first (--resume), else the committed one.
-    assert f"--resume --resume-from {REPO_ROOT}/data/weights/run/last.ckpt" in argv
-    plain = {s.name: s for s in stages(TINY, tmp_path, tmp_path / "out", ["50_60"])}
-    assert "--resume-from" not in " ".join(plain["train-base-50_60"].argv)
+    assert f"--resume --resume-from {state}" in base_argv(profile)
+    assert "--resume-from" not in base_argv(TINY)
 
 
 def test_the_decisive_check_scores_the_control_on_select(tmp_path):
