@@ -278,7 +278,7 @@ bench-agg: $(STAMP)
 bench-online: $(STAMP)
 	$(TEMPENS) bench-online --out $(BENCH)/online.json
 
-# Not in `make bench`: about 2 hours here. 20,000 scenarios through shards and cache-queries
+# Not in `make bench`: about 3 hours here (its world 26 min). 20,000 scenarios through shards and cache-queries
 # on `dask scheduler` and 2 `dask worker` processes, SIGKILLed halfway and run again, then
 # built once more uninterrupted to compare every part (docs/running.md, "A soak at scale").
 SOAK_ARGS ?=

@@ -299,6 +299,17 @@ def write_svg(rows: Sequence[dict], path: Path, title: str) -> None:
     path.write_text(svg)
 
 
+def make_world(spec: SoakSpec, root: Path) -> None:
+    """The soak's world under ``root``, made or finished. synth resumes a world of the same
+    parameters (seconds when it is whole), and its record is written before its scenarios,
+    so a world stopped halfway is not taken for a whole one."""
+    counts = {s: (spec.scenarios if s == spec.split else 0) for s in ("train", "val", "test")}
+    print(f"bench-soak: a world of {spec.scenarios} {spec.split} scenarios", flush=True)
+    run_client(tempens("synth", "--out", str(root), "--seed", str(SOAK_SEED),
+                       *(a for s, n in counts.items() for a in (f"--{s}", str(n)))),
+               spec.work / "synth.log")
+
+
 def run_soak(spec: SoakSpec) -> dict:
     """The whole soak; -> its result (also written to ``spec.out``)."""
     if not 0 < spec.kill_at < 1:
@@ -309,12 +320,7 @@ def run_soak(spec: SoakSpec) -> dict:
     work = spec.work
     work.mkdir(parents=True, exist_ok=True)
     root, shards = work / "world", work / "shards"
-    counts = {s: (spec.scenarios if s == spec.split else 0) for s in ("train", "val", "test")}
-    if not (root / "synth.json").is_file():
-        print(f"bench-soak: a world of {spec.scenarios} {spec.split} scenarios", flush=True)
-        run_client(tempens("synth", "--out", str(root), "--seed", str(SOAK_SEED),
-                           *(a for s, n in counts.items() for a in (f"--{s}", str(n)))),
-                   work / "synth.log")
+    make_world(spec, root)
     cache_argv = ["cache-queries", "--variant", spec.variant, "--split", spec.split,
                   "--base-ckpt", str(spec.base_ckpt), "--shards", str(shards),
                   "--agents", "scored", "--device", "cpu",

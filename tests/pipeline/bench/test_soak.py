@@ -54,6 +54,19 @@ def test_a_soak_needs_a_kill_point_inside_the_run(tmp_path, base_ckpt):
         soak.run_soak(soak.SoakSpec(tmp_path, tmp_path / "missing.ckpt"))
 
 
+def test_a_world_stopped_halfway_is_finished_not_taken_as_whole(tmp_path, base_ckpt):
+    spec = soak.SoakSpec(tmp_path / "work", base_ckpt, scenarios=3)
+    spec.work.mkdir()
+    root = spec.work / "world"
+    soak.make_world(spec, root)
+    files = sorted(p for p in root.rglob("*") if p.is_file())
+    assert (root / "synth.json") in files and len(files) > 3
+    lost = next(p for p in files if p.suffix == ".parquet")
+    lost.unlink()  # as if killed while writing that scenario
+    soak.make_world(spec, root)
+    assert sorted(p for p in root.rglob("*") if p.is_file()) == files
+
+
 def row(start, seconds, rss):
     return {"start_s": start, "s_per_scenario": seconds, "peak_rss_mib": rss}
 
