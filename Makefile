@@ -278,9 +278,11 @@ bench-agg: $(STAMP)
 bench-online: $(STAMP)
 	$(TEMPENS) bench-online --out $(BENCH)/online.json
 
-# Not in `make bench`: about 3 hours here (its world 26 min). 20,000 scenarios through shards and cache-queries
-# on `dask scheduler` and 2 `dask worker` processes, SIGKILLed halfway and run again, then
-# built once more uninterrupted to compare every part (docs/running.md, "A soak at scale").
+# Not in `make bench`: about 3 hours here (its world 26 min). 20,000 scenarios through shards
+# and cache-queries on `dask scheduler` and 2 `dask worker` processes, SIGKILLed halfway and
+# run again, then the parts in flight at the kill and a sample from each side built again
+# uninterrupted to compare (every part with SOAK_ARGS=--reference full; docs/running.md,
+# "A soak at scale").
 SOAK_ARGS ?=
 bench-soak: $(STAMP)
 	$(TEMPENS) bench-soak --work $(DATA)/soak --base-ckpt $(BASE_CKPT) --out $(BENCH)/soak.json \

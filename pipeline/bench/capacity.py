@@ -84,10 +84,9 @@ def plan(shards: dict, scored: dict, focal: dict | None, gpu_s: float | None) ->
              "av2": f"{shards['bytes_per_scenario'] * total / 1e9:.1f} GB", "by": "shards"}]
     # Without a focal bench, its bytes are the scored bench's sample and scene (neither
     # depends on how many targets a scenario has) at one target a scenario.
-    bytes_from = (("focal", focal, "cache-focal") if focal else
-                  ("focal", {**scored, "targets_per_scenario": 1.0}, "cache-scored"),
-                  ("scored", scored, "cache-scored"))
-    for name, fig, by in bytes_from:
+    focal_bytes, focal_by = ((focal, "cache-focal") if focal else
+                             ({**scored, "targets_per_scenario": 1.0}, "cache-scored"))
+    for name, fig, by in (("focal", focal_bytes, focal_by), ("scored", scored, "cache-scored")):
         targets = fig["targets_per_scenario"]
         per = targets * fig["bytes_per_sample"] + fig["bytes_per_scene"]
         rows.append({"what": f"cache bytes, {name} agents ({targets:.1f} per scenario; "
