@@ -214,11 +214,14 @@ TINY_ARMS = replace(TINY, name="tiny-arms", runs=(replace(TINY.runs[0], aggs=())
 #: plateau and the decisive check), add and mean beside the add control, 3 seeds each, up to
 #: 40 epochs each, chosen on select; val sized by the pilot rule.
 AV1 = Profile(
-    name="av1", train=2240, val=5000, select_fraction=0.1, world_seed=8209, format="av1",
+    # val: the pilot rule's 13,484 (Amendment 1; the protocol's first guess was 5,000).
+    name="av1", train=2240, val=13484, select_fraction=0.1, world_seed=8209, format="av1",
     base_kind="mmtrans",
-    # The base's run resumes across sittings from its committed last state.
+    # The base: epoch 30 of the 32, trained over two sittings from its run folder (no resume
+    # state was committed); `repro --retrain-base` trains it again from scratch.
     runs=(VariantRun("av1_20_30", base_epochs=32, base_windows=2600, train_cache_limit=None,
-                     aggs=(), resume_from="data/weights/av1-base-s2023/checkpoints/last.ckpt"),),
+                     aggs=(), shipped=ShippedBase("data/weights/av1-base-s2023", "e35d89456f1eb5"
+                                                  "f38708bfaf31b7ee94e1ca559b0b9721261efffc5df4102880")),),
     base_batch_size=8, base_warmup=0.05, base_clip=5.0, base_open_shards=8,
     decisive_check=True, protocol="docs/repro-av1.md", summary="study.md", title="Study AV1",
     arms=("add", "mean"), arm_axis="agg", agg_seeds=(2023, 2024, 2025), agg_epochs=40,
@@ -227,7 +230,7 @@ AV1 = Profile(
 #: The test suite's study AV1: every stage on a handful of sequences.
 TINY_AV1 = replace(AV1, name="tiny-av1", train=10, val=4, select_fraction=0.2,
                    runs=(replace(AV1.runs[0], base_epochs=1, base_windows=8,
-                                 resume_from=None),),
+                                 shipped=None),),
                    base_devices=1, agg_seeds=(1, 2), agg_epochs=1, n_resamples=50,
                    pilot_rule=False)
 

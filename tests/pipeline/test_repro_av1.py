@@ -9,7 +9,7 @@ from repro_testing import run_tiny_study
 
 from model.errors import InputError
 from pipeline.repro import arms
-from pipeline.repro.command import stages
+from pipeline.repro.command import check_shipped, stages
 from pipeline.repro.profiles import AV1, PROFILES
 from pipeline.shards.layout import SELECT_SPLIT
 
@@ -22,9 +22,13 @@ def test_the_plan_is_the_protocols(tmp_path, monkeypatch):
     plan = stages(AV1, tmp_path, out, [V])
     by_name = {s.name: s for s in plan}
     synth, shards = by_name["synth"].spec, by_name["shards"].spec
-    assert (synth.format, synth.seed, synth.train, synth.val) == ("av1", 8209, 2240, 5000)
+    assert (synth.format, synth.seed, synth.train, synth.val) == ("av1", 8209, 2240, 13484)  # Amendment 1
     assert shards.format == "av1" and shards.select_fraction == 0.1
-    base = by_name[f"train-base-{V}"].spec
+    # The base is committed with the hash the profile names, and used unless retrained.
+    check_shipped(list(AV1.runs))
+    assert f"train-base-{V}" not in by_name
+    retrain = {s.name: s for s in stages(AV1, tmp_path, out, [V], retrain=True)}
+    base = retrain[f"train-base-{V}"].spec
     assert (base.base, base.epochs, base.max_train_windows, base.batch_size) == (
         "mmtrans", 32, 2600, 8)
     assert (base.warmup, base.clip, base.open_shards, base.devices) == (0.05, 5.0, 8, "2")
