@@ -169,8 +169,11 @@ def stages(profile: Profile, work: Path, out: Path, variants: list[str],
     a shipped base is used as it is unless ``retrain``."""
     root, shards, cache = work / profile.world_folder, work / "shards", work / "cache"
     plan = [
+        # The pilot rule may enlarge val by an amendment: the world then grows (--grow) with
+        # the same seed, so its sequences so far are kept as they are.
         Stage("synth", "synth", SynthSpec(root, profile.world_seed, profile.train, profile.val,
-                                          0, format=profile.format, world=profile.world),
+                                          0, format=profile.format, world=profile.world,
+                                          grow=profile.pilot_rule),
               root / "synth.json"),
         # A calibrated world's likeness to the real scenes, where they are on this machine.
         *([] if profile.world.is_default or not AV2_FIXTURES.is_dir() else [Stage(

@@ -22,7 +22,8 @@ def test_the_plan_is_the_protocols(tmp_path, monkeypatch):
     plan = stages(AV1, tmp_path, out, [V])
     by_name = {s.name: s for s in plan}
     synth, shards = by_name["synth"].spec, by_name["shards"].spec
-    assert (synth.format, synth.seed, synth.train, synth.val) == ("av1", 8209, 2240, 13484)  # Amendment 1
+    assert (synth.format, synth.seed, synth.train, synth.val) == ("av1", 8209, 2240, 13484)
+    assert synth.grow and "--grow" in by_name["synth"].argv  # val grew by Amendment 1
     assert shards.format == "av1" and shards.select_fraction == 0.1
     # The base is committed with the hash the profile names, and used unless retrained.
     check_shipped(list(AV1.runs))
