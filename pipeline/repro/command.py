@@ -27,6 +27,7 @@ from pipeline.cache.command import CacheSpec
 from pipeline.files import atomic_copy, atomic_write
 from pipeline.options import AV2_FIXTURES, data_path
 from pipeline.repro.arms import arm_stages, eval_val_stage, keep_decoder, write_arms_study
+from pipeline.repro.curves import write_curves
 from pipeline.repro.profiles import PROFILES, REPO_ROOT, Profile, VariantRun
 from pipeline.repro.stage import Stage
 from pipeline.shards.command import ShardSpec
@@ -435,6 +436,10 @@ def run(args: argparse.Namespace) -> int:
     bases = {r.variant: base_folder(r, work, args.retrain_base) for r in profile.runs}
     summary = {s.name: times[s.name] for s in everything if s.name in times}
     if profile.arms:
+        for run in profile.runs:
+            write_curves(out, run.variant, bases[run.variant] / "metrics.json", {
+                s.spec.out.name: s.spec.out for s in everything
+                if s.command == "train-agg" and s.spec.variant == run.variant})
         md = write_arms_study(profile, out, summary)
     else:
         md = write_study(profile, work, out, list(profile.runs), bases, summary)
