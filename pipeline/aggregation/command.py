@@ -16,6 +16,7 @@ records every member's base sha256 and cache fingerprints.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import shutil
@@ -26,6 +27,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import lightning as L
+import torch
 from torch import Tensor
 
 from model.aggregation.card import ENSEMBLE_INPUTS, INPUTS, DecoderCard
@@ -152,6 +154,7 @@ def fit(card: DecoderCard, optim: Optimiser, base_state: Mapping[str, Tensor],
                             reload_dataloaders_every_n_epochs=1, **trainer_args)
         module = AggregationModule({**card.to_hparams(), **optim.to_hparams()})
         init_from_base(module.net, base_state)
+        start = {} if resume else start_metrics(module, data, trainer_args)
         trainer.fit(module, datamodule=data, ckpt_path=str(last) if resume else None)
     best = checkpoints.best_model_path or str(last)
     best_module = AggregationModule.load_from_checkpoint(best, map_location="cpu",
@@ -159,11 +162,30 @@ def fit(card: DecoderCard, optim: Optimiser, base_state: Mapping[str, Tensor],
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val_")}
     if checkpoints.best_model_score is not None:
         metrics["val_minFDE_best"] = float(checkpoints.best_model_score)
+    metrics.update(start)
     if trainer.is_global_zero:  # agg.ckpt last: its presence marks the run done
         atomic_write(out / "metrics.json",
                      lambda tmp: tmp.write_text(json.dumps(metrics, indent=1, sort_keys=True)))
         save_aggregation(best_module.net, out / "agg.ckpt", card)
     return metrics
+
+
+def start_metrics(module: AggregationModule, data: CacheDataModule, trainer_args: dict
+                  ) -> dict[str, float]:
+    """The decoder's validation metrics before its first step, as ``val_<metric>_start``:
+    a copy validated by a trainer of its own, the random state put back, so the training
+    that follows is the one it would be without. Single-process runs only (a second
+    distributed launch is not worth it); -> {} otherwise."""
+    devices, nodes = trainer_args.get("devices", 1), trainer_args.get("num_nodes", 1)
+    if str(devices) != "1" or str(nodes) != "1":
+        return {}
+    placement = {k: trainer_args[k] for k in ("accelerator", "devices") if k in trainer_args}
+    with torch.random.fork_rng():
+        trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                            enable_model_summary=False, deterministic=True, **placement)
+        trainer.validate(copy.deepcopy(module), datamodule=data, verbose=False)
+    return {f"{k}_start": float(v) for k, v in trainer.callback_metrics.items()
+            if k.startswith("val_") and not k.startswith("val_single")}
 
 
 @dataclass(frozen=True)

@@ -123,3 +123,29 @@ def test_optimizer_groups_are_in_module_order(make_decoder):
         indices = [position[id(p)] for p in group["params"]]
         assert indices == sorted(indices)
     assert sum(len(g["params"]) for g in groups) == len(position)
+
+
+def test_the_start_figures_leave_the_training_as_it_was(base, cache_batch, tmp_path,
+                                                        monkeypatch):
+    """``val_*_start`` is measured on a copy with the random state put back: the decoder
+    trained is the one trained without it."""
+    base_ckpt = save_base(base, tmp_path / "base.ckpt")
+    sha = sha256_file(base_ckpt)
+    _, state = read_base_decoder(base_ckpt)
+    card = dataclasses.replace(card_for(base, "add", sha), input="latest")
+    data = CacheDataModule([cache_batch], [cache_batch], seed=3)
+
+    def weights(out):
+        return load_aggregation(out / "agg.ckpt", expect_base_sha=sha)[0].state_dict()
+
+    torch.manual_seed(0)
+    metrics = fit(card, OPTIM, state, data, tmp_path / "with", max_steps=3, **TRAINER)
+    assert metrics["val_minFDE_start"] > 0 and "val_single_minFDE_start" not in metrics
+    import pipeline.aggregation.command as command
+
+    monkeypatch.setattr(command, "start_metrics", lambda *args: {})
+    torch.manual_seed(0)
+    assert "val_minFDE_start" not in fit(card, OPTIM, state, data, tmp_path / "without",
+                                         max_steps=3, **TRAINER)
+    with_start, without = weights(tmp_path / "with"), weights(tmp_path / "without")
+    assert all(torch.equal(with_start[k], without[k]) for k in without)
