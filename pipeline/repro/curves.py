@@ -38,9 +38,16 @@ def logged_curve(run: Path) -> list[float] | None:
     return [by_epoch[e] for e in sorted(by_epoch)] or None
 
 
-def summarise(curve: Sequence[float]) -> dict:
+def start_figure(run: Path) -> float | None:
+    """A decoder's ``select`` minFDE6 before its first step (train-agg's metrics.json), if
+    its training recorded one."""
+    metrics = run / "metrics.json"
+    return json.loads(metrics.read_text()).get("val_minFDE_start") if metrics.is_file() else None
+
+
+def summarise(curve: Sequence[float], start: float | None = None) -> dict:
     chosen = min(range(len(curve)), key=curve.__getitem__)
-    return {"curve": list(curve), "chosen_epoch": chosen, "chosen": curve[chosen],
+    return {"curve": list(curve), "start": start, "chosen_epoch": chosen, "chosen": curve[chosen],
             "plateau_epoch": plateau_epoch(curve),
             "plateaued_before_chosen": plateau_epoch(curve[:chosen + 1]) is not None}
 
@@ -58,7 +65,8 @@ def write_curves(out: Path, variant: str, base_metrics: Path, decoders: Mapping[
     base = [row["val_minFDE"] for row in json.loads(base_metrics.read_text())["per_epoch"]]
     figures = {"variant": variant, "rule": f"two successive epochs each improve select "
                f"minFDE6 by less than {PLATEAU:.0%}", "base": summarise(base),
-               "decoders": {name: summarise(curve) for name, curve in sorted(logged.items())}}
+               "decoders": {name: summarise(curve, start_figure(decoders[name]))
+                            for name, curve in sorted(logged.items())}}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps(figures, indent=1) + "\n"))
     md = path.with_suffix(".md")
@@ -76,10 +84,12 @@ def curves_markdown(figures: dict) -> list[str]:
              f"- Base: {len(b['curve'])} epochs, chosen epoch {b['chosen_epoch']} (minFDE6 "
              f"{b['chosen']:.3f} m); plateau {plateau(b)}. By epoch: "
              + ", ".join(f"{v:.3f}" for v in b["curve"]) + ".", "",
-             "| decoder | epochs | after epoch 0 | chosen epoch | chosen minFDE6 | last | "
-             "plateau | plateaued before the chosen epoch |", "|---|---|---|---|---|---|---|---|"]
+             "| decoder | epochs | before the first step | after epoch 0 | chosen epoch | "
+             "chosen minFDE6 | last | plateau | plateaued before the chosen epoch |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, s in figures["decoders"].items():
-        lines.append(f"| `{name}` | {len(s['curve'])} | {s['curve'][0]:.3f} | "
+        start = "-" if s["start"] is None else f"{s['start']:.3f}"
+        lines.append(f"| `{name}` | {len(s['curve'])} | {start} | {s['curve'][0]:.3f} | "
                      f"{s['chosen_epoch']} | {s['chosen']:.3f} | {s['curve'][-1]:.3f} | "
                      f"{plateau(s)} | {'yes' if s['plateaued_before_chosen'] else 'no'} |")
     return lines

@@ -36,13 +36,15 @@ def test_curves_are_written_and_kept_where_the_logs_are_gone(tmp_path):
                                                                           1.98)]}))
     decoder = tmp_path / "agg-a"
     write_log(decoder, 0, [(0, 1.2), (1, 1.1), (2, 1.15)])
+    (decoder / "metrics.json").write_text(json.dumps({"val_minFDE_start": 1.3}))
     out = tmp_path / "out"
     md = write_curves(out, "v", base, {"agg-a": decoder})
     figures = json.loads((out / "v-curves.json").read_text())
     assert figures["base"]["chosen_epoch"] == 3 and figures["base"]["plateau_epoch"] == 3
     assert figures["decoders"]["agg-a"]["chosen_epoch"] == 1
     assert not figures["decoders"]["agg-a"]["plateaued_before_chosen"]
-    assert "| `agg-a` | 3 | 1.200 | 1 | 1.100 | 1.150 | not reached | no |" in md.read_text()
+    row = "| `agg-a` | 3 | 1.300 | 1.200 | 1 | 1.100 | 1.150 | not reached | no |"
+    assert row in md.read_text()
     # On a bare machine the kept decoders have no logs: the curves written stay.
     before = md.read_text()
     assert write_curves(out, "v", base, {"agg-a": tmp_path / "gone"}) == md
