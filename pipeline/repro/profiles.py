@@ -221,7 +221,10 @@ AV1 = Profile(
     # state was committed); `repro --retrain-base` trains it again from scratch.
     runs=(VariantRun("av1_20_30", base_epochs=32, base_windows=2600, train_cache_limit=None,
                      aggs=(), shipped=ShippedBase("data/weights/av1-base-s2023", "e35d89456f1eb5"
-                                                  "f38708bfaf31b7ee94e1ca559b0b9721261efffc5df4102880")),),
+                                                  "f38708bfaf31b7ee94e1ca559b0b9721261efffc5df4102880"),
+                     # The protocol's seed rule, run after the endpoints (`repro --seeds`),
+                     # each epoch's randomness drawn from (seed, epoch) as v2's seed table.
+                     seed_table=(2024, 2025), seed_table_epoch_seeds=True),),
     base_batch_size=8, base_warmup=0.05, base_clip=5.0, base_open_shards=8,
     decisive_check=True, protocol="docs/repro-av1.md", summary="study.md", title="Study AV1",
     arms=("add", "mean"), arm_axis="agg", agg_seeds=(2023, 2024, 2025), agg_epochs=40,

@@ -9,7 +9,7 @@ from repro_testing import run_tiny_study
 
 from model.errors import InputError
 from pipeline.repro import arms
-from pipeline.repro.command import check_shipped, stages
+from pipeline.repro.command import check_shipped, seed_stages, stages
 from pipeline.repro.profiles import AV1, PROFILES
 from pipeline.shards.layout import SELECT_SPLIT
 
@@ -33,6 +33,11 @@ def test_the_plan_is_the_protocols(tmp_path, monkeypatch):
     assert (base.base, base.epochs, base.max_train_windows, base.batch_size) == (
         "mmtrans", 32, 2600, 8)
     assert (base.warmup, base.clip, base.open_shards, base.devices) == (0.05, 5.0, 8, "2")
+    # The seed rule's two further seeds (`repro --seeds`), the base's recipe, epoch seeds.
+    seeds = [s for s in seed_stages(AV1, tmp_path, out, AV1.runs[0]) if s.command == "train-base"]
+    assert [(s.spec.seed, s.spec.epochs, s.spec.base) for s in seeds] == [
+        (2024, 32, "mmtrans"), (2025, 32, "mmtrans")]
+    assert all("--epoch-seeds" in s.argv and s.spec.max_train_windows == 2600 for s in seeds)
     trained = [s for s in plan if s.command == "train-agg"]
     assert len(trained) == 9
     assert {(s.spec.agg, s.spec.input) for s in trained} == {
