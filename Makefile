@@ -237,8 +237,9 @@ repro-save-state: $(STAMP)
 
 # Study AV1 (docs/repro-av1.md): Table VIII's setting, mmTrans on a synthetic AV1 world of its
 # own seed, the base under v2's rules, add and mean beside their control, 3 seeds each;
-# reports/repro-av1/. About 4 hours on 2 cores; resumable (`make repro-save-state
-# REPRO_PROFILE=av1` at the end of a sitting keeps the base's state).
+# reports/repro-av1/. From the shipped base about 1 hour on 2 cores (2 with --retrain-base);
+# REPRO_ARGS=--seeds trains the seed table's two bases (about 2 hours; `make repro-save-state
+# REPRO_PROFILE=av1 REPRO_ARGS=--seeds` keeps their state at the end of a sitting).
 .PHONY: repro-av1
 repro-av1: $(STAMP)
 	$(AV1_ENV) $(TEMPENS) repro --profile av1 $(REPRO_ARGS)
