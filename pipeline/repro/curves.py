@@ -8,12 +8,12 @@ chosen epoch (``docs/repro-av1.md``).
 
 from __future__ import annotations
 
-import csv
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from pipeline.files import atomic_write
+from pipeline.train.command import epoch_curve
 
 PLATEAU = 0.02
 
@@ -26,16 +26,9 @@ def plateau_epoch(curve: Sequence[float], tolerance: float = PLATEAU) -> int | N
 
 
 def logged_curve(run: Path) -> list[float] | None:
-    """``val_minFDE`` by epoch from a Lightning run folder's CSV logs (a later version, a
-    resumed sitting, overrides an earlier one's epochs); None if it has no logs."""
-    by_epoch: dict[int, float] = {}
-    for log in sorted(run.glob("logs/version_*/metrics.csv"),
-                      key=lambda p: int(p.parent.name.split("_")[1])):
-        with log.open() as rows:
-            for row in csv.DictReader(rows):
-                if row.get("val_minFDE"):
-                    by_epoch[int(row["epoch"])] = float(row["val_minFDE"])
-    return [by_epoch[e] for e in sorted(by_epoch)] or None
+    """``val_minFDE`` by epoch from a Lightning run folder's CSV logs (``epoch_curve``: a
+    later version, a resumed sitting, overrides an earlier one's epochs); None if none."""
+    return [row["val_minFDE"] for row in epoch_curve(run) if "val_minFDE" in row] or None
 
 
 def start_figure(run: Path) -> float | None:

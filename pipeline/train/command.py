@@ -175,7 +175,9 @@ def epoch_curve(out: Path) -> list[dict[str, float]]:
     """One dict per epoch of the run's validation metrics (``val_*``), from its CSV log
     (every version, so a resumed run's earlier epochs count too; a later row wins)."""
     epochs: dict[int, dict[str, float]] = {}
-    for path in sorted((out / "logs").glob("version_*/metrics.csv")):
+    # In version order: by name, version_10 would come before version_2.
+    for path in sorted((out / "logs").glob("version_*/metrics.csv"),
+                       key=lambda p: int(p.parent.name.removeprefix("version_"))):
         with path.open() as f:
             for row in csv.DictReader(f):
                 values = {k: float(v) for k, v in row.items() if k.startswith("val_") and v}

@@ -24,8 +24,10 @@ def write_log(folder, version, rows):
 
 def test_a_resumed_sitting_overrides_the_epochs_it_ran_again(tmp_path):
     write_log(tmp_path, 0, [(0, 3.0), (1, 2.0), (2, 1.9)])
-    write_log(tmp_path, 1, [(2, 1.8), (3, 1.7)])
+    write_log(tmp_path, 2, [(2, 1.8), (3, 1.7)])
     assert logged_curve(tmp_path) == [3.0, 2.0, 1.8, 1.7]
+    write_log(tmp_path, 10, [(3, 1.6)])  # after version_2, though before it by name
+    assert logged_curve(tmp_path) == [3.0, 2.0, 1.8, 1.6]
     assert logged_curve(tmp_path / "nothing") is None
 
 
